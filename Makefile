@@ -1,0 +1,35 @@
+# Two commands a new user needs: `make demo` and `make test`. Both install into .venv first if needed.
+PY ?= python3
+VENV := .venv
+VPY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: install demo test bench-speed bench-accuracy bench-train clean
+
+$(STAMP): pyproject.toml
+	test -x $(VPY) || $(PY) -m venv $(VENV)
+	$(VPY) -m pip install -q --upgrade pip
+	# torch first and pinned: the CPU wheel is on disk; an unpinned torch pulls a multi-GB CUDA build.
+	$(VPY) -m pip install -q torch==2.13.0
+	$(VPY) -m pip install -q -e '.[test]'
+	touch $(STAMP)
+
+install: $(STAMP)
+
+demo: $(STAMP)
+	$(VPY) -m inference.svi
+
+test: $(STAMP)
+	$(VPY) -m pytest -q tests
+
+bench-train: $(STAMP)
+	$(VPY) -m benchmarks.train_throughput
+
+bench-speed: $(STAMP)
+	$(VPY) -m benchmarks.speed
+
+bench-accuracy: $(STAMP)
+	$(VPY) -m benchmarks.accuracy
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache

@@ -1,0 +1,1 @@
+"""Data: track files, scene windows, ETH/UCY, SDD, user files and the synthetic crowd."""

@@ -1,0 +1,32 @@
+"""User-facing errors.
+
+Every problem with a user's input (a path, a file, a data spec, a config) is raised as
+:class:`DataError`, whose message is one line naming the file and the problem. The CLIs catch it,
+print ``error: <message>`` to stderr and exit with status 2, so users never see a traceback from
+deep inside numpy or torch for a bad file.
+"""
+from __future__ import annotations
+
+import functools
+import sys
+
+
+class DataError(ValueError):
+    """A problem with user input; the message is one line naming the file and the problem."""
+
+
+def cli_errors(main):
+    """Decorate a CLI ``main(argv)``: turn :class:`DataError` into one line on stderr and exit 2."""
+
+    @functools.wraps(main)
+    def wrapped(argv=None):
+        try:
+            return main(argv)
+        except DataError as err:
+            print(f"error: {err}", file=sys.stderr)
+            raise SystemExit(2) from None
+        except KeyboardInterrupt:
+            print("interrupted", file=sys.stderr)
+            raise SystemExit(130) from None
+
+    return wrapped
