@@ -172,16 +172,16 @@ def test_unknown_specs():
 
 
 def test_user_csv_with_header_and_homography(tmp_path):
-    rows = ["frame,agent_id,x,y"] + [f"{5 * k},{a},{k * 0.5:.3f},{a * 1.5:.3f}" for k in range(60) for a in (7, 9, 11)]
+    rows = ["frame,agent_id,x,y"] + [f"{5 * k},{a},{k * 0.5:.3f},{a * 1.5:.3f}" for k in range(120) for a in (7, 9, 11)]
     p = _write(tmp_path, "\n".join(rows) + "\n", "mine.csv")
     (tmp_path / "mine_H.txt").write_text("0.05 0 0\n0 0.05 0\n0 0 1\n")
     tr = load_split(str(p), "train")
-    assert len(tr) == 42 - 19 and tr.num_scored == 3 * len(tr)  # 42 train frames of 60
+    assert len(tr) == 84 - 19 and tr.num_scored == 3 * len(tr)  # 84 train frames of 120
     # model units are pixels: world / 0.05
     a = tr.world[0, 0, 3]
     assert torch.allclose(tr.pos[0, 0, 3], a / 0.05, atol=1e-3)
     te = load_split(str(p), "test")
-    assert int(te.frames.min()) >= 5 * 48
+    assert len(te) == 24 - 19 and int(te.frames.min()) >= 5 * 96
 
 
 def test_user_folder(tmp_path):

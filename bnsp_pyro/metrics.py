@@ -1,0 +1,140 @@
+"""Forecast metrics, in world units (metres for ETH/UCY, pixels for SDD).
+
+Glossary: ``N`` scored agents, ``K`` samples per agent, ``F`` future steps (12), ``W`` windows,
+``A`` agents per window (padded), ``2`` = (x, y).
+
+* Displacement (DESIGN section 6, the Social-STGCNN / PECNet / Y-net convention)::
+
+      ADE_i(k) = 1/F sum_t |pred_ik(t) - gt_i(t)|        FDE_i(k) = |pred_ik(F) - gt_i(F)|
+      minADE   = mean_i min_k ADE_i(k)                   minFDE   = mean_i min_k FDE_i(k)
+
+  The minimum over ``k`` is taken *separately* for ADE and FDE (the sample with the best ADE need not
+  be the one with the best FDE). The sample mean replaces ``min_k`` with ``mean_k``.
+* Collision rate (paper Sec. 4.3): agents are discs of radius ``r`` (0.2 m ETH/UCY, 7.5 px SDD); a pair
+  collides when their centre distance falls below ``2 r`` at any step; per window
+  ``rate = collisions / (N (N - 1) / 2)`` with ``N`` the valid agents of the window.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+
+COLLISION_RADIUS_M = 0.2    # paper Sec. 4.3, ETH/UCY (metres)
+COLLISION_RADIUS_PX = 7.5   # paper Sec. 4.3, SDD (pixels)
+_CHUNK_ELEMS = 1 << 24      # max float elements of one [.., pairs, F, 2] block (64 MiB float32)
+
+
+def default_collision_radius(unit: str) -> float:
+    """The paper's disc radius for a world unit: 0.2 for ``"m"``, 7.5 for ``"px"``."""
+    return COLLISION_RADIUS_PX if unit == "px" else COLLISION_RADIUS_M
+
+
+@torch.no_grad()
+def displacement(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
+    """Euclidean error per step.
+
+    Args:
+        pred: [..., K, F, 2] samples.
+        gt: [..., F, 2] truth (broadcast over ``K``).
+
+    Returns:
+        [..., K, F] distances, same unit as the inputs.
+    """
+    return (pred - gt.unsqueeze(-3)).norm(dim=-1)
+
+
+@torch.no_grad()
+def ade_fde(pred: torch.Tensor, gt: torch.Tensor) -> dict:
+    """Best-of-K and sample-mean ADE / FDE.
+
+    Args:
+        pred: float [N, K, F, 2] sampled futures (any leading shape ``[...]`` in place of ``N``).
+        gt: float [N, F, 2] true futures.
+
+    Returns:
+        dict of
+            ``ade``, ``fde``: 0-d tensors, best-of-K (min over K per agent, separately), mean over agents;
+            ``ade_mean``, ``fde_mean``: 0-d tensors, sample mean (mean over K per agent), mean over agents;
+            ``ade_per_agent``, ``fde_per_agent``: [N] best-of-K per agent;
+            ``ade_mean_per_agent``, ``fde_mean_per_agent``: [N] sample mean per agent;
+            ``best_ade_k``, ``best_fde_k``: int64 [N] the sample index that attains each minimum.
+    """
+    if pred.shape[-2:] != gt.shape[-2:] or pred.shape[:-3] != gt.shape[:-2]:
+        raise ValueError(f"ade_fde: pred {tuple(pred.shape)} does not match gt {tuple(gt.shape)} "
+                         "(expected [N, K, F, 2] and [N, F, 2])")
+    d = displacement(pred.double(), gt.double())  # [N, K, F]; double so long means stay exact to 1e-6
+    ade_k = d.mean(-1)  # [N, K]
+    fde_k = d[..., -1]  # [N, K]
+    ade_min, ade_arg = ade_k.min(-1)  # [N]
+    fde_min, fde_arg = fde_k.min(-1)  # [N]
+    ade_mean, fde_mean = ade_k.mean(-1), fde_k.mean(-1)  # [N]
+    return {
+        "ade": ade_min.mean(), "fde": fde_min.mean(),
+        "ade_mean": ade_mean.mean(), "fde_mean": fde_mean.mean(),
+        "ade_per_agent": ade_min, "fde_per_agent": fde_min,
+        "ade_mean_per_agent": ade_mean, "fde_mean_per_agent": fde_mean,
+        "best_ade_k": ade_arg, "best_fde_k": fde_arg,
+    }
+
+
+@torch.no_grad()
+def collision_rate(traj: torch.Tensor, valid: torch.Tensor, radius: float) -> dict:
+    """Per-window collision rate of discs of radius ``radius``.
+
+    A pair (i, j) of valid agents of a window collides when ``|traj_i(t) - traj_j(t)| < 2 radius`` at any
+    step ``t``; the window's rate is ``collisions / (N (N - 1) / 2)`` with ``N = valid.sum()``.
+    **Windows with N < 2 have no pairs: their rate is NaN and they are excluded from the mean.**
+    Leading sample dims are evaluated independently (sample ``k`` of every agent of a window together,
+    as one joint scene) and averaged in ``rate``.
+
+    The computation runs over the list of valid pairs only (no [A, A] padding), in chunks that keep
+    each block under ``2**24`` elements.
+
+    Args:
+        traj: float [W, A, F, 2] (or [..., W, A, F, 2]) positions, world units.
+        valid: bool [W, A] agent present (the same for every leading index).
+        radius: disc radius, same unit as ``traj`` (0.2 m ETH/UCY, 7.5 px SDD).
+
+    Returns:
+        dict of
+            ``rate``: 0-d tensor, mean of ``per_window`` over leading dims and windows with N >= 2
+            (NaN if there are none);
+            ``per_window``: [..., W] rate per window (NaN where N < 2);
+            ``collisions``: int64 [..., W] colliding pairs per window;
+            ``pairs``: int64 [W] ``N (N - 1) / 2``;
+            ``num_windows``: int, windows with N >= 2.
+    """
+    if traj.dim() < 4 or traj.shape[-1] != 2 or tuple(valid.shape) != tuple(traj.shape[-4:-2]):
+        raise ValueError(f"collision_rate: traj {tuple(traj.shape)} and valid {tuple(valid.shape)} do not match "
+                         "(expected [..., W, A, F, 2] and [W, A])")
+    W, A, F = traj.shape[-4:-1]
+    lead = traj.shape[:-4]
+    flat = traj.reshape(-1, W, A, F, 2)  # [L, W, A, F, 2]
+    valid = valid.to(device=traj.device, dtype=torch.bool)
+    n = valid.sum(-1)  # [W]
+    pairs = n * (n - 1) // 2  # [W]
+    # All valid pairs (w, i < j) as one flat list: [P] each.
+    iu, ju = torch.triu_indices(A, A, 1, device=traj.device)  # [A(A-1)/2] each
+    both = valid[:, iu] & valid[:, ju]  # [W, A(A-1)/2]
+    pw, pk = both.nonzero(as_tuple=True)  # [P]
+    pi, pj = iu[pk], ju[pk]
+    coll = torch.zeros(flat.shape[0], W, dtype=torch.long, device=traj.device)  # [L, W]
+    step = max(1, _CHUNK_ELEMS // max(1, flat.shape[0] * F * 2))
+    thr = 2.0 * float(radius)
+    for s in range(0, pw.numel(), step):  # chunks of pairs bound memory; each chunk is vectorised
+        w, i, j = pw[s:s + step], pi[s:s + step], pj[s:s + step]
+        dist = (flat[:, w, i] - flat[:, w, j]).norm(dim=-1)  # [L, p, F]
+        hit = (dist < thr).any(-1).long()  # [L, p]
+        coll.index_add_(1, w, hit)
+    has = pairs > 0  # [W]
+    per_window = torch.where(has, coll.double() / pairs.clamp(min=1).double(),
+                             torch.full_like(coll, math.nan, dtype=torch.double))  # [L, W]
+    rate = per_window[:, has].mean() if bool(has.any()) else torch.tensor(math.nan, dtype=torch.double)
+    return {
+        "rate": rate,
+        "per_window": per_window.reshape(*lead, W),
+        "collisions": coll.reshape(*lead, W),
+        "pairs": pairs,
+        "num_windows": int(has.sum()),
+    }

@@ -1,0 +1,323 @@
+"""Networks of BNSP-SFM (paper Sec. 3.3-3.4, Table 1): plain ``torch.nn`` modules, no Pyro sites.
+
+* :class:`GoalNetwork` (eq. attractionNet): ``[mu, log sigma] of k_goal^t = GN(p^t, v^t, p^T)``.
+  State path ``Linear(4 -> 64) -> ReLU -> LSTMCell(256) -> Linear(16) = f_goal^t``; goal path
+  ``MLP [64, 256] -> 16 = f_goal^T``; decoder ``MLP [512, 256, 512] -> 2`` on ``[f_goal^t, f_goal^T]``.
+* :class:`CollisionNetwork` (eq. repulsionNet): the same architecture, with the agent's own state in
+  the LSTM path and each neighbour's relative state (input 4) in the MLP path; one output per pair.
+* :class:`ResidualCVAE` (Fig. cvae, Table 1): ``E3 [2, 8, 16] -> 16`` encodes the residual,
+  ``E4 [18, 512, 256] -> 16`` the condition ``(p^{t-M:t}, p_bar^{t+1})``, ``E5 [32, 8, 50] -> 32`` gives
+  ``(mu_z, log sigma_z)`` (16 each), ``D6 [32, 1024, 512, 1024] -> 2`` decodes ``[z, E4]`` to a residual.
+
+Choices made here (the paper does not fix them), each a config field:
+
+* Inputs are translation invariant and normalised: positions enter as differences divided by
+  ``length_scale`` (px), velocities divided by ``speed_scale`` (px/s). The goal network's state is
+  ``((p^t - p^T) / L, v^t / V)`` and its goal input ``(p^T - p^t) / L``; the collision network's LSTM
+  sees ``v_i / V`` only (an agent's absolute position carries no translation-invariant information) and
+  its neighbour MLP ``((p_j - p_i) / L, (v_j - v_i) / V)``.
+* Outputs are parameterised around the prior (reference priors: ``k_goal ~ N(1.1216, 0.1255)``,
+  ``k_col ~ N(50, 10)``): ``mu = prior_mean + prior_sd * out_0``, ``sigma = prior_sd * exp(out_1)`` with
+  ``out_1`` clamped to ``[log_ratio_min, log_ratio_max]``. The last layer starts at zero, so an untrained
+  network returns the prior.
+* The reference code's MLPs use BatchNorm (``model_repulsion.py::MLP_BN``); we use plain ReLU MLPs,
+  since batch statistics over padded, masked agents are ill defined.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from bnsp_pyro.physics import gather_neighbours
+
+# Reference-code priors (DESIGN section 4): k_goal = 1/tau in 1/s, k_col in px/s^2.
+K_GOAL_PRIOR_MEAN = 1.1216
+K_GOAL_PRIOR_SD = 0.1255
+K_COL_PRIOR_MEAN = 50.0
+K_COL_PRIOR_SD = 10.0
+
+
+def mlp(dims: tuple[int, ...]) -> nn.Sequential:
+    """``Linear(d0, d1) -> ReLU -> ... -> Linear(d_{n-1}, d_n)`` (no activation after the last)."""
+    layers: list[nn.Module] = []
+    for i in range(len(dims) - 1):
+        layers.append(nn.Linear(dims[i], dims[i + 1]))
+        if i < len(dims) - 2:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+def _zero_last(seq: nn.Sequential) -> None:
+    last = seq[-1]
+    nn.init.zeros_(last.weight)
+    nn.init.zeros_(last.bias)
+
+
+def _lstm_step(cell: nn.LSTMCell, x: Tensor, hidden: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor]:
+    """LSTMCell over arbitrary batch dims: x [..., D], hidden ([..., R], [..., R])."""
+    batch = x.shape[:-1]
+    h, c = hidden
+    h, c = cell(x.reshape(-1, x.shape[-1]), (h.expand(*batch, -1).reshape(-1, h.shape[-1]),
+                                             c.expand(*batch, -1).reshape(-1, c.shape[-1])))
+    return h.reshape(*batch, -1), c.reshape(*batch, -1)
+
+
+def _prior_head(out: Tensor, mean: float, sd: float, lo: float, hi: float) -> tuple[Tensor, Tensor]:
+    mu = mean + sd * out[..., 0]
+    sigma = sd * torch.exp(out[..., 1].clamp(lo, hi))
+    return mu, sigma
+
+
+@dataclass(frozen=True)
+class GoalNetConfig:
+    """Goal Network dims (paper Sec. 3.4) and input/output scaling.
+
+    Attributes:
+        state_dim: state input, (p - p_T, v) = 4.
+        embed_dim: linear layer before the LSTM (paper: 64).
+        rnn_dim: LSTM size (paper: 256).
+        feat_dim: features f^t and f^T (paper: 16).
+        goal_input_dim: goal input (p_T - p) = 2.
+        goal_hidden: goal encoder hidden layers (paper: [64, 256], then 16).
+        dec_hidden: decoder hidden layers (paper: [512, 256, 512], then 2).
+        length_scale: px dividing position differences (ours; ~ r_col).
+        speed_scale: px/s dividing velocities (ours; ~ a walking speed in px/s).
+        prior_mean: k_goal prior mean, 1/s (reference code).
+        prior_sd: k_goal prior sd, 1/s (reference code).
+        log_ratio_min: clamp of log(sigma / prior_sd) (ours: sigma >= prior_sd * e^-6).
+        log_ratio_max: clamp of log(sigma / prior_sd) (ours: sigma <= prior_sd * e^2).
+    """
+
+    state_dim: int = 4
+    embed_dim: int = 64
+    rnn_dim: int = 256
+    feat_dim: int = 16
+    goal_input_dim: int = 2
+    goal_hidden: tuple = (64, 256)
+    dec_hidden: tuple = (512, 256, 512)
+    length_scale: float = 100.0
+    speed_scale: float = 50.0
+    prior_mean: float = K_GOAL_PRIOR_MEAN
+    prior_sd: float = K_GOAL_PRIOR_SD
+    log_ratio_min: float = -6.0
+    log_ratio_max: float = 2.0
+
+
+@dataclass(frozen=True)
+class CollisionNetConfig:
+    """Collision Network dims (paper Sec. 3.4: as the Goal Network, neighbour input 4).
+
+    Attributes:
+        state_dim: agent LSTM input, v_i / speed_scale = 2 (position dropped: translation invariance).
+        embed_dim, rnn_dim, feat_dim: as :class:`GoalNetConfig` (64, 256, 16).
+        neighbour_input_dim: ((p_j - p_i), (v_j - v_i)) = 4 (paper).
+        neighbour_hidden: neighbour encoder hidden layers (paper: [64, 256], then 16).
+        dec_hidden: decoder hidden layers (paper: [512, 256, 512], then 2).
+        length_scale: px; speed_scale: px/s (ours).
+        prior_mean, prior_sd: k_col prior, px/s^2 (reference code: N(50, 10)).
+        log_ratio_min, log_ratio_max: clamp of log(sigma / prior_sd).
+    """
+
+    state_dim: int = 2
+    embed_dim: int = 64
+    rnn_dim: int = 256
+    feat_dim: int = 16
+    neighbour_input_dim: int = 4
+    neighbour_hidden: tuple = (64, 256)
+    dec_hidden: tuple = (512, 256, 512)
+    length_scale: float = 100.0
+    speed_scale: float = 50.0
+    prior_mean: float = K_COL_PRIOR_MEAN
+    prior_sd: float = K_COL_PRIOR_SD
+    log_ratio_min: float = -6.0
+    log_ratio_max: float = 2.0
+
+
+class GoalNetwork(nn.Module):
+    """Amortised ``q(k_goal^t) = Normal(mu, sigma)`` (eq. attractionNet).
+
+    Args:
+        cfg: dims and scales.
+    """
+
+    def __init__(self, cfg: GoalNetConfig = GoalNetConfig()):
+        super().__init__()
+        self.cfg = cfg
+        self.embed = nn.Linear(cfg.state_dim, cfg.embed_dim)
+        self.cell = nn.LSTMCell(cfg.embed_dim, cfg.rnn_dim)
+        self.state_out = nn.Linear(cfg.rnn_dim, cfg.feat_dim)
+        self.goal_enc = mlp((cfg.goal_input_dim, *cfg.goal_hidden, cfg.feat_dim))
+        self.dec = mlp((2 * cfg.feat_dim, *cfg.dec_hidden, 2))
+        _zero_last(self.dec)
+
+    def init_hidden(self, batch_shape, device=None) -> tuple[Tensor, Tensor]:
+        """Zero LSTM state ``(h, c)``, each float32 [*batch_shape, rnn_dim]."""
+        z = torch.zeros(*batch_shape, self.cfg.rnn_dim, device=device)
+        return z, z.clone()
+
+    def forward(self, pos: Tensor, vel: Tensor, goal: Tensor,
+                hidden: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor, tuple[Tensor, Tensor]]:
+        """One step.
+
+        Args:
+            pos: float [..., 2] current positions, px.
+            vel: float [..., 2] current velocities, px/s.
+            goal: float [..., 2] destinations, px.
+            hidden: ``(h, c)`` [..., rnn_dim] from :meth:`init_hidden` or the previous step.
+
+        Returns:
+            ``(mu [...], sigma [...] > 0, hidden)``: the Normal over ``k_goal`` (1/s) and the new state.
+        """
+        c = self.cfg
+        to_goal = (goal - pos) / c.length_scale  # [..., 2]
+        state = torch.cat([-to_goal, vel / c.speed_scale], -1)  # [..., 4]
+        hidden = _lstm_step(self.cell, torch.relu(self.embed(state)), hidden)
+        f_t = self.state_out(hidden[0])  # [..., 16]
+        f_T = self.goal_enc(to_goal)  # [..., 16]
+        out = self.dec(torch.cat([f_t, f_T], -1))  # [..., 2]
+        mu, sigma = _prior_head(out, c.prior_mean, c.prior_sd, c.log_ratio_min, c.log_ratio_max)
+        return mu, sigma, hidden
+
+
+class CollisionNetwork(nn.Module):
+    """Amortised ``q(k_col^t_ij) = Normal(mu_ij, sigma_ij)`` per neighbour pair (eq. repulsionNet).
+
+    Args:
+        cfg: dims and scales.
+    """
+
+    def __init__(self, cfg: CollisionNetConfig = CollisionNetConfig()):
+        super().__init__()
+        self.cfg = cfg
+        self.embed = nn.Linear(cfg.state_dim, cfg.embed_dim)
+        self.cell = nn.LSTMCell(cfg.embed_dim, cfg.rnn_dim)
+        self.state_out = nn.Linear(cfg.rnn_dim, cfg.feat_dim)
+        self.neighbour_enc = mlp((cfg.neighbour_input_dim, *cfg.neighbour_hidden, cfg.feat_dim))
+        self.dec = mlp((2 * cfg.feat_dim, *cfg.dec_hidden, 2))
+        _zero_last(self.dec)
+
+    def init_hidden(self, batch_shape, device=None) -> tuple[Tensor, Tensor]:
+        """Zero LSTM state ``(h, c)``, each float32 [*batch_shape, rnn_dim] (batch_shape ends in A)."""
+        z = torch.zeros(*batch_shape, self.cfg.rnn_dim, device=device)
+        return z, z.clone()
+
+    def forward(self, pos: Tensor, vel: Tensor, idx: Tensor, mask: Tensor,
+                hidden: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor, tuple[Tensor, Tensor]]:
+        """One step.
+
+        Args:
+            pos: float [..., A, 2] positions, px.
+            vel: float [..., A, 2] velocities, px/s.
+            idx: long [..., A, N] neighbour indices; mask: bool [..., A, N] (from ``physics.neighbours``).
+            hidden: ``(h, c)`` [..., A, rnn_dim].
+
+        Returns:
+            ``(mu [..., A, N], sigma [..., A, N] > 0, hidden)``: Normal over ``k_col`` (px/s^2) per pair;
+            masked slots return the prior ``(prior_mean, prior_sd)``.
+        """
+        c = self.cfg
+        hidden = _lstm_step(self.cell, torch.relu(self.embed(vel / c.speed_scale)), hidden)
+        f_i = self.state_out(hidden[0])  # [..., A, 16]
+        rel_p = (gather_neighbours(pos, idx) - pos.unsqueeze(-2)) / c.length_scale  # [..., A, N, 2]
+        rel_v = (gather_neighbours(vel, idx) - vel.unsqueeze(-2)) / c.speed_scale  # [..., A, N, 2]
+        f_j = self.neighbour_enc(torch.cat([rel_p, rel_v], -1))  # [..., A, N, 16]
+        f_i = f_i.unsqueeze(-2).expand(*f_j.shape[:-1], f_i.shape[-1])  # [..., A, N, 16]
+        out = self.dec(torch.cat([f_i, f_j], -1))  # [..., A, N, 2]
+        mu, sigma = _prior_head(out, c.prior_mean, c.prior_sd, c.log_ratio_min, c.log_ratio_max)
+        mu = torch.where(mask, mu, torch.full_like(mu, c.prior_mean))
+        sigma = torch.where(mask, sigma, torch.full_like(sigma, c.prior_sd))
+        return mu, sigma, hidden
+
+
+@dataclass(frozen=True)
+class CVAEConfig:
+    """Residual CVAE dims (paper Table 1) and scaling.
+
+    Attributes:
+        history_len: M + 1 positions in the condition (Table 1: M = 7).
+        residual_hidden: E3 hidden layers (Table 1: [2, 8, 16, 16]).
+        feat_dim: E3 / E4 output (16).
+        cond_hidden: E4 hidden layers (Table 1: [18, 512, 256, 16]).
+        latent_hidden: E5 hidden layers (Table 1: [32, 8, 50, 32]).
+        z_dim: latent size (E5 output 32 = mu and log sigma of 16; reference ``zdim = 16``).
+        dec_hidden: D6 hidden layers (Table 1: [32, 1024, 512, 1024, 2]).
+        length_scale: px dividing the condition's relative positions (ours).
+        residual_scale: px dividing residuals in and multiplying them out (ours).
+        sigma_latent: prior sd of z at prediction time (Table 1: 1.3).
+        log_scale_min, log_scale_max: clamp of log sigma_z (ours).
+    """
+
+    history_len: int = 8
+    residual_hidden: tuple = (8, 16)
+    feat_dim: int = 16
+    cond_hidden: tuple = (512, 256)
+    latent_hidden: tuple = (8, 50)
+    z_dim: int = 16
+    dec_hidden: tuple = (1024, 512, 1024)
+    length_scale: float = 100.0
+    residual_scale: float = 10.0
+    sigma_latent: float = 1.3
+    log_scale_min: float = -7.0
+    log_scale_max: float = 3.0
+
+
+class ResidualCVAE(nn.Module):
+    """Networks of the residual CVAE (paper Fig. cvae): E3, E4, E5 and D6.
+
+    Args:
+        cfg: dims and scales.
+    """
+
+    def __init__(self, cfg: CVAEConfig = CVAEConfig()):
+        super().__init__()
+        self.cfg = cfg
+        cond_dim = 2 * cfg.history_len + 2  # 18 (Table 1)
+        self.e3 = mlp((2, *cfg.residual_hidden, cfg.feat_dim))
+        self.e4 = mlp((cond_dim, *cfg.cond_hidden, cfg.feat_dim))
+        self.e5 = mlp((2 * cfg.feat_dim, *cfg.latent_hidden, 2 * cfg.z_dim))
+        self.d6 = mlp((cfg.z_dim + cfg.feat_dim, *cfg.dec_hidden, 2))
+
+    def encode_condition(self, history: Tensor, p_bar: Tensor) -> Tensor:
+        """E4 of the condition ``(p^{t-M:t}, p_bar^{t+1})``.
+
+        Args:
+            history: float [..., M+1, 2] positions, px, oldest first (``history[..., -1, :] = p^t``).
+            p_bar: float [..., 2] physics prediction ``p_bar^{t+1}``, px.
+
+        Returns:
+            float [..., feat_dim] condition feature. Input (18 = Table 1): ``(history - p_bar) / L``
+            flattened (16) and ``(p_bar - p^t) / L`` (2; the step itself, kept explicit).
+        """
+        L = self.cfg.length_scale
+        rel = (history - p_bar.unsqueeze(-2)) / L  # [..., M+1, 2]
+        x = torch.cat([rel.flatten(-2), (p_bar - history[..., -1, :]) / L], -1)  # [..., 18]
+        return self.e4(x)
+
+    def posterior(self, residual: Tensor, cond_feat: Tensor) -> tuple[Tensor, Tensor]:
+        """E5(E3(r), E4(cond)): ``q(z | r, cond)``.
+
+        Args:
+            residual: float [..., 2] ``r = p^{t+1} - p_bar^{t+1}``, px.
+            cond_feat: float [..., feat_dim] from :meth:`encode_condition`.
+
+        Returns:
+            ``(loc, scale)``, each float [..., z_dim], scale > 0.
+        """
+        c = self.cfg
+        h = self.e5(torch.cat([self.e3(residual / c.residual_scale), cond_feat], -1))  # [..., 2 z]
+        loc, log_scale = h[..., :c.z_dim], h[..., c.z_dim:]
+        return loc, torch.exp(log_scale.clamp(c.log_scale_min, c.log_scale_max))
+
+    def decode(self, z: Tensor, cond_feat: Tensor) -> Tensor:
+        """D6([z, E4(cond)]).
+
+        Args:
+            z: float [..., z_dim] latent.
+            cond_feat: float [..., feat_dim].
+
+        Returns:
+            float [..., 2] residual, px.
+        """
+        return self.d6(torch.cat([z, cond_feat], -1)) * self.cfg.residual_scale

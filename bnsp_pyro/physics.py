@@ -1,0 +1,289 @@
+"""Stochastic social-force physics of BNSP-SFM (paper Sec. 3.2-3.3), as pure tensor functions.
+
+All functions run in *model units* (pixels, seconds) and are vectorised over arbitrary leading batch
+dims ``...`` (samples ``S``, windows ``W``), agents ``A``, neighbours ``N`` and obstacle points ``K``.
+The coefficients ``k_goal``, ``k_col``, ``k_env`` are *arguments*: priors and networks live elsewhere.
+Each ``*_direction`` function returns the force per unit coefficient, so that
+
+* eq. (f_att):     ``F_goal = k_goal * [(p_T - p) / ((T - t) dt) - v]``            -> :func:`goal_direction`
+* eq. (repulsion): ``F_col = sum_j k_col_ij * (-grad_r r_col exp(-|r_ij| / r_col))``
+                   ``      = sum_j k_col_ij * exp(-|r_ij| / r_col) r_ij / |r_ij|``,
+                   ``r_ij = p_i - p_j``, ``j in Omega_i(t)``                          -> :func:`collision_directions`
+* eq. (f_env):     ``F_env = k_env * sum_obj (p - p_obj) / |p - p_obj|^2``            -> :func:`environment_direction`
+* eq. (bnsde), semi-implicit Euler as in the reference code:
+                   ``v' = v + (F_goal + F_col + F_env) dt``,  ``p_bar = p + v' dt``,  ``p' = p_bar + eps``
+                                                                                      -> :func:`step`
+
+The gradient in eq. (repulsion) is taken analytically (the reference code uses a finite difference
+with delta = 1e-3 px, ``model_repulsion.py::f_ab_fun``); norms are clamped at ``eps`` so masked slots
+(which point at the agent itself, ``r = 0``) have finite, zero gradients.
+
+What the authors' reference code does (read with the search tools, realcrane/
+Human-Trajectory-Forecasting-with-Explainable-Behavioral-Uncertainty, ``model_repulsion.py``; the same
+rules are in realcrane/Human-Trajectory-Prediction-via-Neural-Social-Physics):
+
+* Neighbours (``BNSP_repulsion.forward_coefficient_people``): for agent ``i`` every other pedestrian
+  in the scene's "supplement" (all annotated people at that frame, including those not present for the
+  whole window) with ``|p_j - p_i| < r_pixel = 100`` px and ``cos(angle(p_j - p_i, v_i)) > cos(pi/3)``
+  (a 120 degree field of view centred on the velocity), at most ``max_peds = 25`` slots, taken in
+  supplement order. With ``v_i = 0`` their cosine is NaN, so such an agent has *no* neighbours; we
+  instead use all directions (the brief's rule), and we keep the 25 *nearest*. Padding agents (not
+  ``valid``) have no neighbours and are nobody's neighbour.
+* Obstacles (``environment`` / ``calculate_F2``, ``k_scope = 50``): the semantic map is cropped to the
+  axis-aligned box between ``p`` and ``p + sign(v) * 50`` px (per axis, so the box lies in the
+  velocity's quadrant, "ahead" of the agent; a 1-px line if one velocity component is 0, nothing if
+  both are). For each obstacle label (SDD labels 5 and 3 with weight 1, label 4 with weight
+  ``k_label_4 = 0.2``) the *mean* pixel coordinate ``c`` of that label inside the box is taken, and
+  the force is ``k_env * (p - c) / |p - c|^2`` (one term per label, skipped if the box has none). The
+  position is detached there (no gradient through F_env). We have one obstacle class (non-walkable
+  pixels of a walkable mask), and implement the box continuously: an obstacle point ``q`` is in the box
+  iff for each axis ``d`` with ``v_d != 0``: ``0 <= sign(v_d) (q_d - p_d) <= env_reach``, and for an
+  axis with ``v_d = 0``: ``|q_d - p_d| <= 1/2`` px. ``env_reduce = "mean"`` (default) reproduces the
+  reference (one term at the centroid of the points in the box, which is independent of how densely
+  the obstacle pixels are subsampled and is what the ``k_env ~ N(65, 10)`` prior was fitted with);
+  ``env_reduce = "sum"`` is eq. (f_env) read literally (one term per point; scales with point density).
+  Membership in the box is piecewise constant in ``p``; the gradient flows through ``p - c`` only.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+
+@dataclass(frozen=True)
+class PhysicsConfig:
+    """Hyperparameters of the force model (model units: px, s).
+
+    Attributes:
+        dt: time step, s (paper Sec. 4.1: 0.4 s).
+        r_col: radius of the repulsive potential ``r_col exp(-|r| / r_col)``, px (reference code
+            ``sigma = r_pixel = 100``).
+        neighbour_radius: neighbours are closer than this, px (reference ``r_pixel = 100``).
+        fov_deg: full field of view centred on the velocity, degrees (reference ``cos(pi/3)`` = 120 deg).
+        max_neighbours: neighbour slots per agent (reference ``max_peds = 25``).
+        env_reach: side of the obstacle box ahead of the agent, px (reference ``k_scope = 50``).
+        env_reduce: ``"mean"`` (reference code: one term at the centroid of the obstacle points in
+            the box) or ``"sum"`` (eq. f_env literally: one term per point).
+        eps: clamp for norms, px (and px/s for speeds).
+    """
+
+    dt: float = 0.4
+    r_col: float = 100.0
+    neighbour_radius: float = 100.0
+    fov_deg: float = 120.0
+    max_neighbours: int = 25
+    env_reach: float = 50.0
+    env_reduce: str = "mean"
+    eps: float = 1e-6
+
+
+# Half a pixel: the reference crops a 1-px line of the map when one velocity component is 0.
+ZERO_AXIS_HALF_WIDTH_PX = 0.5
+
+
+def _safe_norm(x: Tensor, eps: float) -> Tensor:
+    """|x| over the last dim, clamped below at ``eps`` (finite gradient at 0)."""
+    return x.square().sum(-1).clamp_min(eps * eps).sqrt()
+
+
+def num_neighbour_slots(num_agents: int, cfg: PhysicsConfig) -> int:
+    """``N = min(cfg.max_neighbours, max(A - 1, 1))``."""
+    return min(cfg.max_neighbours, max(num_agents - 1, 1))
+
+
+def neighbours(pos: Tensor, vel: Tensor, valid: Tensor, cfg: PhysicsConfig) -> tuple[Tensor, Tensor]:
+    """Neighbourhood ``Omega_i(t)`` of every agent, nearest first.
+
+    ``j`` is a neighbour of ``i`` if ``valid[i]``, ``valid[j]``, ``j != i``,
+    ``|p_j - p_i| < cfg.neighbour_radius`` and ``p_j`` lies strictly inside the field of view
+    (``cfg.fov_deg``, centred on ``v_i``); if ``|v_i| < cfg.eps`` every direction counts.
+
+    Args:
+        pos: float [..., A, 2] positions, px.
+        vel: float [..., A, 2] velocities, px/s.
+        valid: bool [..., A] real (not padding) agents.
+        cfg: physics hyperparameters.
+
+    Returns:
+        ``(idx, mask)``: long [..., A, N] neighbour indices into the agent dim and bool [..., A, N]
+        slot in use, ``N = min(cfg.max_neighbours, max(A - 1, 1))``. Unused slots hold ``i`` itself
+        with ``mask`` False.
+    """
+    A = pos.shape[-2]
+    n = num_neighbour_slots(A, cfg)
+    with torch.no_grad():
+        d = pos.unsqueeze(-3) - pos.unsqueeze(-2)  # [..., A(i), A(j), 2] = p_j - p_i
+        dist = _safe_norm(d, cfg.eps)  # [..., A, A]
+        speed = _safe_norm(vel, cfg.eps)  # [..., A]
+        cos = (d * vel.unsqueeze(-2)).sum(-1) / (dist * speed.unsqueeze(-1))  # [..., A, A]
+        standing = vel.square().sum(-1) < cfg.eps * cfg.eps  # [..., A]
+        in_fov = (cos > math.cos(math.radians(cfg.fov_deg) / 2)) | standing.unsqueeze(-1)
+        eye = torch.eye(A, dtype=torch.bool, device=pos.device)
+        cand = valid.unsqueeze(-1) & valid.unsqueeze(-2) & ~eye & (dist < cfg.neighbour_radius) & in_fov
+        key = torch.where(cand, dist, torch.full_like(dist, math.inf))
+        top, idx = torch.topk(key, n, dim=-1, largest=False, sorted=True)  # [..., A, N]
+        mask = torch.isfinite(top)
+        self_idx = torch.arange(A, device=pos.device).unsqueeze(-1).expand(A, n)  # [A, N]
+        idx = torch.where(mask, idx, self_idx)
+    return idx, mask
+
+
+def gather_neighbours(x: Tensor, idx: Tensor) -> Tensor:
+    """Per-agent quantities of each neighbour slot.
+
+    Args:
+        x: [..., A, D] per-agent features (e.g. positions px, velocities px/s).
+        idx: long [..., A, N] neighbour indices (leading dims broadcast against ``x``'s).
+
+    Returns:
+        [..., A, N, D] with ``out[..., i, k, :] = x[..., idx[..., i, k], :]``.
+    """
+    batch = torch.broadcast_shapes(x.shape[:-2], idx.shape[:-2])
+    A, D = x.shape[-2:]
+    n = idx.shape[-1]
+    src = x.expand(*batch, A, D).unsqueeze(-3).expand(*batch, A, A, D)  # [..., A(i), A(j), D] view
+    index = idx.expand(*batch, A, n).unsqueeze(-1).expand(*batch, A, n, D)  # [..., A, N, D]
+    return torch.gather(src, -2, index)
+
+
+def goal_direction(pos: Tensor, vel: Tensor, goal: Tensor, steps_left, dt: float) -> Tensor:
+    """Expected velocity correction towards the destination (eq. f_att without ``k_goal``).
+
+    Args:
+        pos: float [..., A, 2] positions ``p^t``, px.
+        vel: float [..., A, 2] velocities, px/s.
+        goal: float [..., A, 2] destinations ``p^T``, px.
+        steps_left: ``T - t`` (>= 1), a number or a tensor broadcastable to ``pos.shape[:-1]``.
+        dt: time step, s.
+
+    Returns:
+        float [..., A, 2] ``(p^T - p^t) / ((T - t) dt) - v^t``, px/s; ``F_goal = k_goal[..., None] * out``
+        (px/s^2 with ``k_goal`` in 1/s).
+    """
+    steps = torch.as_tensor(steps_left, dtype=pos.dtype, device=pos.device)
+    if steps.dim() > 0:
+        steps = steps.unsqueeze(-1)
+    return (goal - pos) / (steps * dt) - vel
+
+
+def collision_directions(pos: Tensor, idx: Tensor, mask: Tensor, r_col: float,
+                         eps: float = PhysicsConfig.eps) -> Tensor:
+    """Repulsion of each neighbour per unit ``k_col`` (eq. repulsion).
+
+    Args:
+        pos: float [..., A, 2] positions, px.
+        idx: long [..., A, N] neighbour indices (from :func:`neighbours`).
+        mask: bool [..., A, N] slot in use.
+        r_col: potential radius, px.
+        eps: norm clamp, px.
+
+    Returns:
+        float [..., A, N, 2] ``-grad_r [r_col exp(-|r| / r_col)] = exp(-|r| / r_col) r / |r|`` with
+        ``r = p_i - p_j`` (unitless direction times a decay), zero where ``~mask``.
+        ``F_col = (k_col[..., None] * out).sum(-2)`` in px/s^2 with ``k_col`` in px/s^2.
+    """
+    r = pos.unsqueeze(-2) - gather_neighbours(pos, idx)  # [..., A, N, 2]
+    dist = _safe_norm(r, eps).unsqueeze(-1)  # [..., A, N, 1]
+    out = torch.exp(-dist / r_col) * r / dist
+    return torch.where(mask.unsqueeze(-1), out, torch.zeros_like(out))
+
+
+def in_obstacle_box(pos: Tensor, vel: Tensor, obs_pts: Tensor, obs_mask: Tensor, cfg: PhysicsConfig) -> Tensor:
+    """Which candidate obstacle points lie in the box ahead of each agent (reference code rule).
+
+    Args:
+        pos: float [..., A, 2] positions, px.
+        vel: float [..., A, 2] velocities, px/s.
+        obs_pts: float [..., A, K, 2] candidate obstacle points, px.
+        obs_mask: bool [..., A, K] candidate in use.
+        cfg: physics hyperparameters (``env_reach``, ``eps``).
+
+    Returns:
+        bool [..., A, K]: for every axis ``d``, ``0 <= sign(v_d) (q_d - p_d) <= env_reach`` if
+        ``v_d != 0``, else ``|q_d - p_d| <= 1/2``; all False for agents with ``|v| < eps``.
+    """
+    rel = obs_pts - pos.unsqueeze(-2)  # [..., A, K, 2] q - p
+    sgn = torch.sign(vel).unsqueeze(-2)  # [..., A, 1, 2]
+    ahead = sgn * rel
+    per_axis = torch.where(sgn != 0, (ahead >= 0) & (ahead <= cfg.env_reach),
+                           rel.abs() <= ZERO_AXIS_HALF_WIDTH_PX)
+    moving = (vel.square().sum(-1) >= cfg.eps * cfg.eps).unsqueeze(-1)  # [..., A, 1]
+    return per_axis.all(-1) & obs_mask & moving
+
+
+def environment_direction(pos: Tensor, vel: Tensor, obs_pts: Tensor, obs_mask: Tensor,
+                          cfg: PhysicsConfig) -> Tensor:
+    """Obstacle repulsion per unit ``k_env`` (eq. f_env, obstacle selection of the reference code).
+
+    Args:
+        pos: float [..., A, 2] positions, px.
+        vel: float [..., A, 2] velocities, px/s.
+        obs_pts: float [..., A, K, 2] candidate obstacle points per agent, px (e.g. from
+            :func:`bnsp_pyro.obstacles.lookup`; must include every point in the agent's box).
+        obs_mask: bool [..., A, K] candidate in use.
+        cfg: physics hyperparameters.
+
+    Returns:
+        float [..., A, 2] in 1/px. With ``B`` the points in the box (:func:`in_obstacle_box`):
+        ``"mean"``: ``(p - c) / |p - c|^2`` with ``c`` the mean of ``B`` (0 if ``B`` is empty);
+        ``"sum"``: ``sum_{q in B} (p - q) / |p - q|^2``. ``F_env = k_env * out`` (px/s^2 with
+        ``k_env`` in px^2/s^2).
+    """
+    inside = in_obstacle_box(pos, vel, obs_pts, obs_mask, cfg)  # [..., A, K]
+    w = inside.to(pos.dtype).unsqueeze(-1)  # [..., A, K, 1]
+    pts = torch.where(inside.unsqueeze(-1), obs_pts, torch.zeros_like(obs_pts))  # keeps padding finite
+    if cfg.env_reduce == "mean":
+        count = w.sum(-2)  # [..., A, 1]
+        centroid = (w * pts).sum(-2) / count.clamp_min(1)
+        diff = pos - centroid  # [..., A, 2]
+        out = diff / diff.square().sum(-1, keepdim=True).clamp_min(cfg.eps)
+        return torch.where(count > 0, out, torch.zeros_like(out))
+    if cfg.env_reduce == "sum":
+        diff = pos.unsqueeze(-2) - pts  # [..., A, K, 2]
+        return (w * diff / diff.square().sum(-1, keepdim=True).clamp_min(cfg.eps)).sum(-2)
+    raise ValueError(f"env_reduce must be 'mean' or 'sum', got {cfg.env_reduce!r}")
+
+
+def total_force(k_goal: Tensor, goal_dir: Tensor, k_col: Tensor, col_dirs: Tensor, k_env,
+                env_dir: Tensor) -> Tensor:
+    """``F = k_goal * goal_dir + sum_j k_col_j * col_dir_j + k_env * env_dir`` (eq. forces).
+
+    Args:
+        k_goal: [..., A] 1/s.
+        goal_dir: [..., A, 2] px/s (:func:`goal_direction`).
+        k_col: [..., A, N] px/s^2 (any value where the neighbour slot is masked: its direction is 0).
+        col_dirs: [..., A, N, 2] (:func:`collision_directions`).
+        k_env: number or tensor broadcastable to [..., A], px^2/s^2.
+        env_dir: [..., A, 2] 1/px (:func:`environment_direction`).
+
+    Returns:
+        float [..., A, 2] total force (acceleration), px/s^2.
+    """
+    k_env = torch.as_tensor(k_env, dtype=goal_dir.dtype, device=goal_dir.device)
+    if k_env.dim() > 0:
+        k_env = k_env.unsqueeze(-1)
+    return k_goal.unsqueeze(-1) * goal_dir + (k_col.unsqueeze(-1) * col_dirs).sum(-2) + k_env * env_dir
+
+
+def step(pos: Tensor, vel: Tensor, force: Tensor, dt: float,
+         residual: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+    """One semi-implicit Euler step of eq. (bnsde) (reference ``forward_next_step``).
+
+    Args:
+        pos: float [..., A, 2] positions, px.
+        vel: float [..., A, 2] velocities, px/s.
+        force: float [..., A, 2] total force, px/s^2.
+        dt: time step, s.
+        residual: optional float [..., A, 2] epistemic residual ``eps``, px (0 if None).
+
+    Returns:
+        ``(p', v', p_bar)``, each [..., A, 2]: ``v' = v + F dt`` (px/s), ``p_bar = p + v' dt`` (px),
+        ``p' = p_bar + residual`` (px).
+    """
+    v_next = vel + force * dt
+    p_bar = pos + v_next * dt
+    p_next = p_bar if residual is None else p_bar + residual
+    return p_next, v_next, p_bar

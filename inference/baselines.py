@@ -1,0 +1,154 @@
+"""Constant-velocity baselines, written as ``predictions.npz`` for :mod:`inference.evaluate`.
+
+* ``cv``: extrapolate the last observed step, in world units, ``p(H-1+t) = p(H-1) + t (p(H-1) - p(H-2))``
+  for ``t = 1..F`` (K = 1).
+* ``cv-sampled`` (Schoeller et al. 2020, "What the constant velocity model can teach us about
+  pedestrian motion prediction"): the same, with the last step rotated by an angle
+  ``theta ~ Normal(0, 25 deg)`` drawn per agent and sample (K = ``--num-samples``, default 20).
+
+Usage::
+
+    python -m inference.baselines --model cv --data eth_ucy:all --out runs/cv
+    python -m inference.evaluate runs/cv/*/predictions.npz
+
+A spec naming one experiment writes ``OUT/predictions.npz``; a spec naming several (``eth_ucy:all``)
+writes ``OUT/<experiment>/predictions.npz`` for each.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from bnsp_pyro.data import DT, F_FUT, H_OBS, expand_spec, experiment_name, load_split
+from bnsp_pyro.data.batch import SceneWindows
+from bnsp_pyro.errors import DataError, cli_errors
+from bnsp_pyro.metrics import ade_fde
+from bnsp_pyro.predictions import from_windows, save_predictions
+
+MODELS = ("cv", "cv-sampled")
+
+
+@dataclass(frozen=True)
+class BaselineConfig:
+    model: str = "cv"
+    data: str = "eth_ucy:all"
+    out: str = "runs/baselines"
+    split: str = "test"
+    num_samples: int = 20        # K for cv-sampled (cv always has K = 1)
+    angle_std_deg: float = 25.0  # Schoeller et al. 2020, sigma of the velocity rotation (degrees)
+    seed: int = 0
+
+
+def constant_velocity(world: torch.Tensor, num_samples: int = 1, angle_std: float = 0.0,
+                      generator: torch.Generator | None = None) -> torch.Tensor:
+    """Constant-velocity futures from the last observed step, optionally with rotated velocities.
+
+    Args:
+        world: float [..., H + F, 2] or [..., H, 2] positions, world units (only steps H-2, H-1 are read).
+        num_samples: K samples per agent.
+        angle_std: std of the rotation angle in radians (0: deterministic CV, every sample identical).
+        generator: random source for the angles.
+
+    Returns:
+        float32 [..., K, F, 2] futures, world units.
+    """
+    last = world[..., H_OBS - 1, :].double()  # [..., 2]
+    step = last - world[..., H_OBS - 2, :].double()  # [..., 2] displacement per 0.4 s step
+    step = step.unsqueeze(-2).expand(*step.shape[:-1], num_samples, 2)  # [..., K, 2]
+    if angle_std > 0:
+        theta = torch.randn(step.shape[:-1], generator=generator, dtype=torch.float64) * angle_std  # [..., K]
+        c, s = theta.cos(), theta.sin()
+        step = torch.stack([c * step[..., 0] - s * step[..., 1], s * step[..., 0] + c * step[..., 1]], -1)
+    t = torch.arange(1, F_FUT + 1, dtype=torch.float64)[:, None]  # [F, 1]
+    return (last.unsqueeze(-2).unsqueeze(-2) + t * step.unsqueeze(-2)).float()  # [..., K, F, 2]
+
+
+def predict(windows: SceneWindows, cfg: BaselineConfig, generator: torch.Generator) -> torch.Tensor:
+    """[W, A, K, F, 2] baseline futures for every agent of ``windows``, world units."""
+    k = 1 if cfg.model == "cv" else cfg.num_samples
+    std = 0.0 if cfg.model == "cv" else math.radians(cfg.angle_std_deg)
+    return constant_velocity(windows.world, k, std, generator)
+
+
+def _units(windows: SceneWindows) -> tuple[str, float]:
+    units = {s.unit for s in windows.scenes}
+    radii = {float(s.collision_radius) for s in windows.scenes}
+    if len(units) != 1 or len(radii) != 1:
+        raise DataError(f"scenes mix units {sorted(units)} or collision radii {sorted(radii)}; "
+                        "evaluate them as separate specs")
+    return units.pop(), radii.pop()
+
+
+def run_experiment(spec: str, cfg: BaselineConfig, out_path: Path) -> dict:
+    """Load one experiment, predict, write ``out_path``; return a summary dict."""
+    t0 = time.perf_counter()
+    windows = load_split(spec, cfg.split)
+    if windows.num_scored == 0:
+        raise DataError(f"{spec}: the {cfg.split} split has no scored agents")
+    gen = torch.Generator().manual_seed(cfg.seed)
+    arrays = from_windows(windows, predict(windows, cfg, gen))  # pred [N, K, F, 2]
+    unit, radius = _units(windows)
+    meta = {
+        "units": unit, "goals": "none", "neighbours": "none", "selection": "best-of-k",
+        "run_id": f"baseline-{cfg.model}-seed{cfg.seed}", "model": cfg.model, "data": spec,
+        "experiment": experiment_name(spec), "split": cfg.split, "seed": cfg.seed,
+        "collision_radius": radius, "dt": DT,
+        "angle_std_deg": cfg.angle_std_deg if cfg.model == "cv-sampled" else 0.0,
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+    }
+    save_predictions(out_path, **arrays, meta=meta)
+    m = ade_fde(arrays["pred"], arrays["gt"])
+    return {"experiment": meta["experiment"], "path": str(out_path), "agents": len(arrays["agent_id"]),
+            "K": int(arrays["pred"].shape[1]), "ade": float(m["ade"]), "fde": float(m["fde"]),
+            "units": unit, "seconds": time.perf_counter() - t0}
+
+
+def parse_args(argv=None) -> BaselineConfig:
+    d = BaselineConfig()
+    p = argparse.ArgumentParser(prog="python -m inference.baselines", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--model", choices=MODELS, default=d.model, help="baseline (default %(default)s)")
+    p.add_argument("--data", default=d.data, help="data spec, e.g. eth_ucy:zara1, eth_ucy:all, a folder (default %(default)s)")
+    p.add_argument("--out", default=d.out, help="output folder (default %(default)s)")
+    p.add_argument("--split", default=d.split, choices=("train", "val", "test"), help="default %(default)s")
+    p.add_argument("--num-samples", type=int, default=d.num_samples, help="K for cv-sampled (default %(default)s)")
+    p.add_argument("--angle-std-deg", type=float, default=d.angle_std_deg,
+                   help="rotation std for cv-sampled, degrees (default %(default)s)")
+    p.add_argument("--seed", type=int, default=d.seed, help="default %(default)s")
+    a = p.parse_args(argv)
+    if a.num_samples < 1:
+        p.error("--num-samples must be at least 1")
+    return BaselineConfig(model=a.model, data=a.data, out=a.out, split=a.split, num_samples=a.num_samples,
+                          angle_std_deg=a.angle_std_deg, seed=a.seed)
+
+
+@cli_errors
+def main(argv=None) -> dict:
+    """Run the CLI; returns ``{"config": ..., "experiments": [summary, ...]}``."""
+    cfg = parse_args(argv)
+    specs = expand_spec(cfg.data)
+    out = Path(cfg.out)
+    results = []
+    for i, spec in enumerate(specs, 1):
+        path = out / experiment_name(spec) / "predictions.npz" if len(specs) > 1 else out / "predictions.npz"
+        print(f"[{i}/{len(specs)}] {cfg.model} on {spec} ({cfg.split}) ...", flush=True)
+        r = run_experiment(spec, cfg, path)
+        results.append(r)
+        print(f"      {r['agents']} agents, K={r['K']}: ADE {r['ade']:.3f} FDE {r['fde']:.3f} {r['units']} "
+              f"({r['seconds']:.1f} s) -> wrote {r['path']}", flush=True)
+    if len(results) > 1:
+        ade = sum(r["ade"] for r in results) / len(results)
+        fde = sum(r["fde"] for r in results) / len(results)
+        print(f"average over {len(results)} experiments: ADE {ade:.3f} FDE {fde:.3f}")
+    files = " ".join(r["path"] for r in results) if len(results) <= 1 else str(out / "*" / "predictions.npz")
+    print(f"evaluate with: python -m inference.evaluate {files}")
+    return {"config": cfg.__dict__, "experiments": results}
+
+
+if __name__ == "__main__":
+    main()

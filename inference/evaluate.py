@@ -1,0 +1,250 @@
+"""Evaluate ``predictions.npz`` files: best-of-K ADE/FDE, sample-mean ADE/FDE, collision rate.
+
+Usage::
+
+    python -m inference.evaluate runs/<id>/predictions.npz
+    python -m inference.evaluate runs/cv/*/predictions.npz --json runs/cv/metrics.json
+
+Per file: one row per source scene plus an ``all`` row pooled over the file's agents (the experiment's
+number, e.g. univ = students001 + students003). With several files (the five ETH/UCY leave-one-out
+experiments) a last table lists each file's ``all`` row and their unweighted mean, the usual
+"AVG" of the literature. Metrics are in the file's world units (see ``bnsp_pyro.metrics``).
+
+Collision rate: rows sharing ``(scene, frame)`` came from one window, so each window's agents are
+rebuilt from the file; the rate is over the *scored* agents of a window (the only ones the file holds),
+averaged over the K joint samples, and over windows with at least two agents. ``col(gt)`` is the same
+measure on the true futures, for reference. Files without frame ids (``frame < 0``) get no rate.
+
+Results that use the future (oracle goals, per-step oracle selection) are flagged ``ORACLE``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from bnsp_pyro.errors import DataError, cli_errors
+from bnsp_pyro.metrics import ade_fde, collision_rate, default_collision_radius
+from bnsp_pyro.predictions import Predictions, load_predictions
+
+METRICS = ("ade", "fde", "ade_mean", "fde_mean", "collision", "collision_gt")
+PROGRESS_ROWS = 50_000  # print a progress line before evaluating a file this large (rows)
+
+
+def group_windows(scene: np.ndarray, frame: np.ndarray, agent_id: np.ndarray, where: str = ""):
+    """Rebuild windows from rows: rows with the same ``(scene, frame)`` are one window.
+
+    Args:
+        scene: str [N]. frame: int64 [N]. agent_id: int64 [N].
+
+    Returns:
+        (group int64 [N] window index, slot int64 [N] rank within the window, G windows,
+        A max agents per window, group_scene str [G]).
+
+    Raises:
+        DataError: an agent appears twice in one window.
+    """
+    codes, scode = np.unique(scene, return_inverse=True)  # scode: [N]
+    key = np.stack([scode.reshape(-1), frame], 1)  # [N, 2]
+    ukey, group = np.unique(key, axis=0, return_inverse=True)
+    group = group.reshape(-1)
+    trip = np.stack([group, agent_id], 1)
+    if np.unique(trip, axis=0).shape[0] != trip.shape[0]:
+        raise DataError(f"{where}: an agent appears twice in one window (same scene, frame and agent_id)")
+    counts = np.bincount(group, minlength=ukey.shape[0])  # [G]
+    order = np.argsort(group, kind="stable")
+    starts = np.cumsum(counts) - counts
+    slot = np.empty_like(group)
+    slot[order] = np.arange(group.size) - starts[group[order]]
+    return group, slot, int(ukey.shape[0]), int(counts.max(initial=1)), codes[ukey[:, 0]]
+
+
+def _window_collisions(p: Predictions, radius: float):
+    """Per-window collision rates (pred averaged over K, and gt) and each window's scene: [G] each."""
+    group, slot, G, A, gscene = group_windows(p.scene, p.frame, p.agent_id, p.path)
+    K, F = p.pred.shape[1], p.pred.shape[2]
+    traj = torch.zeros(K, G, A, F, 2)  # [K, G, A, F, 2]
+    traj[:, group, slot] = torch.from_numpy(p.pred).transpose(0, 1)  # rows [N, K, F, 2] -> [K, N, F, 2]
+    gt = torch.zeros(G, A, F, 2)
+    gt[group, slot] = torch.from_numpy(p.gt)
+    valid = torch.zeros(G, A, dtype=torch.bool)
+    valid[group, slot] = True
+    pred_rate = collision_rate(traj, valid, radius)["per_window"].mean(0)  # [G] (NaN where N < 2)
+    gt_rate = collision_rate(gt, valid, radius)["per_window"]  # [G]
+    return pred_rate.numpy(), gt_rate.numpy(), gscene
+
+
+def _nanmean(x: np.ndarray) -> float:
+    x = x[~np.isnan(x)]
+    return float(x.mean()) if x.size else math.nan
+
+
+def experiment_label(p: Predictions) -> str:
+    """``meta['experiment']``, else the folder name for ``.../<exp>/predictions.npz``, else the stem."""
+    if p.meta.get("experiment"):
+        return str(p.meta["experiment"])
+    path = Path(p.path)
+    return path.parent.name if path.stem == "predictions" and path.parent.name else path.stem
+
+
+def labels(meta: dict) -> list[str]:
+    """Loud labels for results that are not plain forecasts."""
+    out = []
+    if meta.get("goals") == "oracle":
+        out.append("ORACLE goals (true endpoints)")
+    if "oracle" in str(meta.get("selection", "")):
+        out.append(f"ORACLE selection ({meta['selection']}: keeps the candidate nearest the truth)")
+    if meta.get("neighbours") == "ground-truth":
+        out.append("GROUND-TRUTH neighbours (paper setup: others follow their true future)")
+    return out
+
+
+def evaluate_predictions(p: Predictions) -> dict:
+    """Metrics of one loaded file.
+
+    Returns:
+        dict with ``path``, ``experiment``, ``meta``, ``units``, ``K``, ``collision_radius``, ``oracle``,
+        ``labels``, ``scenes`` (list of rows) and ``all`` (the pooled row). A row holds ``scene``,
+        ``agents``, ``K``, ``windows`` (with >= 2 agents), ``ade``, ``fde``, ``ade_mean``, ``fde_mean``,
+        ``collision``, ``collision_gt`` (fractions; NaN where not available).
+    """
+    units = str(p.meta.get("units", "m"))
+    radius = float(p.meta.get("collision_radius", default_collision_radius(units)))
+    m = ade_fde(torch.from_numpy(p.pred), torch.from_numpy(p.gt))
+    per = {k: m[f"{k}_per_agent"].numpy() for k in ("ade", "fde", "ade_mean", "fde_mean")}  # [N] each
+    has_frames = len(p) > 0 and bool((p.frame >= 0).all())
+    if has_frames:
+        col, col_gt, gscene = _window_collisions(p, radius)
+    else:
+        col = col_gt = np.zeros(0)
+        gscene = np.zeros(0, dtype=str)
+
+    def row(name: str, agents: np.ndarray, wins: np.ndarray) -> dict:
+        r = {"scene": name, "agents": int(agents.sum()), "K": p.num_samples,
+             "windows": int((~np.isnan(col[wins])).sum()) if has_frames else 0}
+        r.update({k: float(v[agents].mean()) if agents.any() else math.nan for k, v in per.items()})
+        r["collision"] = _nanmean(col[wins]) if has_frames else math.nan
+        r["collision_gt"] = _nanmean(col_gt[wins]) if has_frames else math.nan
+        return r
+
+    scenes = [row(str(s), p.scene == s, gscene == s) for s in np.unique(p.scene)]
+    pooled = row("all", np.ones(len(p), bool), np.ones(gscene.shape[0], bool))
+    return {"path": p.path, "experiment": experiment_label(p), "meta": p.meta, "units": units, "K": p.num_samples,
+            "collision_radius": radius, "oracle": p.is_oracle(), "labels": labels(p.meta),
+            "scenes": scenes, "all": pooled}
+
+
+def average_over_files(results: list[dict]) -> dict:
+    """Unweighted mean of each file's pooled row (the five-scene average)."""
+    avg = {"scene": "mean", "files": len(results), "agents": sum(r["all"]["agents"] for r in results),
+           "K": sorted({r["K"] for r in results})}
+    for k in METRICS:
+        vals = np.array([r["all"][k] for r in results], dtype=np.float64)
+        avg[k] = math.nan if np.isnan(vals).any() else float(vals.mean())
+    avg["units"] = sorted({r["units"] for r in results})
+    avg["oracle"] = any(r["oracle"] for r in results)
+    return avg
+
+
+def _fmt(v, pct=False) -> str:
+    if isinstance(v, float) and math.isnan(v):
+        return "n/a"
+    return f"{100 * v:.2f}" if pct else f"{v:.3f}"
+
+
+def format_table(rows: list[dict], first: str = "scene") -> str:
+    head = (f"{first:<16} {'agents':>7} {'K':>4} {'ADE':>7} {'FDE':>7} {'ADEmean':>8} {'FDEmean':>8} "
+            f"{'col%':>6} {'col%gt':>7}")
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        k = r["K"] if not isinstance(r["K"], list) else "/".join(map(str, r["K"]))
+        lines.append(f"{str(r['scene'])[:16]:<16} {r['agents']:>7} {k:>4} {_fmt(r['ade']):>7} {_fmt(r['fde']):>7} "
+                     f"{_fmt(r['ade_mean']):>8} {_fmt(r['fde_mean']):>8} {_fmt(r['collision'], True):>6} "
+                     f"{_fmt(r['collision_gt'], True):>7}")
+    return "\n".join(lines)
+
+
+def _header(r: dict) -> str:
+    meta = r["meta"]
+    out = [f"== {r['path']}  [{r['experiment']}]",
+           f"   run {meta.get('run_id', '?')}  units {r['units']}  K={r['K']}  goals={meta.get('goals', '?')}  "
+           f"neighbours={meta.get('neighbours', '?')}  selection={meta.get('selection', '?')}  "
+           f"collision radius {r['collision_radius']:g} {r['units']}"]
+    for lab in r["labels"]:
+        out.append(f"   !!! {lab} !!!")
+    if r["oracle"]:
+        out.append("   !!! ORACLE: these numbers use the true future; not a forecast, report only as an oracle !!!")
+    return "\n".join(out)
+
+
+def _jsonable(x):
+    if isinstance(x, float) and math.isnan(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    return x
+
+
+def default_json_path(files: list[str]) -> Path:
+    """``<dir>/<first stem>_metrics.json``: next to a single file, in the files' common folder otherwise."""
+    first = Path(files[0])
+    folder = first.parent
+    if len(files) > 1:
+        try:
+            folder = Path(os.path.commonpath([str(Path(f).resolve().parent) for f in files]))
+        except ValueError:
+            pass
+    return folder / f"{first.stem}_metrics.json"
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(prog="python -m inference.evaluate", description=__doc__.split("\n\n")[0])
+    p.add_argument("files", nargs="+", help="predictions.npz file(s)")
+    p.add_argument("--json", default=None, help="where to write the metrics (default: <dir>/<stem>_metrics.json)")
+    return p.parse_args(argv)
+
+
+@cli_errors
+def main(argv=None) -> dict:
+    """Evaluate; returns ``{"files": [per-file result], "average": ... (several files), "oracle", "json"}``."""
+    args = parse_args(argv)
+    results = []
+    for i, f in enumerate(args.files, 1):
+        p = load_predictions(f)
+        if len(args.files) > 1 or len(p) > PROGRESS_ROWS:
+            print(f"[{i}/{len(args.files)}] evaluating {f} ({len(p)} agents, K={p.num_samples}) ...", flush=True)
+        r = evaluate_predictions(p)
+        results.append(r)
+        print(_header(r))
+        print(format_table(r["scenes"] + [r["all"]]))
+        print()
+    out = {"files": results, "oracle": any(r["oracle"] for r in results)}
+    if len(results) > 1:
+        out["average"] = average_over_files(results)
+        rows = [dict(r["all"], scene=r["experiment"] + (" ORACLE" if r["oracle"] else "")) for r in results]
+        print(f"== average over {len(results)} files (unweighted mean of each file's 'all' row)")
+        if len(out["average"]["units"]) > 1:
+            print(f"   !!! files mix units {out['average']['units']}: the mean is not meaningful !!!")
+        if out["oracle"]:
+            print("   !!! ORACLE: at least one file uses the true future; the mean is an oracle number !!!")
+        print(format_table(rows + [out["average"]], first="experiment"))
+        print()
+    path = Path(args.json) if args.json else default_json_path(args.files)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(_jsonable(out), indent=2, sort_keys=True, default=str) + "\n")
+    os.replace(tmp, path)
+    out["json"] = str(path)
+    print(f"wrote {path}")
+    return out
+
+
+if __name__ == "__main__":
+    main()

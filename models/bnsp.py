@@ -1,0 +1,305 @@
+"""BNSP-SFM as a Pyro model/guide pair (paper Sec. 3.3-3.5, eq. bnsde; DESIGN section 4).
+
+Generative story, per window ``w``, agent ``i`` and future step ``t = 1..F``, starting from the last
+observed position and velocity (semi-implicit Euler, ``dt`` = 0.4 s, model units px):
+
+    k_env              ~ Normal(65, 10)                        global, shared by all agents and steps
+    k_goal_t[w, i]     ~ Normal(1.1216, 0.1255)                eq. f_att (k_goal = 1/tau)
+    k_col_t[w, i, j]   ~ Normal(50, 10),  j in Omega_i(t)      eq. repulsion, masked by the neighbourhood
+    F   = k_goal ((p_T - p)/((T - t) dt) - v)
+        + sum_j k_col exp(-|r_ij|/r_col) r_ij/|r_ij|
+        + k_env sum_obj (p - p_obj)/|p - p_obj|^2             eq. f_env, obstacles ahead within reach
+    v  <- v + F dt ;  p_bar <- p + v dt
+    z_residual_t       ~ Normal(0, s^2 I_16)                   only with ``residual=True``; s = 1 when
+    p  <- p_bar + D6(z, E4(p^{t:t-M}, p_bar))                  training, sigma_latent = 1.3 when forecasting
+    pos_t              ~ Normal(p, sigma_obs_t)                observed where the future is given
+
+Sites (names from :mod:`models.sites`; shapes without a leading sample dim):
+
+=================  ==========================  ===========  ======  ==============================
+site               distribution                batch shape  event   plates
+=================  ==========================  ===========  ======  ==============================
+``k_env``          Normal(65, 10)              ()           ()      none
+``k_goal_{t}``     Normal(1.1216, 0.1255)      [W, A, 1]    ()      windows, agents
+``k_col_{t}``      Normal(50, 10)              [W, A, N]    ()      windows, agents, neighbours
+``z_residual_{t}`` Normal(0, s^2)              [W, A, 1]    [16]    windows, agents
+``pos_{t}``        Normal(p_t, sigma_obs_t)    [W, A, 1]    [2]     windows, agents
+``loc_{t}``        Delta(p_t) (deterministic)  [W, A, 1]    [2]     windows, agents
+=================  ==========================  ===========  ======  ==============================
+
+The guide is amortised and conditions only on what is known at prediction time (the current rolled-out
+state and the goal, never the future): ``q(k_goal_t) = Normal(GN(p, v, p_T))``,
+``q(k_col_t[j]) = Normal(CN(state_i, state_j))``, ``q(k_env) = Normal(mu_env, sigma_env)``. The residual
+latents have their own guide in :mod:`models.residual` (phase 2); when forecasting they are drawn
+from the model's inflated prior. ``sigma_obs_t`` (one per future step) is learned by maximum likelihood:
+the paper fixes the likelihood scale at 1, which in pixels makes the KL terms vanish against the
+data term; a learned scale keeps the posterior of the coefficients meaningful (see README).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import pyro
+import pyro.distributions as dist
+import torch
+from torch import nn
+
+from bnsp_pyro import physics
+from bnsp_pyro.data.batch import DT, F_FUT, H_OBS, SceneWindows
+from bnsp_pyro.nets import CollisionNetwork, CollisionNetConfig, CVAEConfig, GoalNetConfig, GoalNetwork, ResidualCVAE
+from bnsp_pyro.obstacles import ObstacleGrid, lookup
+from models import sites as S
+
+
+@dataclass(frozen=True)
+class PriorConfig:
+    """Priors of the explainable coefficients (reference code values; DESIGN section 4)."""
+
+    k_env_mean: float = 65.0      # px^3 / s^2 (force = k_env / distance)
+    k_env_sd: float = 10.0
+    k_goal_mean: float = 1.1216   # 1/s, k_goal = 1/tau
+    k_goal_sd: float = 0.1255
+    k_col_mean: float = 50.0      # px / s^2 at contact (force = k_col exp(-d / r_col))
+    k_col_sd: float = 10.0
+
+
+@dataclass(frozen=True)
+class BNSPConfig:
+    """Everything that defines a BNSP-SFM model (network sizes default to the paper)."""
+
+    physics: physics.PhysicsConfig = field(default_factory=physics.PhysicsConfig)
+    priors: PriorConfig = field(default_factory=PriorConfig)
+    goal_net: GoalNetConfig = field(default_factory=GoalNetConfig)
+    col_net: CollisionNetConfig = field(default_factory=CollisionNetConfig)
+    cvae: CVAEConfig = field(default_factory=CVAEConfig)
+    future_steps: int = F_FUT
+    history_steps: int = H_OBS
+    residual_history: int = 7      # M, paper Table 1 (E4 sees M + 1 = 8 positions + p_bar)
+    sigma_latent: float = 1.3      # paper Table 1, z ~ N(0, sigma_latent^2 I) when forecasting
+    sigma_obs_init: float = 10.0   # px, initial observation scale (learned per future step)
+    sigma_env_init: float = 5.0    # initial q(k_env) scale
+
+
+@dataclass
+class RolloutBatch:
+    """What the model and guide consume (model units px, ``dt`` = 0.4 s).
+
+    Attributes:
+        hist: float32 [W, A, H, 2] observed positions, gaps filled from the nearest annotated frame.
+        valid: bool [W, A] agents rolled out (False = padding).
+        goal: float32 [..., W, A, 2] destinations (a leading sample dim when forecasting K goals).
+        goal_steps: float32 [W, A] steps from the last observed frame to the goal's time (F when scored).
+        scene_idx: int64 [W] scene of each window (row of ``grid``).
+        grid: obstacle lookup of the batch's scenes.
+        future: float32 [W, A, F, 2] true future or None (forecasting).
+        future_mask: bool [W, A, F] where the future is annotated.
+        num_windows: total windows in the dataset (subsampling scale N/B for the global ``k_env``).
+    """
+
+    hist: torch.Tensor
+    valid: torch.Tensor
+    goal: torch.Tensor
+    goal_steps: torch.Tensor
+    scene_idx: torch.Tensor
+    grid: ObstacleGrid
+    future: torch.Tensor | None = None
+    future_mask: torch.Tensor | None = None
+    num_windows: int | None = None
+
+    @property
+    def sample_shape(self) -> torch.Size:
+        return self.goal.shape[:-3]
+
+    def with_goal(self, goal: torch.Tensor, goal_steps: torch.Tensor | None = None) -> "RolloutBatch":
+        return RolloutBatch(self.hist, self.valid, goal, self.goal_steps if goal_steps is None else goal_steps,
+                            self.scene_idx, self.grid, self.future, self.future_mask, self.num_windows)
+
+    def without_future(self) -> "RolloutBatch":
+        return RolloutBatch(self.hist, self.valid, self.goal, self.goal_steps, self.scene_idx, self.grid,
+                            None, None, self.num_windows)
+
+
+def fill_history(pos: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Fill unannotated frames with the nearest earlier annotated one (or the first annotated).
+
+    Args:
+        pos: [W, A, T, 2]; mask: bool [W, A, T].
+    Returns:
+        [W, A, T, 2] with every frame of an agent that is annotated at least once filled.
+    """
+    T = pos.shape[-2]
+    t = torch.arange(T, device=pos.device).expand(mask.shape)
+    last = torch.where(mask, t, torch.full_like(t, -1)).cummax(-1).values  # last annotated index <= t
+    first = torch.where(mask, t, torch.full_like(t, T)).min(-1, keepdim=True).values.clamp(max=T - 1)
+    src = torch.where(last >= 0, last, first.expand_as(last))
+    return torch.gather(pos, -2, src[..., None].expand(pos.shape))
+
+
+def true_goals(win: SceneWindows, F: int = F_FUT, H: int = H_OBS):
+    """Training destinations: the true endpoint for agents present at the end; for agents that leave
+    earlier, their last annotated position extrapolated at its last velocity to the window's end.
+
+    Returns:
+        (goal float32 [W, A, 2] px, goal_steps float32 [W, A] = F).
+    """
+    pos = fill_history(win.pos, win.mask)  # [W, A, T, 2]
+    T = pos.shape[-2]
+    t = torch.arange(T, device=pos.device).expand(win.mask.shape)
+    last = torch.where(win.mask, t, torch.zeros_like(t)).max(-1).values  # [W, A]
+    p_last = torch.gather(pos, -2, last[..., None, None].expand(*last.shape, 1, 2))[..., 0, :]
+    prev = (last - 1).clamp(min=0)
+    p_prev = torch.gather(pos, -2, prev[..., None, None].expand(*prev.shape, 1, 2))[..., 0, :]
+    v_last = torch.where((last > 0)[..., None], (p_last - p_prev) / DT, torch.zeros_like(p_last))
+    goal = p_last + v_last * ((T - 1 - last) * DT)[..., None]
+    steps = torch.full(last.shape, float(F), device=pos.device)
+    return goal, steps
+
+
+def rollout_batch(win: SceneWindows, grid: ObstacleGrid, goal=None, observe_future: bool = True,
+                  num_windows: int | None = None) -> RolloutBatch:
+    """Build a :class:`RolloutBatch` from windows (true goals unless ``goal`` [..., W, A, 2] is given)."""
+    H = H_OBS
+    filled = fill_history(win.pos[:, :, :H], win.mask[:, :, :H])
+    goal_steps = torch.full(win.rolled.shape, float(win.pos.shape[2] - H), device=win.device)
+    if goal is None:
+        goal, goal_steps = true_goals(win)
+    fut = win.pos[:, :, H:] if observe_future else None
+    fmask = (win.mask[:, :, H:] & win.rolled[..., None]) if observe_future else None
+    return RolloutBatch(hist=filled, valid=win.rolled, goal=goal, goal_steps=goal_steps, scene_idx=win.scene_idx,
+                        grid=grid, future=fut, future_mask=fmask, num_windows=num_windows or len(win))
+
+
+class BNSP(nn.Module):
+    """Holds the networks and learned distribution parameters; ``model`` and ``guide`` are siblings.
+
+    Parameter groups (Algorithm 1): ``goal`` (Goal Network), ``collision_env`` (Collision Network,
+    ``mu_env``, ``sigma_env``, ``sigma_obs``), ``cvae`` (E3, E4, E5, D6 and the residual scale).
+    """
+
+    def __init__(self, cfg: BNSPConfig = BNSPConfig()):
+        super().__init__()
+        self.cfg = cfg
+        self.goal_net = GoalNetwork(cfg.goal_net)
+        self.col_net = CollisionNetwork(cfg.col_net)
+        self.cvae = ResidualCVAE(cfg.cvae)
+        pr = cfg.priors
+        self.mu_env = nn.Parameter(torch.tensor(float(pr.k_env_mean)))
+        self.log_sigma_env = nn.Parameter(torch.tensor(math.log(cfg.sigma_env_init)))
+        self.log_sigma_obs = nn.Parameter(torch.full((cfg.future_steps,), math.log(cfg.sigma_obs_init)))
+        self.log_sigma_residual = nn.Parameter(torch.tensor(0.0))  # px, scale of the CVAE likelihood
+
+    # ----------------------------------------------------------------------------- groups
+    def parameter_groups(self) -> dict[str, list[nn.Parameter]]:
+        return {
+            "goal": list(self.goal_net.parameters()),
+            "collision_env": list(self.col_net.parameters()) + [self.mu_env, self.log_sigma_env, self.log_sigma_obs],
+            "cvae": list(self.cvae.parameters()) + [self.log_sigma_residual],
+        }
+
+    def train_only(self, *groups: str) -> None:
+        """Freeze every parameter except those of ``groups`` (``requires_grad``)."""
+        for name, params in self.parameter_groups().items():
+            for p in params:
+                p.requires_grad_(name in groups)
+
+    @property
+    def sigma_env(self) -> torch.Tensor:
+        return self.log_sigma_env.exp()
+
+    # ----------------------------------------------------------------------------- model / guide
+    def model(self, batch: RolloutBatch, residual: bool = False, latent_scale: float = 1.0):
+        """The generative story above; observes ``pos_t`` where ``batch.future`` is given.
+
+        Returns:
+            float32 [..., W, A, F, 2] the rolled-out positions (model units).
+        """
+        pyro.module("bnsp", self)
+        return self._rollout(batch, role="model", residual=residual, latent_scale=latent_scale)
+
+    def guide(self, batch: RolloutBatch, residual: bool = False, latent_scale: float = 1.0):
+        """Amortised guide of ``k_env``, ``k_goal_t``, ``k_col_t`` (never reads ``batch.future``)."""
+        pyro.module("bnsp", self)
+        return self._rollout(batch.without_future(), role="guide", residual=residual, latent_scale=latent_scale)
+
+    def _rollout(self, batch: RolloutBatch, role: str, residual: bool, latent_scale: float):
+        cfg, pc, pr = self.cfg, self.cfg.physics, self.cfg.priors
+        is_guide = role == "guide"
+        shape = batch.sample_shape
+        W, A = batch.valid.shape
+        dev = batch.hist.device
+        hist = batch.hist.expand(*shape, *batch.hist.shape)  # [..., W, A, H, 2]
+        valid = batch.valid.expand(*shape, W, A)
+        goal = batch.goal
+        p = hist[..., -1, :]
+        v = (hist[..., -1, :] - hist[..., -2, :]) / pc.dt
+        recent = hist[..., -(cfg.residual_history + 1):, :]  # [..., W, A, M+1, 2] for E4
+
+        if is_guide:
+            hg = self.goal_net.init_hidden(valid.shape, dev)
+            hc = self.col_net.init_hidden(valid.shape, dev)
+            # Warm the LSTMs up on the observed history (true states up to t_h - 1).
+            for k in range(1, hist.shape[-2] - 1):
+                pk, vk = hist[..., k, :], (hist[..., k, :] - hist[..., k - 1, :]) / pc.dt
+                _, _, hg = self.goal_net(pk, vk, goal, hg)
+                idx, nm = physics.neighbours(pk, vk, valid, pc)
+                _, _, hc = self.col_net(pk, vk, idx, nm, hc)
+            k_env = pyro.sample(S.K_ENV, dist.Normal(self.mu_env, self.sigma_env))
+        else:
+            k_env = pyro.sample(S.K_ENV, dist.Normal(torch.tensor(pr.k_env_mean, device=dev),
+                                                     torch.tensor(pr.k_env_sd, device=dev)))
+
+        N = physics.num_neighbour_slots(A, pc)
+        traj = []
+        neighbour_plate = pyro.plate(S.NEIGHBOURS_PLATE, N, dim=S.NEIGHBOURS_DIM)
+        with pyro.plate(S.WINDOWS_PLATE, batch.num_windows or W, subsample=torch.arange(W, device=dev),
+                        dim=S.WINDOWS_DIM), pyro.plate(S.AGENTS_PLATE, A, dim=S.AGENTS_DIM):
+            agent_mask = valid[..., None]  # [..., W, A, 1]
+            for t in range(1, cfg.future_steps + 1):
+                idx, nmask = physics.neighbours(p, v, valid, pc)  # [..., W, A, N]
+                steps_left = (batch.goal_steps - (t - 1)).clamp(min=1.0)
+                gdir = physics.goal_direction(p, v, goal, steps_left, pc.dt)
+                cdir = physics.collision_directions(p, idx, nmask, pc.r_col)  # [..., W, A, N, 2]
+                pts, pmask = lookup(batch.grid, batch.scene_idx, p)
+                edir = physics.environment_direction(p, v, pts, pmask, pc)
+                if is_guide:
+                    mg, sg, hg = self.goal_net(p, v, goal, hg)
+                    mc, sc, hc = self.col_net(p, v, idx, nmask, hc)
+                    d_goal, d_col = dist.Normal(mg[..., None], sg[..., None]), dist.Normal(mc, sc)
+                else:
+                    d_goal = dist.Normal(torch.tensor(pr.k_goal_mean, device=dev),
+                                         torch.tensor(pr.k_goal_sd, device=dev)).expand(agent_mask.shape)
+                    d_col = dist.Normal(torch.tensor(pr.k_col_mean, device=dev),
+                                        torch.tensor(pr.k_col_sd, device=dev)).expand(nmask.shape)
+                k_goal = pyro.sample(S.step_site(S.K_GOAL, t), d_goal.mask(agent_mask))
+                with neighbour_plate:
+                    k_col = pyro.sample(S.step_site(S.K_COL, t), d_col.mask(nmask & agent_mask))
+                force = (k_goal * gdir + (k_col[..., None] * cdir * nmask[..., None]).sum(-2)
+                         + _k_env_b(k_env) * edir)
+                p, v, p_bar = physics.step(p, v, force, pc.dt)
+                if residual and not is_guide:
+                    # Epistemic residual (paper Fig. cvae): z from the (inflated) prior, decoded with E4.
+                    cond = self.cvae.encode_condition(recent, p_bar)
+                    scale = torch.full((cfg.cvae.z_dim,), float(latent_scale), device=dev)
+                    z = pyro.sample(S.step_site(S.Z_RESIDUAL, t),
+                                    dist.Normal(torch.zeros_like(scale), scale).to_event(1).mask(agent_mask))
+                    p = p_bar + self.cvae.decode(z.squeeze(-2), cond)
+                p = torch.where(valid[..., None], p, torch.zeros_like(p))
+                recent = torch.cat([recent[..., 1:, :], p[..., None, :]], -2)
+                traj.append(p)
+                if not is_guide:
+                    pyro.deterministic(S.step_site(S.LOC, t), p.unsqueeze(-2), event_dim=1)
+                    sigma = self.log_sigma_obs[t - 1].exp()
+                    obs = obs_mask = None
+                    if batch.future is not None:
+                        obs = batch.future[..., t - 1, :].unsqueeze(-2)
+                        obs_mask = (batch.future_mask[..., t - 1] & valid)[..., None]
+                    d = dist.Normal(p.unsqueeze(-2), sigma).to_event(1)
+                    pyro.sample(S.step_site(S.POS, t), d.mask(obs_mask if obs_mask is not None else agent_mask),
+                                obs=obs)
+        return torch.stack(traj, -2)  # [..., W, A, F, 2]
+
+
+def _k_env_b(k_env: torch.Tensor) -> torch.Tensor:
+    """Broadcast k_env ([] or [S, 1, 1, 1] under a particle plate) against [..., W, A, 2]."""
+    return k_env if k_env.dim() == 0 else k_env.reshape(*k_env.shape[:-3], 1, 1, 1)

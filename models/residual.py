@@ -1,0 +1,142 @@
+"""Phase 2: the residual CVAE as its own Pyro model/guide pair (paper Fig. cvae, eq. cvae_loss).
+
+The data are one-step residuals of the frozen phase-1 physics from the *true* state:
+``r_t = p_{t+1} - p_bar_{t+1}``, where ``p_bar`` is one semi-implicit Euler step with the phase-1
+guide's mean coefficients (``mu`` of GN, CN and ``mu_env``), the true neighbours and the true goal.
+
+    z_residual_t ~ Normal(0, I_16)                                   [W, A, 1] x 16
+    residual_t   ~ Normal(D6(z, E4(p^{t:t-M}, p_bar)), sigma_r)      [W, A, 1] x 2, observed
+    guide:  z_residual_t ~ Normal(E5(E3(r_t), E4(p^{t:t-M}, p_bar)))
+
+``Trace_ELBO`` on this pair is the paper's L_cvae up to constants, with lambda = 1 and the squared
+error weighted by a learned ``1 / (2 sigma_r^2)``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import pyro
+import pyro.distributions as dist
+import torch
+
+from bnsp_pyro import physics
+from bnsp_pyro.data.batch import H_OBS, SceneWindows
+from bnsp_pyro.obstacles import ObstacleGrid, lookup
+from models import sites as S
+from models.bnsp import BNSP, true_goals
+
+
+@dataclass
+class ResidualBatch:
+    """Phase-2 data (model units px).
+
+    Attributes:
+        recent: float32 [W, A, F, M+1, 2] true positions p^{t-M..t} before each predicted step.
+        p_bar: float32 [W, A, F, 2] one-step physics prediction of p^{t+1}.
+        residual: float32 [W, A, F, 2] p^{t+1} - p_bar (0 where masked).
+        mask: bool [W, A, F] residuals used (scored agents).
+        num_windows: total windows (subsampling scale).
+    """
+
+    recent: torch.Tensor
+    p_bar: torch.Tensor
+    residual: torch.Tensor
+    mask: torch.Tensor
+    num_windows: int | None = None
+
+    def index(self, idx) -> "ResidualBatch":
+        return ResidualBatch(self.recent[idx], self.p_bar[idx], self.residual[idx], self.mask[idx], self.num_windows)
+
+
+@torch.no_grad()
+def teacher_forced(bnsp: BNSP, win: SceneWindows, grid: ObstacleGrid) -> ResidualBatch:
+    """One-step phase-1 predictions from the true states of every future step (guide means).
+
+    The goal and collision LSTMs run over the true states from the start of the window, as in the
+    rollout's warm-up, so each step's coefficients see the same history they would see in training.
+    """
+    cfg, pc = bnsp.cfg, bnsp.cfg.physics
+    M = cfg.residual_history
+    pos, mask = win.pos, win.mask
+    W, A, T, _ = pos.shape
+    H, F = H_OBS, T - H_OBS
+    goal, goal_steps = true_goals(win)
+    valid_all = mask  # [W, A, T]
+    hg = bnsp.goal_net.init_hidden((W, A), pos.device)
+    hc = bnsp.col_net.init_hidden((W, A), pos.device)
+    p_bars, recents = [], []
+    for c in range(1, T - 1):
+        p, v = pos[:, :, c], (pos[:, :, c] - pos[:, :, c - 1]) / pc.dt
+        valid = valid_all[:, :, c] & valid_all[:, :, c - 1]
+        idx, nmask = physics.neighbours(p, v, valid_all[:, :, c], pc)
+        mg, _, hg = bnsp.goal_net(p, v, goal, hg)
+        mc, _, hc = bnsp.col_net(p, v, idx, nmask, hc)
+        if c < H - 1:
+            continue
+        t = c - (H - 1) + 1  # future step 1..F
+        steps_left = (goal_steps - (t - 1)).clamp(min=1.0)
+        gdir = physics.goal_direction(p, v, goal, steps_left, pc.dt)
+        cdir = physics.collision_directions(p, idx, nmask, pc.r_col)
+        pts, pm = lookup(grid, win.scene_idx, p)
+        edir = physics.environment_direction(p, v, pts, pm, pc)
+        force = mg[..., None] * gdir + (mc[..., None] * cdir * nmask[..., None]).sum(-2) + bnsp.mu_env * edir
+        _, _, p_bar = physics.step(p, v, force, pc.dt)
+        p_bars.append(torch.where(valid[..., None], p_bar, torch.zeros_like(p_bar)))
+        recents.append(pos[:, :, c - M:c + 1])
+    p_bar = torch.stack(p_bars, 2)  # [W, A, F, 2]
+    recent = torch.stack(recents, 2)  # [W, A, F, M+1, 2]
+    m = win.scored[..., None].expand(W, A, F)
+    residual = torch.where(m[..., None], pos[:, :, H:] - p_bar, torch.zeros_like(p_bar))
+    return ResidualBatch(recent, p_bar, residual, m, len(win))
+
+
+def residual_model(bnsp: BNSP, data: ResidualBatch):
+    """Generative model of the residuals (see module docstring)."""
+    pyro.module("bnsp", bnsp)
+    W, A, F = data.mask.shape
+    dev = data.p_bar.device
+    sigma_r = bnsp.log_sigma_residual.exp() * bnsp.cfg.cvae.residual_scale
+    zd = bnsp.cfg.cvae.z_dim
+    with pyro.plate(S.WINDOWS_PLATE, data.num_windows or W, subsample=torch.arange(W, device=dev),
+                    dim=S.WINDOWS_DIM), pyro.plate(S.AGENTS_PLATE, A, dim=S.AGENTS_DIM):
+        for t in range(1, F + 1):
+            m = data.mask[:, :, t - 1, None]  # [W, A, 1]
+            cond = bnsp.cvae.encode_condition(data.recent[:, :, t - 1], data.p_bar[:, :, t - 1])
+            z = pyro.sample(S.step_site(S.Z_RESIDUAL, t),
+                            dist.Normal(torch.zeros(zd, device=dev), torch.ones(zd, device=dev))
+                            .expand([W, A, 1, zd]).to_event(1).mask(m))
+            loc = bnsp.cvae.decode(z.squeeze(-2), cond)
+            pyro.sample(S.step_site(S.RESIDUAL, t), dist.Normal(loc.unsqueeze(-2), sigma_r).to_event(1).mask(m),
+                        obs=data.residual[:, :, t - 1].unsqueeze(-2))
+
+
+def residual_guide(bnsp: BNSP, data: ResidualBatch):
+    """Amortised posterior of each residual's latent (E5 of E3(r) and E4(cond))."""
+    pyro.module("bnsp", bnsp)
+    W, A, F = data.mask.shape
+    dev = data.p_bar.device
+    with pyro.plate(S.WINDOWS_PLATE, data.num_windows or W, subsample=torch.arange(W, device=dev),
+                    dim=S.WINDOWS_DIM), pyro.plate(S.AGENTS_PLATE, A, dim=S.AGENTS_DIM):
+        for t in range(1, F + 1):
+            m = data.mask[:, :, t - 1, None]
+            cond = bnsp.cvae.encode_condition(data.recent[:, :, t - 1], data.p_bar[:, :, t - 1])
+            loc, scale = bnsp.cvae.posterior(data.residual[:, :, t - 1], cond)
+            pyro.sample(S.step_site(S.Z_RESIDUAL, t),
+                        dist.Normal(loc.unsqueeze(-2), scale.unsqueeze(-2)).to_event(1).mask(m))
+
+
+@torch.no_grad()
+def residual_errors(bnsp: BNSP, data: ResidualBatch, num_samples: int = 20, latent_scale: float = 1.0) -> dict:
+    """Held-out one-step residual error: RMSE of the residual with no CVAE (predict 0), with the CVAE's
+    decoded mean at z = 0, and the best-of-``num_samples`` error with z from the prior (px)."""
+    m = data.mask
+    cond = bnsp.cvae.encode_condition(data.recent, data.p_bar)  # [W, A, F, 16]
+    z0 = torch.zeros(*cond.shape[:-1], bnsp.cfg.cvae.z_dim, device=cond.device)
+    r = data.residual
+    none = (r.norm(dim=-1)[m] ** 2).mean().sqrt()
+    mean = ((r - bnsp.cvae.decode(z0, cond)).norm(dim=-1)[m] ** 2).mean().sqrt()
+    z = torch.randn(num_samples, *z0.shape, device=cond.device) * latent_scale
+    dec = bnsp.cvae.decode(z, cond.expand(num_samples, *cond.shape))
+    best = (r - dec).norm(dim=-1).min(0).values[m].mean()
+    return {"rmse_no_residual_px": float(none), "rmse_cvae_mean_px": float(mean),
+            "mean_best_of_k_error_px": float(best), "mean_error_no_residual_px": float(r.norm(dim=-1)[m].mean())}

@@ -1,0 +1,64 @@
+"""The synthetic crowd: deterministic by seed, windows, empirical speed and coefficient statistics."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from bnsp_pyro.data.batch import H_OBS
+from bnsp_pyro.data.synthetic import (TRUE_PARAMETERS, SyntheticConfig, plaza_mask, simulate,
+                                      simulate_record, split_config, synthetic_split)
+
+SMALL = SyntheticConfig(seed=7, duration_s=40.0)
+
+
+@pytest.fixture(scope="module")
+def record():
+    return simulate_record(SMALL)
+
+
+def test_deterministic_by_seed(record):
+    again = simulate_record(SMALL)
+    assert np.array_equal(record.agent_id, again.agent_id)
+    assert np.array_equal(record.xy_px, again.xy_px)
+    other = simulate_record(replace(SMALL, seed=8))
+    assert other.xy_px.shape != record.xy_px.shape or not np.allclose(other.xy_px, record.xy_px)
+
+
+def test_empirical_speed_and_coefficients(record):
+    ppm = SMALL.px_per_m
+    speed = np.median(record.speed_px) / ppm
+    assert 1.0 < speed < 1.45  # preferred 1.2-1.4 m/s, slowed a little by interactions
+    kg, kc = record.k_goal, record.k_col
+    assert abs(kg.mean() - TRUE_PARAMETERS["k_goal"]["mean"]) < 4 * kg.std() / np.sqrt(kg.size) + 1e-3
+    assert abs(kg.std() / TRUE_PARAMETERS["k_goal"]["sd"] - 1) < 0.1
+    assert kc.size > 100
+    assert abs(kc.mean() - TRUE_PARAMETERS["k_col"]["mean"]) < 4 * kc.std() / np.sqrt(kc.size)
+    assert abs(kc.std() / TRUE_PARAMETERS["k_col"]["sd"] - 1) < 0.15
+    # agents almost never stand inside obstacles
+    walk = record.walkable
+    ij = np.clip(np.round(record.xy_px).astype(int), 0, walk.shape[0] - 1)
+    assert walk[ij[:, 1], ij[:, 0]].mean() > 0.98
+
+
+def test_simulate_packages_tracks_and_scene():
+    tracks, info = simulate(SMALL, "val")
+    assert tracks.name == info.name == "synthetic_val" and tracks.frame_step == 10 and tracks.unit == "m"
+    assert info.unit == "m" and info.collision_radius == 0.2 and info.walkable.dtype == np.uint8
+    assert info.obstacles.dtype == np.float32 and len(info.obstacles) > 0
+    np.testing.assert_allclose(info.transform.to_model(tracks.xy[:3]), tracks.xy[:3] * SMALL.px_per_m)
+    assert tracks.xy.min() > -2 and tracks.xy.max() < SMALL.plaza_m + 2
+    assert plaza_mask(SMALL).mean() > 0.9
+
+
+def test_split_windows():
+    w = synthetic_split("val")
+    assert len(w) > 0 and w.num_scored > 100 and w.scenes[0].name == "synthetic_val"
+    assert w.pos.shape[-2:] == (20, 2) and w.rolled.any(1).all()
+    # model units are px: typical step length ~ 1.3 m/s * 0.4 s * 40 px/m ~ 21 px
+    steps = (w.pos[:, :, 1:H_OBS] - w.pos[:, :, :H_OBS - 1]).norm(dim=-1)[w.scored]
+    assert 15 < steps.median() < 25
+    assert split_config("train").seed != split_config("test").seed
+    with pytest.raises(ValueError):
+        split_config("dev")
