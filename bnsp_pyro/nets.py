@@ -203,6 +203,10 @@ class CollisionNetwork(nn.Module):
         z = torch.zeros(*batch_shape, self.cfg.rnn_dim, device=device)
         return z, z.clone()
 
+    def advance(self, vel: Tensor, hidden: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor]:
+        """Advance the agent's LSTM by one state without evaluating any pair (history warm-up)."""
+        return _lstm_step(self.cell, torch.relu(self.embed(vel / self.cfg.speed_scale)), hidden)
+
     def forward(self, pos: Tensor, vel: Tensor, idx: Tensor, mask: Tensor,
                 hidden: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor, tuple[Tensor, Tensor]]:
         """One step.
@@ -218,13 +222,19 @@ class CollisionNetwork(nn.Module):
             masked slots return the prior ``(prior_mean, prior_sd)``.
         """
         c = self.cfg
-        hidden = _lstm_step(self.cell, torch.relu(self.embed(vel / c.speed_scale)), hidden)
+        hidden = self.advance(vel, hidden)
         f_i = self.state_out(hidden[0])  # [..., A, 16]
         rel_p = (gather_neighbours(pos, idx) - pos.unsqueeze(-2)) / c.length_scale  # [..., A, N, 2]
         rel_v = (gather_neighbours(vel, idx) - vel.unsqueeze(-2)) / c.speed_scale  # [..., A, N, 2]
-        f_j = self.neighbour_enc(torch.cat([rel_p, rel_v], -1))  # [..., A, N, 16]
-        f_i = f_i.unsqueeze(-2).expand(*f_j.shape[:-1], f_i.shape[-1])  # [..., A, N, 16]
-        out = self.dec(torch.cat([f_i, f_j], -1))  # [..., A, N, 2]
+        shape = mask.shape  # [..., A, N]
+        f_i = f_i.unsqueeze(-2).expand(*shape, f_i.shape[-1])  # [..., A, N, 16]
+        # The encoder and decoder run on the real pairs only (typically a few per agent, out of N
+        # padded slots): boolean selection -> MLPs -> scatter back. Same numbers, far fewer FLOPs.
+        sel = mask.reshape(-1)
+        x_j = torch.cat([rel_p, rel_v], -1).reshape(-1, 4)[sel]  # [P, 4]
+        out_sel = self.dec(torch.cat([f_i.reshape(-1, f_i.shape[-1])[sel], self.neighbour_enc(x_j)], -1))  # [P, 2]
+        out = torch.zeros(sel.shape[0], 2, dtype=out_sel.dtype, device=out_sel.device)
+        out = out.index_put((sel.nonzero().squeeze(-1),), out_sel).reshape(*shape, 2)
         mu, sigma = _prior_head(out, c.prior_mean, c.prior_sd, c.log_ratio_min, c.log_ratio_max)
         mu = torch.where(mask, mu, torch.full_like(mu, c.prior_mean))
         sigma = torch.where(mask, sigma, torch.full_like(sigma, c.prior_sd))

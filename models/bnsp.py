@@ -242,8 +242,7 @@ class BNSP(nn.Module):
             for k in range(1, hist.shape[-2] - 1):
                 pk, vk = hist[..., k, :], (hist[..., k, :] - hist[..., k - 1, :]) / pc.dt
                 _, _, hg = self.goal_net(pk, vk, goal, hg)
-                idx, nm = physics.neighbours(pk, vk, valid, pc)
-                _, _, hc = self.col_net(pk, vk, idx, nm, hc)
+                hc = self.col_net.advance(vk, hc)
             k_env = pyro.sample(S.K_ENV, dist.Normal(self.mu_env, self.sigma_env))
         else:
             k_env = pyro.sample(S.K_ENV, dist.Normal(torch.tensor(pr.k_env_mean, device=dev),
@@ -280,9 +279,10 @@ class BNSP(nn.Module):
                 if residual and not is_guide:
                     # Epistemic residual (paper Fig. cvae): z from the (inflated) prior, decoded with E4.
                     cond = self.cvae.encode_condition(recent, p_bar)
-                    scale = torch.full((cfg.cvae.z_dim,), float(latent_scale), device=dev)
+                    zshape = (*agent_mask.shape, cfg.cvae.z_dim)  # [..., W, A, 1, z]
                     z = pyro.sample(S.step_site(S.Z_RESIDUAL, t),
-                                    dist.Normal(torch.zeros_like(scale), scale).to_event(1).mask(agent_mask))
+                                    dist.Normal(torch.zeros(zshape, device=dev), float(latent_scale))
+                                    .to_event(1).mask(agent_mask))
                     p = p_bar + self.cvae.decode(z.squeeze(-2), cond)
                 p = torch.where(valid[..., None], p, torch.zeros_like(p))
                 recent = torch.cat([recent[..., 1:, :], p[..., None, :]], -2)
@@ -298,6 +298,34 @@ class BNSP(nn.Module):
                     pyro.sample(S.step_site(S.POS, t), d.mask(obs_mask if obs_mask is not None else agent_mask),
                                 obs=obs)
         return torch.stack(traj, -2)  # [..., W, A, F, 2]
+
+
+@torch.no_grad()
+def sample_posterior_predictive(bnsp: BNSP, batch: RolloutBatch, residual: bool = True,
+                                latent_scale: float | None = None, return_trace: bool = False):
+    """Joint posterior-predictive draws, vectorised over the leading sample dim of ``batch.goal``.
+
+    One draw per goal: ``k ~ q`` (the guide, run on the draw's own rolled-out states), ``z`` from the
+    model's inflated prior, then the model's rollout replayed on those values. This is what
+    ``pyro.infer.Predictive(model, guide, parallel=True)`` does, with the sample dim carried
+    explicitly so that each draw can have its own goal (DESIGN section 6, standard sampling).
+
+    Args:
+        batch: with ``goal`` [K, W, A, 2] (K draws) and no future.
+        latent_scale: z prior scale (default ``cfg.sigma_latent`` = 1.3).
+
+    Returns:
+        float32 [K, W, A, F, 2] positions (model units), and the model trace if ``return_trace``.
+    """
+    from pyro import poutine
+
+    scale = bnsp.cfg.sigma_latent if latent_scale is None else latent_scale
+    batch = batch.without_future()
+    guide_tr = poutine.trace(bnsp.guide).get_trace(batch, residual=residual, latent_scale=scale)
+    model_tr = poutine.trace(poutine.replay(bnsp.model, trace=guide_tr)).get_trace(
+        batch, residual=residual, latent_scale=scale)
+    traj = model_tr.nodes["_RETURN"]["value"]
+    return (traj, model_tr) if return_trace else traj
 
 
 def _k_env_b(k_env: torch.Tensor) -> torch.Tensor:

@@ -70,9 +70,10 @@ def teacher_forced(bnsp: BNSP, win: SceneWindows, grid: ObstacleGrid) -> Residua
         valid = valid_all[:, :, c] & valid_all[:, :, c - 1]
         idx, nmask = physics.neighbours(p, v, valid_all[:, :, c], pc)
         mg, _, hg = bnsp.goal_net(p, v, goal, hg)
-        mc, _, hc = bnsp.col_net(p, v, idx, nmask, hc)
         if c < H - 1:
+            hc = bnsp.col_net.advance(v, hc)
             continue
+        mc, _, hc = bnsp.col_net(p, v, idx, nmask, hc)
         t = c - (H - 1) + 1  # future step 1..F
         steps_left = (goal_steps - (t - 1)).clamp(min=1.0)
         gdir = physics.goal_direction(p, v, goal, steps_left, pc.dt)

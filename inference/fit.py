@@ -1,0 +1,156 @@
+"""One training loop for every phase (STYLE: "a phase is a choice of model, guide and which
+parameters train").
+
+``fit`` runs ``pyro.infer.SVI`` steps with a progress bar (ELBO and the latest validation metrics),
+evaluates on the **validation** split every ``eval_every`` steps, keeps the best parameters by the
+validation score, stops early after ``patience`` evaluations without improvement, and writes an atomic
+checkpoint (temporary file + ``os.replace``) every ``checkpoint_every`` steps and at the end, from which
+``resume`` continues exactly: parameters, optimiser moments, step counter, best-so-far, RNG states.
+"""
+from __future__ import annotations
+
+import copy
+import os
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import pyro
+import torch
+from pyro.infer import SVI, Trace_ELBO
+from tqdm.auto import tqdm
+
+warnings.filterwarnings("ignore", message=".*was not registered in the param store because requires_grad=False.*")
+
+
+def save_atomic(obj, path: Path) -> None:
+    """``torch.save`` to ``path`` atomically (a crash leaves the previous file intact)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+@dataclass
+class PhaseSpec:
+    """What one phase trains.
+
+    Attributes:
+        name: ``phase1`` / ``phase2`` (checkpoint key).
+        model, guide: Pyro callables taking one batch.
+        groups: parameter groups trained, cycled every ``alternate_every`` steps, e.g.
+            ``[("goal",), ("collision_env",)]`` for Algorithm 1's alternation.
+        lr: Adam learning rate.
+        batches: ``batches(step) -> batch`` (deterministic in ``step`` so that resuming replays the order).
+        validate: ``validate() -> dict`` with a ``score`` (lower is better) and printable metrics.
+    """
+
+    name: str
+    model: Callable
+    guide: Callable
+    groups: list
+    lr: float
+    batches: Callable
+    validate: Callable
+    num_steps: int
+    alternate_every: int = 1
+    eval_every: int = 50
+    checkpoint_every: int = 25
+    patience: int = 5
+    clip_norm: float = 10.0
+    history: list = field(default_factory=list)
+
+
+class Checkpoint:
+    """The run's ``checkpoint.pt``: ``{"phase": ..., "phases": {name: state}, "model": state_dict, ...}``."""
+
+    def __init__(self, path: Path, module: torch.nn.Module, extra: dict | None = None):
+        self.path = Path(path)
+        self.module = module
+        self.state = {"phases": {}, "extra": extra or {}}
+        if self.path.exists():
+            self.state = torch.load(self.path, map_location="cpu", weights_only=False)
+            self.module.load_state_dict(self.state["model"])
+
+    def phase_state(self, name: str) -> dict | None:
+        return self.state["phases"].get(name)
+
+    def save(self, name: str, phase_state: dict) -> None:
+        self.state["phases"][name] = phase_state
+        self.state["model"] = self.module.state_dict()
+        save_atomic(self.state, self.path)
+
+
+def fit(module, spec: PhaseSpec, ckpt: Checkpoint, set_groups: Callable, log: Callable = print,
+        progress: bool = True) -> dict:
+    """Train one phase with SVI + Trace_ELBO; returns the phase's final state dict.
+
+    Args:
+        module: the ``nn.Module`` whose parameters train (``state_dict`` is checkpointed).
+        spec: the phase.
+        ckpt: the run's checkpoint (resumes from ``ckpt.phase_state(spec.name)`` when present).
+        set_groups: ``set_groups(*groups)`` freezes everything else.
+    """
+    pyro.clear_param_store()
+    optim = pyro.optim.ClippedAdam({"lr": spec.lr, "clip_norm": spec.clip_norm})
+    svi = SVI(spec.model, spec.guide, optim, loss=Trace_ELBO())
+    st = ckpt.phase_state(spec.name)
+    if st is not None and st.get("done"):
+        # The checkpoint's model already holds this phase's best parameters (later phases start from them).
+        log(f"[{spec.name}] already finished at step {st['step']} (best step {st['best_step']}); skipping")
+        return st
+    if st is None:
+        st = {"step": 0, "best_score": float("inf"), "best_step": 0, "best_model": copy.deepcopy(module.state_dict()),
+              "bad_evals": 0, "history": [], "done": False, "elapsed_s": 0.0}
+    else:
+        log(f"[{spec.name}] resuming at step {st['step']} (best validation score {st['best_score']:.4g} "
+            f"at step {st['best_step']})")
+        optim.set_state(st["optim"])
+        torch.set_rng_state(st["rng_torch"])
+    t0 = time.time() - st["elapsed_s"]
+    last_val = st["history"][-1] if st["history"] else {}
+    bar = tqdm(total=spec.num_steps, initial=st["step"], desc=spec.name, disable=not progress, dynamic_ncols=True)
+
+    def snapshot(done: bool) -> dict:
+        st.update(optim=optim.get_state(), rng_torch=torch.get_rng_state(), elapsed_s=time.time() - t0, done=done)
+        return st
+
+    stop = False
+    while st["step"] < spec.num_steps and not stop:
+        step = st["step"]
+        groups = spec.groups[(step // spec.alternate_every) % len(spec.groups)]
+        set_groups(*groups)
+        loss = svi.step(spec.batches(step))
+        st["step"] = step = step + 1
+        if not torch.isfinite(torch.tensor(loss)):
+            raise FloatingPointError(f"[{spec.name}] ELBO loss is {loss} at step {step}: lower the learning rate")
+        if step % spec.eval_every == 0 or step == spec.num_steps:
+            with torch.no_grad():
+                val = spec.validate()
+            val = {"step": step, "loss": float(loss), **val}
+            st["history"].append(val)
+            last_val = val
+            if val["score"] < st["best_score"]:
+                st.update(best_score=val["score"], best_step=step, best_model=copy.deepcopy(module.state_dict()),
+                          bad_evals=0)
+            else:
+                st["bad_evals"] += 1
+                if st["bad_evals"] >= spec.patience:
+                    log(f"[{spec.name}] early stop at step {step}: no validation improvement in "
+                        f"{spec.patience} evaluations (best step {st['best_step']})")
+                    stop = True
+        post = {"elbo_loss": f"{loss:.4g}"}
+        post.update({k: f"{v:.3f}" for k, v in last_val.items() if k.startswith("val_") and isinstance(v, float)})
+        bar.set_postfix(post, refresh=False)
+        bar.update(1)
+        if step % spec.checkpoint_every == 0:
+            ckpt.save(spec.name, snapshot(False))
+    bar.close()
+    module.load_state_dict(st["best_model"])
+    ckpt.save(spec.name, snapshot(True))
+    log(f"[{spec.name}] done: {st['step']} steps in {st['elapsed_s']:.0f} s; best validation score "
+        f"{st['best_score']:.4g} at step {st['best_step']}")
+    return st

@@ -1,0 +1,243 @@
+"""``python -m inference.svi``: train BNSP-SFM with SVI (Trace_ELBO) in two phases, then evaluate.
+
+Phase 1 (aleatoric, paper Algorithm 1): the free-running force rollout from the history to the 12
+future positions; SVI alternates the Goal Network with the Collision Network + ``mu_env, sigma_env``
+(+ the learned observation scale). Phase 2 (epistemic): the residual CVAE on one-step residuals of
+the frozen phase-1 physics, every phase-1 parameter frozen. Model selection and early stopping use
+the validation split only; the test split is touched once, at the end.
+
+Until the goal sampler exists, every validation and test number uses the true endpoint as the goal
+and is printed as "oracle goals".
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import time
+from datetime import datetime
+from pathlib import Path
+
+import numpy as np
+import pyro
+import torch
+
+from bnsp_pyro.data import experiment_name, load_split
+from bnsp_pyro.data.paths import REPO_ROOT
+from bnsp_pyro.errors import DataError, cli_errors
+from bnsp_pyro.obstacles import grid_for_scenes
+from bnsp_pyro.predictions import from_windows, save_predictions
+from inference.config import TrainConfig, from_dict, load_config, to_dict
+from inference.fit import Checkpoint, PhaseSpec, fit
+from inference.forecast import forecast, score, straight_line_to_goal
+from models.bnsp import BNSP, rollout_batch
+from models.residual import residual_errors, residual_guide, residual_model, teacher_forced
+
+ORACLE = "oracle goals"
+
+
+def parse_args(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m inference.svi", description=__doc__.split("\n")[0])
+    ap.add_argument("--data", help="synthetic (default), eth_ucy:<scene>, sdd, sdd:nsp, or a path")
+    ap.add_argument("--out", help="run directory (default runs/<data>-<timestamp>)")
+    ap.add_argument("--config", help="JSON file of TrainConfig fields (see inference/config.py)")
+    ap.add_argument("--phase1-steps", type=int)
+    ap.add_argument("--phase2-steps", type=int)
+    ap.add_argument("--batch-size", type=int)
+    ap.add_argument("--num-samples", type=int, help="K for the test evaluation (default 20)")
+    ap.add_argument("--device", choices=["cpu", "cuda"])
+    ap.add_argument("--seed", type=int)
+    ap.add_argument("--resume", action="store_true", help="continue the run in --out (or the latest run of --data)")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bars")
+    return ap.parse_args(argv)
+
+
+def resolve(args) -> TrainConfig:
+    cfg = load_config(args.config)
+    over = {"data": args.data, "phase1_steps": args.phase1_steps, "phase2_steps": args.phase2_steps,
+            "batch_size": args.batch_size, "test_samples": args.num_samples, "device": args.device,
+            "seed": args.seed}
+    cfg = dataclasses.replace(cfg, **{k: v for k, v in over.items() if v is not None})
+    if cfg.device == "cuda" and not torch.cuda.is_available():
+        raise DataError("--device cuda: no CUDA device is available on this machine")
+    for k in ("batch_size", "test_samples", "val_samples", "eval_every", "checkpoint_every"):
+        if getattr(cfg, k) < 1:
+            raise DataError(f"config: {k} must be >= 1")
+    return cfg
+
+
+def run_dir(args, cfg: TrainConfig) -> Path:
+    runs = REPO_ROOT / "runs" if os.access(REPO_ROOT, os.W_OK) else Path("runs")
+    if args.out:
+        return Path(args.out)
+    exp = experiment_name(cfg.data)
+    if args.resume:
+        cands = sorted(runs.glob(f"{exp}-*"), key=lambda p: p.stat().st_mtime)
+        if not cands:
+            raise DataError(f"--resume: no earlier run of {cfg.data} under {runs}; pass --out DIR")
+        return cands[-1]
+    return runs / f"{exp}-{datetime.now().strftime('%Y%m%d-%H%M%S')}"
+
+
+def _batcher(windows, grid, cfg: TrainConfig, device, build):
+    """``batches(step)``: a seeded permutation per epoch, so resuming at step s replays the same order."""
+    n = len(windows)
+    per_epoch = max(n // cfg.batch_size, 1)
+    cache = {}
+
+    def batches(step: int):
+        epoch, k = divmod(step, per_epoch)
+        if epoch not in cache:
+            cache.clear()
+            g = torch.Generator().manual_seed(cfg.seed * 100003 + epoch)
+            cache[epoch] = torch.randperm(n, generator=g)
+        idx = cache[epoch][k * cfg.batch_size:(k + 1) * cfg.batch_size]
+        return build(windows.index(idx).to(device))
+
+    return batches
+
+
+def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=print) -> dict:
+    """Train both phases into ``out`` and evaluate; returns the result dict (also ``metrics.json``)."""
+    t_start = time.time()
+    device = torch.device(cfg.device)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt_path = out / "checkpoint.pt"
+    cfg_path = out / "config.json"
+    if resume:
+        if not ckpt_path.exists():
+            raise DataError(f"{out}: --resume but no checkpoint.pt there")
+        saved = from_dict(json.loads(cfg_path.read_text()), str(cfg_path))
+        if saved != dataclasses.replace(cfg, device=saved.device):
+            log(f"note: resuming with the run's saved config {cfg_path} (command-line changes ignored)")
+        cfg = dataclasses.replace(saved, device=cfg.device)
+    elif ckpt_path.exists():
+        raise DataError(f"{out}: already holds a run (checkpoint.pt); pass --resume or another --out")
+    cfg_path.write_text(json.dumps(to_dict(cfg), indent=2))
+    log(f"run directory: {out}")
+
+    pyro.set_rng_seed(cfg.seed)
+    log(f"loading {cfg.data} ...")
+    train_w, val_w, test_w = (load_split(cfg.data, s) for s in ("train", "val", "test"))
+    for name, w in (("train", train_w), ("val", val_w), ("test", test_w)):
+        if len(w) == 0:
+            raise DataError(f"{cfg.data}: the {name} split has no windows")
+        log(f"  {name}: {w.summary()}")
+    grids = {k: grid_for_scenes(w.scenes, cfg.model.physics).to(device)
+             for k, w in (("train", train_w), ("val", val_w), ("test", test_w))}
+    g = torch.Generator().manual_seed(cfg.seed)
+    val_sel = torch.randperm(len(val_w), generator=g)[:cfg.val_windows].sort().values
+    val_sub = val_w.index(val_sel)
+    log(f"  model selection on {len(val_sub)} validation windows ({val_sub.num_scored} scored agents)")
+
+    model = BNSP(cfg.model).to(device)
+    ckpt = Checkpoint(ckpt_path, model, extra={"config": to_dict(cfg)})
+    fit_kw = dict(eval_every=cfg.eval_every, checkpoint_every=cfg.checkpoint_every, patience=cfg.patience)
+
+    # ---------------- phase 1: aleatoric, alternating GN <-> CN + env
+    def val_phase1():
+        pred = forecast(model, val_sub, grids["val"], cfg.val_samples, residual=False, chunk=cfg.eval_chunk,
+                        device=device)
+        m = score(val_sub, pred)
+        return {"score": m["ade"], "val_ade": m["ade"], "val_fde": m["fde"]}
+
+    build1 = lambda w: rollout_batch(w, grids["train"], num_windows=len(train_w))  # noqa: E731
+    p1 = PhaseSpec("phase1", model.model, model.guide, [("goal",), ("collision_env",)], cfg.lr_phase1,
+                   _batcher(train_w, grids["train"], cfg, device, build1), val_phase1, cfg.phase1_steps,
+                   alternate_every=cfg.alternate_every, **fit_kw)
+    log(f"phase 1 ({ORACLE} for validation): {cfg.phase1_steps} SVI steps, batch {cfg.batch_size} windows")
+    st1 = fit(model, p1, ckpt, model.train_only, log=log, progress=progress)
+
+    # ---------------- phase 2: residual CVAE, phase-1 frozen
+    log("phase 2: residual CVAE on one-step residuals of the frozen phase-1 physics")
+
+    def residuals(w, grid):
+        parts = [teacher_forced(model, w.index(torch.arange(s, min(s + cfg.eval_chunk, len(w)))).to(device), grid)
+                 for s in range(0, len(w), cfg.eval_chunk)]
+        A = max(p.mask.shape[1] for p in parts)
+        pad = lambda x: torch.nn.functional.pad(x, (0,) * (2 * (x.dim() - 2)) + (0, A - x.shape[1]))  # noqa: E731
+        from models.residual import ResidualBatch
+        return ResidualBatch(torch.cat([pad(p.recent) for p in parts]), torch.cat([pad(p.p_bar) for p in parts]),
+                             torch.cat([pad(p.residual) for p in parts]), torch.cat([pad(p.mask) for p in parts]),
+                             len(w))
+
+    r_train = residuals(train_w, grids["train"])
+    r_val = residuals(val_sub, grids["val"])
+    elbo = pyro.infer.Trace_ELBO()
+    r_model = lambda d: residual_model(model, d)  # noqa: E731
+    r_guide = lambda d: residual_guide(model, d)  # noqa: E731
+
+    def val_phase2():
+        loss = elbo.loss(r_model, r_guide, r_val) / max(int(r_val.mask.sum()), 1)
+        e = residual_errors(model, r_val)
+        return {"score": loss, "val_elbo_per_residual": loss, "val_rmse_cvae_px": e["rmse_cvae_mean_px"]}
+
+    n2 = r_train.mask.shape[0]
+
+    def batches2(step):
+        per_epoch = max(n2 // cfg.batch_size, 1)
+        epoch, k = divmod(step, per_epoch)
+        perm = torch.randperm(n2, generator=torch.Generator().manual_seed(cfg.seed * 7919 + epoch))
+        return r_train.index(perm[k * cfg.batch_size:(k + 1) * cfg.batch_size])
+
+    p2 = PhaseSpec("phase2", r_model, r_guide, [("cvae",)], cfg.lr_phase2, batches2, val_phase2,
+                   cfg.phase2_steps, **fit_kw)
+    st2 = fit(model, p2, ckpt, model.train_only, log=log, progress=progress)
+    model.train_only()  # freeze all for evaluation
+
+    # ---------------- test, once
+    log(f"evaluating on test ({test_w.num_scored} scored agents, K={cfg.test_samples}, {ORACLE}) ...")
+    r_test = residuals(test_w, grids["test"])
+    res_err = residual_errors(model, r_test)
+    res_elbo = elbo.loss(r_model, r_guide, r_test) / max(int(r_test.mask.sum()), 1)
+    pred1 = forecast(model, test_w, grids["test"], cfg.test_samples, residual=False, chunk=cfg.eval_chunk,
+                     device=device, progress=progress, desc="test phase 1")
+    pred2 = forecast(model, test_w, grids["test"], cfg.test_samples, residual=True, chunk=cfg.eval_chunk,
+                     device=device, progress=progress, desc="test phase 1+2")
+    m1, m2, line = score(test_w, pred1), score(test_w, pred2), straight_line_to_goal(test_w)
+    unit = test_w.scenes[0].unit
+    arrays = from_windows(test_w, pred2, layout="KWA")
+    meta = {"units": unit, "K": cfg.test_samples, "goals": "oracle", "neighbours": "predicted",
+            "selection": "best-of-k", "run_id": out.name, "model": "bnsp (phase 1+2)", "data": cfg.data,
+            "split": "test", "dt": 0.4, "collision_radius": float(test_w.scenes[0].collision_radius)}
+    save_predictions(out / "predictions.npz", **arrays, meta=meta)
+    arrays1 = from_windows(test_w, pred1, layout="KWA")
+    save_predictions(out / "predictions_phase1.npz", **arrays1, meta={**meta, "model": "bnsp (phase 1 only)"})
+    result = {
+        "run_dir": str(out), "data": cfg.data, "units": unit, "goals": "oracle", "K": cfg.test_samples,
+        "test": {"phase1": m1, "phase1+2": m2, "straight_line_to_true_goal": line},
+        "test_residual": {**res_err, "elbo_per_residual": res_elbo},
+        "phase1": {k: st1[k] for k in ("step", "best_step", "best_score", "history", "elapsed_s")},
+        "phase2": {k: st2[k] for k in ("step", "best_step", "best_score", "history", "elapsed_s")},
+        "k_env_posterior": {"mean": float(model.mu_env), "sd": float(model.sigma_env)},
+        "sigma_obs_px": model.log_sigma_obs.exp().tolist(),
+        "wall_time_s": time.time() - t_start,
+    }
+    (out / "metrics.json").write_text(json.dumps(result, indent=2))
+    log("")
+    log(f"test results, {cfg.data}, {test_w.num_scored} agents, {unit}, {ORACLE} (ORACLE: true endpoint as goal)")
+    log(f"  {'model':38s} {'ADE':>7s} {'FDE':>7s} {'ADEmean':>8s} {'FDEmean':>8s}")
+    for name, m in (("straight line to true goal (oracle)", line), (f"BNSP phase 1, best-of-{cfg.test_samples}", m1),
+                    (f"BNSP phase 1+2, best-of-{cfg.test_samples}", m2)):
+        log(f"  {name:38s} {m['ade']:7.3f} {m['fde']:7.3f} {m['ade_mean']:8.3f} {m['fde_mean']:8.3f}")
+    log(f"  one-step residual RMSE on test: no residual {res_err['rmse_no_residual_px']:.2f} px, "
+        f"CVAE mean {res_err['rmse_cvae_mean_px']:.2f} px")
+    log(f"  q(k_env) = Normal({float(model.mu_env):.2f}, {float(model.sigma_env):.2f})")
+    log(f"wrote {out / 'config.json'}, {out / 'checkpoint.pt'}, {out / 'metrics.json'}, "
+        f"{out / 'predictions.npz'} ({ORACLE}), {out / 'predictions_phase1.npz'}")
+    return result
+
+
+@cli_errors
+def main(argv=None) -> dict:
+    args = parse_args(argv)
+    cfg = resolve(args)
+    out = run_dir(args, cfg)
+    torch.set_num_threads(max(torch.get_num_threads(), 1))
+    return train(cfg, out, resume=args.resume, progress=not args.no_progress)
+
+
+if __name__ == "__main__":
+    main()
