@@ -49,6 +49,26 @@ def mlp(dims: tuple[int, ...]) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+def apply_masked(fn, mask: Tensor, *xs: Tensor, out_dim: int) -> Tensor:
+    """``fn(*xs)`` evaluated only where ``mask`` is True (zeros elsewhere), for padded batches.
+
+    Args:
+        fn: a function of row tensors ``[P, D_i] -> [P, out_dim]``.
+        mask: bool [...] selecting rows; every ``x`` is [..., D_i] (broadcast to ``mask.shape``).
+
+    Returns:
+        [..., out_dim]: same values as ``fn`` on the full batch where ``mask``, 0 elsewhere.
+    """
+    if mask.device.type == "meta":  # no data-dependent shapes there: dense path, same result
+        y = fn(*[x.expand(*mask.shape, x.shape[-1]) for x in xs])
+        return torch.where(mask[..., None], y, torch.zeros_like(y))
+    sel = mask.reshape(-1)
+    rows = [x.expand(*mask.shape, x.shape[-1]).reshape(-1, x.shape[-1])[sel] for x in xs]
+    y = fn(*rows)
+    out = torch.zeros(sel.shape[0], out_dim, dtype=y.dtype, device=y.device)
+    return out.index_put((sel.nonzero().squeeze(-1),), y).reshape(*mask.shape, out_dim)
+
+
 def _zero_last(seq: nn.Sequential) -> None:
     last = seq[-1]
     nn.init.zeros_(last.weight)
@@ -230,11 +250,8 @@ class CollisionNetwork(nn.Module):
         f_i = f_i.unsqueeze(-2).expand(*shape, f_i.shape[-1])  # [..., A, N, 16]
         # The encoder and decoder run on the real pairs only (typically a few per agent, out of N
         # padded slots): boolean selection -> MLPs -> scatter back. Same numbers, far fewer FLOPs.
-        sel = mask.reshape(-1)
-        x_j = torch.cat([rel_p, rel_v], -1).reshape(-1, 4)[sel]  # [P, 4]
-        out_sel = self.dec(torch.cat([f_i.reshape(-1, f_i.shape[-1])[sel], self.neighbour_enc(x_j)], -1))  # [P, 2]
-        out = torch.zeros(sel.shape[0], 2, dtype=out_sel.dtype, device=out_sel.device)
-        out = out.index_put((sel.nonzero().squeeze(-1),), out_sel).reshape(*shape, 2)
+        out = apply_masked(lambda fi, xj: self.dec(torch.cat([fi, self.neighbour_enc(xj)], -1)), mask,
+                           f_i, torch.cat([rel_p, rel_v], -1), out_dim=2)  # [..., A, N, 2]
         mu, sigma = _prior_head(out, c.prior_mean, c.prior_sd, c.log_ratio_min, c.log_ratio_max)
         mu = torch.where(mask, mu, torch.full_like(mu, c.prior_mean))
         sigma = torch.where(mask, sigma, torch.full_like(sigma, c.prior_sd))
@@ -300,10 +317,18 @@ class ResidualCVAE(nn.Module):
             float [..., feat_dim] condition feature. Input (18 = Table 1): ``(history - p_bar) / L``
             flattened (16) and ``(p_bar - p^t) / L`` (2; the step itself, kept explicit).
         """
+        return self.e4(self.condition_input(history, p_bar))
+
+    def condition_input(self, history: Tensor, p_bar: Tensor) -> Tensor:
+        """The 18 inputs of E4 (see :meth:`encode_condition`)."""
         L = self.cfg.length_scale
         rel = (history - p_bar.unsqueeze(-2)) / L  # [..., M+1, 2]
-        x = torch.cat([rel.flatten(-2), (p_bar - history[..., -1, :]) / L], -1)  # [..., 18]
-        return self.e4(x)
+        return torch.cat([rel.flatten(-2), (p_bar - history[..., -1, :]) / L], -1)  # [..., 18]
+
+    def decode_masked(self, z: Tensor, history: Tensor, p_bar: Tensor, mask: Tensor) -> Tensor:
+        """``decode(z, encode_condition(history, p_bar))`` on the rows where ``mask`` only (0 elsewhere)."""
+        x = self.condition_input(history, p_bar)
+        return apply_masked(lambda zz, xx: self.decode(zz, self.e4(xx)), mask, z, x, out_dim=2)
 
     def posterior(self, residual: Tensor, cond_feat: Tensor) -> tuple[Tensor, Tensor]:
         """E5(E3(r), E4(cond)): ``q(z | r, cond)``.

@@ -15,22 +15,22 @@ class TrainConfig:
     """``python -m inference.svi`` settings (steps are SVI steps; a batch is ``batch_size`` windows).
 
     Learning rates: the paper uses Adam with 3e-6..3e-5 (forces) and 1e-7..1e-6 (CVAE) for days of
-    GPU training; these defaults (1e-3, 1e-3 with gradient-norm clipping) converge in minutes on a CPU.
+    GPU training; these defaults (5e-3, 1e-3, Adam with gradient-norm clipping) converge in minutes on a CPU.
     """
 
     data: str = "synthetic"
     seed: int = 0
     device: str = "cpu"
-    batch_size: int = 32            # windows per SVI step
-    phase1_steps: int = 200
-    phase2_steps: int = 300
-    lr_phase1: float = 1e-3
+    batch_size: int = 16            # windows per SVI step
+    phase1_steps: int = 250
+    phase2_steps: int = 150
+    lr_phase1: float = 5e-3
     lr_phase2: float = 1e-3
     alternate_every: int = 1        # Algorithm 1: alternate goal net <-> collision net + env every N steps
     eval_every: int = 25
     checkpoint_every: int = 25
     patience: int = 6               # evaluations without validation improvement before stopping
-    val_windows: int = 128          # seeded subset of the validation split used for model selection
+    val_windows: int = 64           # seeded subset of the validation split used for model selection
     val_samples: int = 5            # K for validation best-of-K ADE (oracle goals until a goal sampler exists)
     test_samples: int = 20          # K for the final test evaluation (best-of-20)
     eval_chunk: int = 32            # windows per forward pass when evaluating

@@ -184,7 +184,9 @@ class BNSP(nn.Module):
         self.col_net = CollisionNetwork(cfg.col_net)
         self.cvae = ResidualCVAE(cfg.cvae)
         pr = cfg.priors
-        self.mu_env = nn.Parameter(torch.tensor(float(pr.k_env_mean)))
+        # q(k_env) = Normal(mu_env, sigma_env), parameterised in prior units so that Adam's step size
+        # means the same for it as for the networks' outputs: mu_env = mean + sd * env_loc.
+        self.env_loc = nn.Parameter(torch.tensor(0.0))
         self.log_sigma_env = nn.Parameter(torch.tensor(math.log(cfg.sigma_env_init)))
         self.log_sigma_obs = nn.Parameter(torch.full((cfg.future_steps,), math.log(cfg.sigma_obs_init)))
         self.log_sigma_residual = nn.Parameter(torch.tensor(0.0))  # px, scale of the CVAE likelihood
@@ -193,7 +195,7 @@ class BNSP(nn.Module):
     def parameter_groups(self) -> dict[str, list[nn.Parameter]]:
         return {
             "goal": list(self.goal_net.parameters()),
-            "collision_env": list(self.col_net.parameters()) + [self.mu_env, self.log_sigma_env, self.log_sigma_obs],
+            "collision_env": list(self.col_net.parameters()) + [self.env_loc, self.log_sigma_env, self.log_sigma_obs],
             "cvae": list(self.cvae.parameters()) + [self.log_sigma_residual],
         }
 
@@ -202,6 +204,11 @@ class BNSP(nn.Module):
         for name, params in self.parameter_groups().items():
             for p in params:
                 p.requires_grad_(name in groups)
+
+    @property
+    def mu_env(self) -> torch.Tensor:
+        pr = self.cfg.priors
+        return pr.k_env_mean + pr.k_env_sd * self.env_loc
 
     @property
     def sigma_env(self) -> torch.Tensor:
@@ -278,12 +285,11 @@ class BNSP(nn.Module):
                 p, v, p_bar = physics.step(p, v, force, pc.dt)
                 if residual and not is_guide:
                     # Epistemic residual (paper Fig. cvae): z from the (inflated) prior, decoded with E4.
-                    cond = self.cvae.encode_condition(recent, p_bar)
                     zshape = (*agent_mask.shape, cfg.cvae.z_dim)  # [..., W, A, 1, z]
                     z = pyro.sample(S.step_site(S.Z_RESIDUAL, t),
                                     dist.Normal(torch.zeros(zshape, device=dev), float(latent_scale))
                                     .to_event(1).mask(agent_mask))
-                    p = p_bar + self.cvae.decode(z.squeeze(-2), cond)
+                    p = p_bar + self.cvae.decode_masked(z.squeeze(-2), recent, p_bar, valid)
                 p = torch.where(valid[..., None], p, torch.zeros_like(p))
                 recent = torch.cat([recent[..., 1:, :], p[..., None, :]], -2)
                 traj.append(p)

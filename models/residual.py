@@ -20,6 +20,7 @@ import pyro.distributions as dist
 import torch
 
 from bnsp_pyro import physics
+from bnsp_pyro.nets import apply_masked
 from bnsp_pyro.data.batch import H_OBS, SceneWindows
 from bnsp_pyro.obstacles import ObstacleGrid, lookup
 from models import sites as S
@@ -102,11 +103,11 @@ def residual_model(bnsp: BNSP, data: ResidualBatch):
                     dim=S.WINDOWS_DIM), pyro.plate(S.AGENTS_PLATE, A, dim=S.AGENTS_DIM):
         for t in range(1, F + 1):
             m = data.mask[:, :, t - 1, None]  # [W, A, 1]
-            cond = bnsp.cvae.encode_condition(data.recent[:, :, t - 1], data.p_bar[:, :, t - 1])
             z = pyro.sample(S.step_site(S.Z_RESIDUAL, t),
                             dist.Normal(torch.zeros(zd, device=dev), torch.ones(zd, device=dev))
                             .expand([W, A, 1, zd]).to_event(1).mask(m))
-            loc = bnsp.cvae.decode(z.squeeze(-2), cond)
+            loc = bnsp.cvae.decode_masked(z.squeeze(-2), data.recent[:, :, t - 1], data.p_bar[:, :, t - 1],
+                                          data.mask[:, :, t - 1])
             pyro.sample(S.step_site(S.RESIDUAL, t), dist.Normal(loc.unsqueeze(-2), sigma_r).to_event(1).mask(m),
                         obs=data.residual[:, :, t - 1].unsqueeze(-2))
 
@@ -120,8 +121,12 @@ def residual_guide(bnsp: BNSP, data: ResidualBatch):
                     dim=S.WINDOWS_DIM), pyro.plate(S.AGENTS_PLATE, A, dim=S.AGENTS_DIM):
         for t in range(1, F + 1):
             m = data.mask[:, :, t - 1, None]
-            cond = bnsp.cvae.encode_condition(data.recent[:, :, t - 1], data.p_bar[:, :, t - 1])
-            loc, scale = bnsp.cvae.posterior(data.residual[:, :, t - 1], cond)
+            mt = data.mask[:, :, t - 1]
+            x = bnsp.cvae.condition_input(data.recent[:, :, t - 1], data.p_bar[:, :, t - 1])
+            zd = bnsp.cfg.cvae.z_dim
+            both = apply_masked(lambda r, xx: torch.cat(bnsp.cvae.posterior(r, bnsp.cvae.e4(xx)), -1), mt,
+                                data.residual[:, :, t - 1], x, out_dim=2 * zd)
+            loc, scale = both[..., :zd], torch.where(mt[..., None], both[..., zd:], torch.ones_like(both[..., zd:]))
             pyro.sample(S.step_site(S.Z_RESIDUAL, t),
                         dist.Normal(loc.unsqueeze(-2), scale.unsqueeze(-2)).to_event(1).mask(m))
 

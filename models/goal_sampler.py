@@ -1,0 +1,470 @@
+"""Phase 0: the goal sampler, a conditional VAE over each agent's endpoint (DESIGN section 4,
+"Destinations" (a); PECNet / Y-net-endpoint style).
+
+Per window and agent, given the observed history ``h = p^{0..H-1}`` (H = 8 positions, px)::
+
+    frame            o = p^{H-1},  R = rotation taking the heading of h to +x,  L = length_scale_px
+    history code     c = E_h( R (h - o) / L )                                    (translation invariant)
+    goal_z           z ~ Normal(0, I_Z)                                          [W, A, 1] x Z
+    goal             p^T ~ Normal(o + L R^T D(z, c), sigma_goal)                 [W, A, 1] x 2, px
+    guide            z ~ Normal(E_q(R (p^T - o) / L, c))        (the prior when p^T is not given)
+
+``p^T`` is the position at the window's last frame, F = 12 steps after the last observed one.
+``Trace_ELBO`` on this pair is the CVAE loss: ``|p^T - loc|^2 / (2 sigma^2) + KL(q(z) || N(0, I))``
+per scored agent, plus ``2 log sigma`` when ``sigma_goal`` is learned.
+
+Sites (plates from :mod:`models.sites`: windows dim -3, agents dim -2; masked by ``valid``):
+
+=========  ===================================  ===========  =====  ==================
+site       distribution                         batch        event  plate
+=========  ===================================  ===========  =====  ==================
+``goal_z`` Normal(0, I) / guide Normal(E_q)      [W, A, 1]    [Z]    windows x agents
+``goal``   Normal(o + L R^T D(z, c), sigma)      [W, A, 1]    [2]    windows x agents
+=========  ===================================  ===========  =====  ==================
+
+Choices made here (each a :class:`GoalSamplerConfig` field):
+
+* **Rotation normalisation** (``rotate``): the heading is the last observed step ``p^{H-1} - p^{H-2}``,
+  or, for an agent that moved less than ``min_heading_px`` in that step, the whole history's
+  displacement ``p^{H-1} - p^0``; an agent that did not move at all keeps the identity. This makes the
+  network rotation equivariant, which on ETH/UCY (few scenes, each with a dominant walking direction
+  and a leave-one-out test scene) generalises better than learning every heading from data.
+* ``sigma_goal`` is learned (``learn_sigma``, started at ``sigma_goal_px``, floored at
+  ``sigma_min_px``): the ELBO then weighs reconstruction against the KL by the actual endpoint spread
+  instead of a hand-set beta.
+* :meth:`GoalSampler.sample` returns decoder means ``o + L R^T D(z, c)`` (no ``sigma_goal`` noise),
+  ``z ~ N(0, latent_scale^2 I)``; with ``cluster`` it draws ``num_candidates`` of them and reduces them
+  to ``K`` k-means centres (Y-net's test-time sampling, SocialVAE's FPC), which covers the modes far
+  better than ``K`` raw draws for best-of-K metrics.
+* No scene map: the endpoint depends on the history only (the walkable maps of ETH/UCY are coarse
+  and the test scene is unseen in leave-one-out).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import pyro
+import pyro.distributions as dist
+import torch
+from torch import Tensor, nn
+
+from bnsp_pyro.data.batch import H_OBS, SceneWindows
+from bnsp_pyro.nets import mlp
+from models import sites as S
+
+GOAL_Z = "goal_z"  # per-agent latent of the goal CVAE (defined here, not in models.sites)
+_SAMPLE_CHUNK_ELEMS = 1 << 23  # candidates x agents per decoder / k-means block (bounds memory)
+
+
+@dataclass(frozen=True)
+class GoalSamplerConfig:
+    """Goal-sampler dims, scaling and test-time sampling.
+
+    Attributes:
+        hist_hidden: history encoder E_h hidden layers (input 2 (H - 1) = 14 normalised offsets).
+        feat_dim: history code c.
+        enc_hidden: guide encoder E_q hidden layers (input goal 2 + c).
+        dec_hidden: decoder D hidden layers (input z + c, output 2 normalised offsets).
+        z_dim: latent ``goal_z`` size Z.
+        length_scale_px: L, px dividing every offset (about 2 m in ETH/UCY pixels).
+        rotate: rotate by the heading (module docstring).
+        min_heading_px: px; a last step shorter than this falls back to the whole-history heading.
+        sigma_goal_px: likelihood scale of ``goal`` (px); the initial value when ``learn_sigma``.
+        learn_sigma: learn ``sigma_goal`` (floored at ``sigma_min_px``).
+        sigma_min_px: px floor of the learned ``sigma_goal``.
+        latent_scale: prior scale of z at sampling time (1 = the trained prior; PECNet uses 1.3).
+        num_candidates: candidates drawn per agent before k-means (Y-net: 1000 -> 20).
+        cluster: reduce candidates to K k-means centres in :meth:`GoalSampler.sample`.
+        kmeans_iters: Lloyd iterations after k-means++ initialisation.
+    """
+
+    hist_hidden: tuple = (128, 128)
+    feat_dim: int = 64
+    enc_hidden: tuple = (128, 128)
+    dec_hidden: tuple = (128, 128)
+    z_dim: int = 16
+    length_scale_px: float = 100.0
+    rotate: bool = True
+    min_heading_px: float = 1.0
+    sigma_goal_px: float = 10.0
+    learn_sigma: bool = True
+    sigma_min_px: float = 1.0
+    latent_scale: float = 1.0
+    num_candidates: int = 1000
+    cluster: bool = True
+    kmeans_iters: int = 10
+
+
+@dataclass
+class GoalBatch:
+    """Goal-sampler data (model units px).
+
+    Attributes:
+        hist: float32 [W, A, H, 2] observed positions (complete for ``valid`` agents).
+        valid: bool [W, A] agents used (scored agents for training).
+        goal: float32 [W, A, 2] true endpoint p^T, or None (then ``goal`` is sampled).
+        num_windows: total windows of the data set (subsampling scale of the windows plate).
+    """
+
+    hist: Tensor
+    valid: Tensor
+    goal: Tensor | None = None
+    num_windows: int | None = None
+
+
+def heading_frame(hist: Tensor, min_step: float, rotate: bool = True) -> tuple[Tensor, Tensor]:
+    """Origin and rotation of the normalised frame.
+
+    Args:
+        hist: [..., H, 2] px.
+        min_step: px; a last step shorter than this uses the whole history's displacement.
+        rotate: False returns the identity rotation.
+
+    Returns:
+        (origin [..., 2] = p^{H-1}, R [..., 2, 2] with ``R @ heading`` along +x; ``x_local = R (x - o)``).
+    """
+    origin = hist[..., -1, :]
+    if not rotate:
+        eye = torch.eye(2, dtype=hist.dtype, device=hist.device)
+        return origin, eye.expand(*origin.shape[:-1], 2, 2)
+    last = hist[..., -1, :] - hist[..., -2, :]
+    whole = hist[..., -1, :] - hist[..., 0, :]
+    d = torch.where((last.norm(dim=-1, keepdim=True) >= min_step), last, whole)  # [..., 2]
+    n = d.norm(dim=-1, keepdim=True)
+    still = n < 1e-6
+    u = torch.where(still, torch.tensor([1.0, 0.0], dtype=hist.dtype, device=hist.device), d / n.clamp(min=1e-6))
+    c, s = u[..., 0], u[..., 1]
+    R = torch.stack([torch.stack([c, s], -1), torch.stack([-s, c], -1)], -2)  # [..., 2, 2] rows: u, u_perp
+    return origin, R
+
+
+def _to_local(x: Tensor, origin: Tensor, R: Tensor, L: float) -> Tensor:
+    """x [..., P, 2] px -> R (x - o) / L (origin [..., 2], R [..., 2, 2])."""
+    return torch.einsum("...ij,...pj->...pi", R, x - origin.unsqueeze(-2)) / L
+
+
+def _to_px(y: Tensor, origin: Tensor, R: Tensor, L: float) -> Tensor:
+    """y [..., 2] normalised -> o + L R^T y px (origin, R broadcast against y's leading dims)."""
+    return origin + L * torch.einsum("...ji,...j->...i", R, y)
+
+
+class GoalSampler(nn.Module):
+    """Endpoint CVAE (module docstring); ``model`` / ``guide`` take a :class:`GoalBatch`."""
+
+    def __init__(self, cfg: GoalSamplerConfig = GoalSamplerConfig()):
+        super().__init__()
+        self.cfg = cfg
+        self.hist_enc = mlp((2 * (H_OBS - 1), *cfg.hist_hidden, cfg.feat_dim))
+        self.post_enc = mlp((2 + cfg.feat_dim, *cfg.enc_hidden, 2 * cfg.z_dim))
+        h0 = cfg.dec_hidden[0]
+        # D(z, c) = MLP(ReLU(W_z z + W_c c)): the c-part of the first layer is computed once per agent,
+        # not once per candidate (1000 candidates per agent at test time).
+        self.dec_z = nn.Linear(cfg.z_dim, h0)
+        self.dec_c = nn.Linear(cfg.feat_dim, h0, bias=False)
+        self.dec = mlp(tuple(cfg.dec_hidden) + (2,))
+        log_s = torch.tensor(math.log(max(cfg.sigma_goal_px - cfg.sigma_min_px, 1e-3)))
+        if cfg.learn_sigma:
+            self.log_sigma_excess = nn.Parameter(log_s)
+        else:
+            self.register_buffer("log_sigma_excess", log_s)
+
+    # ------------------------------------------------------------------------------- networks
+    @property
+    def sigma_goal(self) -> Tensor:
+        """Likelihood scale of ``goal``, px (0-d)."""
+        return self.cfg.sigma_min_px + self.log_sigma_excess.exp()
+
+    def encode(self, hist: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """History code and frame.
+
+        Args:
+            hist: [..., H, 2] px.
+
+        Returns:
+            (c [..., feat_dim], origin [..., 2] px, R [..., 2, 2]).
+        """
+        cfg = self.cfg
+        origin, R = heading_frame(hist, cfg.min_heading_px, cfg.rotate)
+        local = _to_local(hist[..., :-1, :], origin, R, cfg.length_scale_px)  # [..., H-1, 2]
+        return self.hist_enc(local.flatten(-2)), origin, R
+
+    def decode(self, z: Tensor, c: Tensor, c_proj: Tensor | None = None) -> Tensor:
+        """Normalised endpoint D(z, c): z [..., Z], c [..., feat] (broadcast) -> [..., 2]."""
+        cp = self.dec_c(c) if c_proj is None else c_proj
+        return self.dec(torch.relu(self.dec_z(z) + cp))
+
+    def posterior(self, goal: Tensor, c: Tensor, origin: Tensor, R: Tensor) -> tuple[Tensor, Tensor]:
+        """q(z | p^T, h): goal [..., 2] px -> (loc [..., Z], scale [..., Z])."""
+        g = _to_local(goal.unsqueeze(-2), origin, R, self.cfg.length_scale_px).squeeze(-2)  # [..., 2]
+        out = self.post_enc(torch.cat([g, c], -1))
+        loc, log_scale = out.chunk(2, -1)
+        return loc, torch.nn.functional.softplus(log_scale) + 1e-4
+
+    # ------------------------------------------------------------------------------- Pyro
+    @staticmethod
+    def _batch(hist, valid, goal, num_windows) -> GoalBatch:
+        return hist if isinstance(hist, GoalBatch) else GoalBatch(hist, valid, goal, num_windows)
+
+    def _plates(self, b: GoalBatch):
+        W, A = b.valid.shape
+        dev = b.hist.device
+        return (pyro.plate(S.WINDOWS_PLATE, b.num_windows or W, subsample=torch.arange(W, device=dev),
+                           dim=S.WINDOWS_DIM),
+                pyro.plate(S.AGENTS_PLATE, A, dim=S.AGENTS_DIM))
+
+    def model(self, hist, valid=None, goal=None, num_windows=None) -> Tensor:
+        """Generative model (module docstring); observes ``goal`` where given.
+
+        Args:
+            hist: float32 [W, A, H, 2] px, or a :class:`GoalBatch` (then the other arguments are ignored).
+            valid: bool [W, A] agents in the likelihood.
+            goal: float32 [W, A, 2] px true endpoints, or None (sampled).
+            num_windows: windows in the full data set (plate scale), default W.
+
+        Returns:
+            float32 [W, A, 2] px the goal (observed or sampled).
+        """
+        b = self._batch(hist, valid, goal, num_windows)
+        pyro.module("goal_sampler", self)
+        W, A = b.valid.shape
+        c, origin, R = self.encode(b.hist)  # [W, A, feat], [W, A, 2], [W, A, 2, 2]
+        m = b.valid[..., None]  # [W, A, 1]
+        zd = self.cfg.z_dim
+        pw, pa = self._plates(b)
+        with pw, pa:
+            zeros = c.new_zeros(zd)
+            z = pyro.sample(GOAL_Z, dist.Normal(zeros, torch.ones_like(zeros)).expand([W, A, 1, zd])
+                            .to_event(1).mask(m))  # [W, A, 1, Z]
+            loc = _to_px(self.decode(z.squeeze(-2), c), origin, R, self.cfg.length_scale_px)  # [W, A, 2]
+            obs = None if b.goal is None else b.goal.unsqueeze(-2)  # [W, A, 1, 2]
+            g = pyro.sample(S.GOAL, dist.Normal(loc.unsqueeze(-2), self.sigma_goal).to_event(1).mask(m),
+                            obs=obs)
+        return g.squeeze(-2)
+
+    def guide(self, hist, valid=None, goal=None, num_windows=None) -> None:
+        """Amortised q(goal_z | p^T, h); the prior N(0, I) when ``goal`` is None (same arguments as ``model``)."""
+        b = self._batch(hist, valid, goal, num_windows)
+        pyro.module("goal_sampler", self)
+        W, A = b.valid.shape
+        c, origin, R = self.encode(b.hist)
+        m = b.valid[..., None]
+        pw, pa = self._plates(b)
+        with pw, pa:
+            if b.goal is None:
+                zeros = c.new_zeros(self.cfg.z_dim)
+                d = dist.Normal(zeros, torch.ones_like(zeros)).expand([W, A, 1, self.cfg.z_dim])
+            else:
+                loc, scale = self.posterior(b.goal, c, origin, R)  # [W, A, Z]
+                d = dist.Normal(loc.unsqueeze(-2), scale.unsqueeze(-2))
+            pyro.sample(GOAL_Z, d.to_event(1).mask(m))
+
+    # ------------------------------------------------------------------------------- prediction
+    @torch.no_grad()
+    def sample(self, hist: Tensor, valid: Tensor, num_samples: int, num_candidates: int | None = None,
+               cluster: bool | None = None, generator: torch.Generator | None = None,
+               latent_scale: float | None = None) -> Tensor:
+        """K goals per agent from the history alone.
+
+        With ``cluster`` (default ``cfg.cluster``) and ``num_candidates > num_samples``: draws
+        ``num_candidates`` decoder means per agent and returns ``num_samples`` k-means centres (k-means++
+        initialisation, ``cfg.kmeans_iters`` Lloyd iterations, batched over agents). Otherwise the
+        ``num_samples`` raw draws. Only ``valid`` agents are computed; the others get their last observed
+        position (finite padding).
+
+        Args:
+            hist: float32 [W, A, H, 2] px (fill unannotated frames first, e.g. ``models.bnsp.fill_history``).
+            valid: bool [W, A] agents to sample for (``rolled`` at prediction time).
+            num_samples: K.
+            num_candidates: candidates before k-means (default ``cfg.num_candidates``).
+            cluster: reduce with k-means (default ``cfg.cluster``).
+            generator: torch.Generator for z and the k-means++ draws (same generator state -> same output).
+            latent_scale: z ~ N(0, latent_scale^2 I) (default ``cfg.latent_scale``).
+
+        Returns:
+            float32 [K, W, A, 2] px.
+        """
+        cfg = self.cfg
+        K = int(num_samples)
+        cluster = cfg.cluster if cluster is None else cluster
+        N = cfg.num_candidates if num_candidates is None else int(num_candidates)
+        scale = cfg.latent_scale if latent_scale is None else latent_scale
+        if not cluster or N <= K:
+            cluster, N = False, K
+        W, A = valid.shape
+        out = hist[:, :, -1].unsqueeze(0).expand(K, W, A, 2).clone()  # [K, W, A, 2]
+        vw, va = valid.nonzero(as_tuple=True)  # [B] each
+        B = vw.numel()
+        if B == 0:
+            return out
+        width = max(cfg.dec_hidden)
+        chunk = max(1, _SAMPLE_CHUNK_ELEMS // (N * max(width, 2 * K)))
+        res = []
+        for s in range(0, B, chunk):  # blocks of agents bound memory; each block is vectorised
+            h = hist[vw[s:s + chunk], va[s:s + chunk]]  # [b, H, 2]
+            c, origin, R = self.encode(h)
+            z = torch.randn(N, h.shape[0], cfg.z_dim, generator=generator, device=h.device) * scale  # [N, b, Z]
+            y = self.decode(z, c, self.dec_c(c))  # [N, b, 2]
+            g = _to_px(y, origin, R, cfg.length_scale_px).transpose(0, 1)  # [b, N, 2]
+            if cluster:
+                g = kmeans(g, K, cfg.kmeans_iters, generator)  # [b, K, 2]
+            res.append(g)
+        out[:, vw, va] = torch.cat(res).transpose(0, 1).to(out.dtype)  # [K, B, 2]
+        return out
+
+    # ------------------------------------------------------------------------------- training
+    def train_only(self, *groups: str) -> None:
+        """``fit``'s ``set_groups``: group ``"goal_sampler"`` trains everything, any other freezes all."""
+        for p in self.parameters():
+            p.requires_grad_("goal_sampler" in groups)
+
+
+def kmeans(x: Tensor, k: int, iters: int, generator: torch.Generator | None = None) -> Tensor:
+    """Batched k-means (k-means++ initialisation, then Lloyd iterations), no loop over the batch.
+
+    Args:
+        x: [B, N, 2] points (any last dim D works).
+        k: clusters (k <= N).
+        iters: Lloyd iterations; an empty cluster keeps its previous centre.
+        generator: drives the k-means++ draws (deterministic given its state).
+
+    Returns:
+        [B, k, D] centres.
+    """
+    B, N, D = x.shape
+    idx = torch.randint(N, (B,), generator=generator, device=x.device)
+    centres = [x[torch.arange(B, device=x.device), idx]]  # k of [B, D]
+    d2 = (x - centres[0][:, None]).pow(2).sum(-1)  # [B, N] squared distance to the nearest centre
+    for _ in range(1, k):  # k-means++: each next centre with probability ~ d2 (loop over k, not agents)
+        w = d2 + 1e-12  # all-equal candidates still give a valid distribution
+        idx = torch.multinomial(w, 1, generator=generator).squeeze(-1)  # [B]
+        c = x[torch.arange(B, device=x.device), idx]
+        centres.append(c)
+        d2 = torch.minimum(d2, (x - c[:, None]).pow(2).sum(-1))
+    C = torch.stack(centres, 1)  # [B, k, D]
+    for _ in range(iters):
+        assign = torch.cdist(x, C).argmin(-1)  # [B, N]
+        count = x.new_zeros(B, k).scatter_add_(1, assign, x.new_ones(B, N))  # [B, k]
+        total = x.new_zeros(B, k, D).scatter_add_(1, assign[..., None].expand(B, N, D), x)  # [B, k, D]
+        C = torch.where(count[..., None] > 0, total / count.clamp(min=1)[..., None], C)
+    return C
+
+
+# ----------------------------------------------------------------------------------- data and training
+def goal_batches(windows: SceneWindows) -> tuple[Tensor, Tensor, Tensor]:
+    """Training data of the goal sampler.
+
+    Returns:
+        (hist float32 [W, A, H, 2] px, valid bool [W, A] = scored, goal float32 [W, A, 2] px = p^{T-1}).
+    """
+    return windows.pos[:, :, :H_OBS], windows.scored, windows.pos[:, :, -1]
+
+
+def observed_history(windows: SceneWindows) -> tuple[Tensor, Tensor]:
+    """Prediction input: (hist [W, A, H, 2] px with gaps filled, rolled bool [W, A]); reads no future."""
+    from models.bnsp import fill_history
+
+    return fill_history(windows.pos[:, :, :H_OBS], windows.mask[:, :, :H_OBS]), windows.rolled
+
+
+@torch.no_grad()
+def endpoint_fde(sampler: GoalSampler, windows: SceneWindows, num_samples: int = 20,
+                 num_candidates: int | None = None, generator: torch.Generator | None = None) -> dict:
+    """Best-of-K and sample-mean endpoint error of the scored agents, world units (m for ETH/UCY).
+
+    Returns:
+        dict ``fde`` (mean over agents of min over K), ``fde_mean`` (mean over K), ``num_agents``.
+    """
+    from bnsp_pyro.predictions import model_to_world
+
+    hist, valid, _ = goal_batches(windows)
+    px = sampler.sample(hist, valid, num_samples, num_candidates=num_candidates, generator=generator)  # [K, W, A, 2]
+    world = model_to_world(windows, px, window_dim=1)  # [K, W, A, 2]
+    gt = windows.world[:, :, -1].to(world.device)  # [W, A, 2]
+    d = (world - gt).norm(dim=-1)[:, windows.scored.cpu()]  # [K, N]
+    return {"fde": float(d.min(0).values.mean()), "fde_mean": float(d.mean(0).mean()), "num_agents": int(d.shape[1])}
+
+
+def _pack_agents(hist: Tensor, valid: Tensor, goal: Tensor, per_row: int) -> GoalBatch:
+    """The valid agents, packed ``per_row`` to a pseudo-window (agents are independent in this model,
+    so the ELBO is unchanged and no compute goes to padding): hist [R, per_row, H, 2] etc."""
+    h, g = hist[valid], goal[valid]  # [N, H, 2], [N, 2]
+    n = h.shape[0]
+    rows = -(-n // per_row)
+    pad = rows * per_row - n
+    v = torch.cat([torch.ones(n, dtype=torch.bool), torch.zeros(pad, dtype=torch.bool)])
+    h = torch.cat([h, h[:1].expand(pad, *h.shape[1:])])
+    g = torch.cat([g, g[:1].expand(pad, 2)])
+    return GoalBatch(h.reshape(rows, per_row, *h.shape[1:]), v.reshape(rows, per_row),
+                     g.reshape(rows, per_row, 2), rows)
+
+
+def train_goal_sampler(train: SceneWindows, val: SceneWindows, cfg: GoalSamplerConfig = GoalSamplerConfig(),
+                       steps: int = 3000, batch_size: int = 512, lr: float = 1e-3, ckpt=None, seed: int = 0,
+                       log: Callable = print, progress: bool = True, eval_every: int = 250, patience: int = 6,
+                       val_agents: int = 2000, val_candidates: int = 200, checkpoint_every: int = 250,
+                       time_limit_s: float | None = None):
+    """Phase 0: fit the goal sampler with ``inference.fit.fit`` (PhaseSpec ``"phase0"``).
+
+    Training batches are ``batch_size`` scored agents (packed 16 to a pseudo-window); validation is the
+    best-of-20 endpoint FDE in world units on (a fixed subset of ``val_agents`` scored agents of) ``val``,
+    with ``val_candidates`` candidates reduced by k-means; early stopping on it.
+
+    Args:
+        ckpt: an ``inference.fit.Checkpoint`` holding this sampler (resume); None -> a temporary one.
+        time_limit_s: stop after this many seconds of training (wall clock), keeping the best so far.
+
+    Returns:
+        (the sampler with its best validation parameters, the phase state dict of ``fit``).
+    """
+    import tempfile
+    from pathlib import Path
+
+    from inference.fit import Checkpoint, PhaseSpec, fit
+
+    pyro.set_rng_seed(seed)
+    sampler = GoalSampler(cfg) if ckpt is None else ckpt.module
+    tmp = None
+    if ckpt is None:
+        tmp = tempfile.TemporaryDirectory()
+        ckpt = Checkpoint(Path(tmp.name) / "goal_sampler.pt", sampler)
+    per_row = 16
+    data = _pack_agents(*goal_batches(train), per_row)
+    rows = data.valid.shape[0]
+    rows_per_batch = max(1, batch_size // per_row)
+    per_epoch = max(rows // rows_per_batch, 1)
+
+    def batches(step: int) -> GoalBatch:
+        epoch, k = divmod(step, per_epoch)
+        perm = torch.randperm(rows, generator=torch.Generator().manual_seed(seed * 100003 + epoch))
+        i = perm[k * rows_per_batch:(k + 1) * rows_per_batch]
+        return GoalBatch(data.hist[i], data.valid[i], data.goal[i], rows)
+
+    # A fixed validation subset: windows drawn once, until they hold about val_agents scored agents.
+    g = torch.Generator().manual_seed(seed)
+    order = torch.randperm(len(val), generator=g)
+    cum = val.scored[order].sum(1).cumsum(0)
+    nsel = int((cum < val_agents).sum()) + 1
+    val_sub = val.index(order[:nsel].sort().values)
+    t_start = time.time()
+
+    def validate() -> dict:
+        m = endpoint_fde(sampler, val_sub, 20, num_candidates=val_candidates,
+                         generator=torch.Generator().manual_seed(seed))
+        out = {"score": m["fde"], "val_fde20": m["fde"], "val_fde_mean": m["fde_mean"],
+               "sigma_goal_px": float(sampler.sigma_goal)}
+        log(f"[phase0] val best-of-20 endpoint FDE {m['fde']:.4f} (mean {m['fde_mean']:.3f}), "
+            f"sigma_goal {float(sampler.sigma_goal):.1f} px, {time.time() - t_start:.0f} s")
+        if time_limit_s is not None and time.time() - t_start > time_limit_s:
+            spec.num_steps = 0  # fit's loop stops after this evaluation
+        return out
+
+    spec = PhaseSpec("phase0", sampler.model, sampler.guide, [("goal_sampler",)], lr, batches, validate, steps,
+                     eval_every=eval_every, checkpoint_every=checkpoint_every, patience=patience)
+    st = fit(sampler, spec, ckpt, sampler.train_only, log=log, progress=progress)
+    sampler.train_only()
+    if tmp is not None:
+        tmp.cleanup()
+    return sampler, st

@@ -1,0 +1,363 @@
+"""Pyro model/guide pairs (models.bnsp, models.residual) and the checkpoint of inference.fit.
+
+Tiny batches (3 synthetic windows) with the default, paper-sized networks. Torch runs single-threaded
+here: on a busy 2-core machine intra-op threading makes the LSTM cells ~100x slower.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import pyro
+import pytest
+import torch
+from pyro import poutine
+from pyro.infer import SVI, Trace_ELBO
+
+from bnsp_pyro import physics
+from bnsp_pyro.data.synthetic import TRUE_PARAMETERS, simulate_record, split_config, synthetic_split
+from bnsp_pyro.obstacles import grid_for_scenes
+from inference.fit import Checkpoint, save_atomic
+from models import sites as S
+from models.bnsp import BNSP, RolloutBatch, rollout_batch, sample_posterior_predictive, true_goals
+from models.residual import residual_guide, residual_model, teacher_forced
+
+F = 12
+Z_DIM = 16
+STEPS = range(1, F + 1)
+LATENTS = {S.K_ENV, *(S.step_site(S.K_GOAL, t) for t in STEPS), *(S.step_site(S.K_COL, t) for t in STEPS)}
+Z_SITES = {S.step_site(S.Z_RESIDUAL, t) for t in STEPS}
+PLATES = {S.WINDOWS_PLATE, S.AGENTS_PLATE, S.NEIGHBOURS_PLATE}
+pytestmark = pytest.mark.filterwarnings("ignore:.*requires_grad=False")
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def train_split():
+    win = synthetic_split("train")
+    return win, grid_for_scenes(win.scenes)
+
+
+@pytest.fixture(scope="module")
+def windows(train_split):
+    """3 training windows of different agent counts (so the batch has padding agents)."""
+    win, grid = train_split
+    counts = win.rolled.sum(1)
+    big = int(torch.argmax(counts[:40]))
+    small = [i for i in range(40) if 2 <= counts[i] < counts[big]][:2]
+    sub = win.index(torch.tensor([big, *small]))
+    assert (~sub.rolled).any()
+    return sub, grid, len(win)
+
+
+def _batch(windows, **kw) -> RolloutBatch:
+    win, grid, n = windows
+    return rollout_batch(win, grid, num_windows=n, **kw)
+
+
+def _sample_sites(tr) -> dict:
+    return {name: site for name, site in tr.nodes.items()
+            if site["type"] == "sample" and name not in PLATES}
+
+
+def _params(model: BNSP) -> dict:
+    return {n: p.detach().clone() for n, p in model.named_parameters()}
+
+
+def _changed(before: dict, model: BNSP) -> set:
+    return {n for n, p in model.named_parameters() if not torch.equal(before[n], p.detach())}
+
+
+# ---------------------------------------------------------------------------------------- traces
+@pytest.mark.parametrize("residual", [False, True])
+def test_model_and_guide_trace_the_same_latents_with_documented_shapes(windows, residual):
+    pyro.set_rng_seed(0)
+    m = BNSP()
+    rb = _batch(windows)
+    W, A = rb.valid.shape
+    N = physics.num_neighbour_slots(A, m.cfg.physics)
+    guide_tr = poutine.trace(m.guide).get_trace(rb, residual=residual)
+    model_tr = poutine.trace(poutine.replay(m.model, trace=guide_tr)).get_trace(rb, residual=residual)
+    g, mo = _sample_sites(guide_tr), _sample_sites(model_tr)
+
+    assert set(g) == LATENTS  # the guide never samples z (phase 2 has its own guide) or pos
+    latent_model = {n for n, s in mo.items() if not s["is_observed"]}
+    assert latent_model == LATENTS | (Z_SITES if residual else set())
+    for name in LATENTS:  # replay: the model's latents are the guide's draws
+        assert torch.equal(mo[name]["value"], g[name]["value"])
+
+    def shape(site):
+        return tuple(site["fn"].batch_shape), tuple(site["fn"].event_shape)
+
+    for tr in (g, mo):
+        assert shape(tr[S.K_ENV]) == ((), ())
+        for t in STEPS:
+            assert shape(tr[S.step_site(S.K_GOAL, t)]) == ((W, A, 1), ())
+            assert shape(tr[S.step_site(S.K_COL, t)]) == ((W, A, N), ())
+            plates = {f.name for f in tr[S.step_site(S.K_COL, t)]["cond_indep_stack"]}
+            assert plates == PLATES
+    for t in STEPS:
+        pos = mo[S.step_site(S.POS, t)]
+        assert pos["is_observed"] and shape(pos) == ((W, A, 1), (2,))
+        if residual:
+            assert shape(mo[S.step_site(S.Z_RESIDUAL, t)]) == ((W, A, 1), (Z_DIM,))
+    # the windows plate is subsampled: local terms are scaled by N / B
+    assert model_tr.nodes[S.WINDOWS_PLATE]["value"].numel() == W
+    assert model_tr.nodes[S.step_site(S.POS, 1)]["scale"] == pytest.approx(windows[2] / W)
+    assert model_tr.nodes[S.K_ENV]["scale"] == 1.0  # global
+    assert math.isfinite(float(model_tr.log_prob_sum().detach() - guide_tr.log_prob_sum().detach()))
+
+
+# ---------------------------------------------------------------------------------------- phase 1
+def _group_names(model: BNSP, group: str) -> set:
+    ids = {id(p) for p in model.parameter_groups()[group]}
+    return {n for n, p in model.named_parameters() if id(p) in ids}
+
+
+def test_parameter_groups_partition_the_module():
+    m = BNSP()
+    groups = {g: _group_names(m, g) for g in ("goal", "collision_env", "cvae")}
+    names = {n for n, _ in m.named_parameters()}
+    assert set().union(*groups.values()) == names
+    assert sum(map(len, groups.values())) == len(names)
+    assert groups["goal"] == {n for n in names if n.startswith("goal_net.")}
+    assert {n for n in names if n.startswith("col_net.")} < groups["collision_env"]
+    assert {"log_sigma_env", "log_sigma_obs"} < groups["collision_env"]
+    assert {n for n in names if n.startswith("cvae.")} < groups["cvae"]
+
+
+@pytest.mark.parametrize("group", ["goal", "collision_env"])
+def test_phase1_svi_steps_train_only_the_chosen_group(windows, group):
+    pyro.set_rng_seed(1)
+    pyro.clear_param_store()
+    m = BNSP()
+    rb = _batch(windows)
+    before = _params(m)
+    mu_env = float(m.mu_env)
+    m.train_only(group)
+    svi = SVI(m.model, m.guide, pyro.optim.ClippedAdam({"lr": 1e-3}), loss=Trace_ELBO())
+    losses = [svi.step(rb) for _ in range(2)]
+    assert all(math.isfinite(x) for x in losses)
+    changed = _changed(before, m)
+    owned = _group_names(m, group)
+    assert changed, f"train_only({group!r}) changed no parameter"
+    assert changed <= owned, sorted(changed - owned)
+    if group == "collision_env":
+        assert float(m.mu_env) != mu_env and "log_sigma_obs" in changed
+        assert any(n.startswith("col_net.") for n in changed)
+    else:
+        assert float(m.mu_env) == mu_env
+
+
+# ---------------------------------------------------------------------------------------- phase 2
+def test_phase2_leaves_every_phase1_parameter_bit_identical(windows):
+    pyro.set_rng_seed(2)
+    pyro.clear_param_store()
+    m = BNSP()
+    win, grid, _ = windows
+    data = teacher_forced(m, win, grid)
+    W, A, _ = data.mask.shape
+    assert data.p_bar.shape == (W, A, F, 2) and data.recent.shape == (W, A, F, m.cfg.residual_history + 1, 2)
+    assert torch.isfinite(data.residual).all() and not data.residual[~data.mask].any()
+    before = _params(m)
+    m.train_only("cvae")
+    svi = SVI(lambda d: residual_model(m, d), lambda d: residual_guide(m, d),
+              pyro.optim.ClippedAdam({"lr": 1e-3}), loss=Trace_ELBO())
+    losses = [svi.step(data) for _ in range(3)]
+    assert all(math.isfinite(x) for x in losses)
+    changed = _changed(before, m)
+    cvae = {n for n, _ in m.named_parameters() if n.startswith("cvae.") or n == "log_sigma_residual"}
+    assert changed and changed <= cvae
+    assert "log_sigma_residual" in changed
+    for n, p in m.named_parameters():
+        if n not in cvae:
+            assert torch.equal(before[n], p.detach()), n
+
+
+# ---------------------------------------------------------------------------------------- prediction
+def test_guide_never_reads_the_future(windows):
+    win, grid, n = windows
+    goal, _ = true_goals(win)
+    poisoned = win.pos.clone()
+    poisoned[:, :, 8:] = float("nan")
+    win_nan = dataclasses.replace(win, pos=poisoned)
+    clean = rollout_batch(win, grid, goal=goal, num_windows=n)
+    dirty = rollout_batch(win_nan, grid, goal=goal, num_windows=n)
+    assert torch.isnan(dirty.future).any()
+    m = BNSP()
+    traces = []
+    for rb in (clean, dirty):
+        pyro.set_rng_seed(3)
+        traces.append(poutine.trace(m.guide).get_trace(rb))
+    for name in LATENTS:
+        assert torch.equal(traces[0].nodes[name]["value"], traces[1].nodes[name]["value"]), name
+    K = 3
+    pyro.set_rng_seed(4)
+    pred = sample_posterior_predictive(m, dirty.with_goal(goal.expand(K, *goal.shape)), residual=True)
+    assert torch.isfinite(pred).all()
+
+
+@pytest.mark.parametrize("residual", [False, True])
+def test_posterior_predictive_shape_finite_and_zero_padding(windows, residual):
+    win, grid, n = windows
+    goal, _ = true_goals(win)
+    K = 4
+    rb = rollout_batch(win, grid, goal=goal.expand(K, *goal.shape), observe_future=False, num_windows=n)
+    pyro.set_rng_seed(5)
+    pred, tr = sample_posterior_predictive(BNSP(), rb, residual=residual, return_trace=True)
+    W, A = win.rolled.shape
+    assert pred.shape == (K, W, A, F, 2)
+    assert torch.isfinite(pred).all()
+    assert not pred[:, ~win.rolled].any()
+    assert pred[:, win.rolled].abs().sum() > 0
+    assert tuple(tr.nodes[S.step_site(S.K_GOAL, 1)]["value"].shape) == (K, W, A, 1)
+    assert not tr.nodes[S.step_site(S.POS, 1)]["is_observed"]
+    if residual:  # forecasting draws z from the inflated prior sigma_latent = 1.3
+        z = tr.nodes[S.step_site(S.Z_RESIDUAL, 1)]["fn"]
+        assert float(z.base_dist.base_dist.scale.max()) == pytest.approx(1.3)
+
+
+def _pad_agent(rb: RolloutBatch, offset: float = 30.0) -> RolloutBatch:
+    """Append a padding agent (valid False) right next to agent 0 of every window."""
+    def cat(x, extra):
+        return torch.cat([x, extra], 1)
+    return RolloutBatch(
+        hist=cat(rb.hist, rb.hist[:, :1] + offset), valid=cat(rb.valid, torch.zeros_like(rb.valid[:, :1])),
+        goal=cat(rb.goal, rb.goal[:, :1] + offset), goal_steps=cat(rb.goal_steps, rb.goal_steps[:, :1]),
+        scene_idx=rb.scene_idx, grid=rb.grid, future=cat(rb.future, rb.future[:, :1] + offset),
+        future_mask=cat(rb.future_mask, rb.future_mask[:, :1]), num_windows=rb.num_windows)
+
+
+def _pad_values(value: torch.Tensor, name: str, A: int, N: int) -> torch.Tensor:
+    """Pad a site value [W, A, ...] to A + 1 agents (and N neighbour slots for k_col) with garbage."""
+    if value.dim() == 0:
+        return value
+    v = torch.cat([value, torch.full_like(value[:, :1], 1e3)], 1)
+    if name.startswith(S.K_COL) and v.shape[-1] < N:
+        v = torch.cat([v, torch.full((*v.shape[:-1], N - v.shape[-1]), 1e3)], -1)
+    return v
+
+
+def test_masked_dummy_agent_changes_nothing(windows):
+    m = BNSP()
+    rb = _batch(windows)
+    padded = _pad_agent(rb)
+    A = padded.valid.shape[1]
+    N = physics.num_neighbour_slots(A, m.cfg.physics)
+    pyro.set_rng_seed(6)
+    guide_tr = poutine.trace(m.guide).get_trace(rb, residual=True)
+    model_tr = poutine.trace(poutine.replay(m.model, trace=guide_tr)).get_trace(rb, residual=True)
+    values = {n: s["value"] for n, s in _sample_sites(model_tr).items() if not s["is_observed"]}
+    pad_values = {n: _pad_values(v, n, A, N) for n, v in values.items()}
+
+    ref = poutine.condition(m.model, data=values)(rb, residual=True)
+    out = poutine.condition(m.model, data=pad_values)(padded, residual=True)
+    torch.testing.assert_close(out[:, :-1], ref)
+    assert not out[:, -1].any()
+
+    # the guide's distributions of the real agents, given the same draws
+    g_ref = poutine.trace(poutine.condition(m.guide, data=values)).get_trace(rb)
+    g_pad = poutine.trace(poutine.condition(m.guide, data=pad_values)).get_trace(padded)
+    for t in STEPS:
+        for site in (S.step_site(S.K_GOAL, t), S.step_site(S.K_COL, t)):
+            a, b = g_ref.nodes[site]["fn"].base_dist, g_pad.nodes[site]["fn"].base_dist
+            n_ref = a.loc.shape[-1]
+            torch.testing.assert_close(b.loc[:, :-1, :n_ref], a.loc)
+            torch.testing.assert_close(b.scale[:, :-1, :n_ref], a.scale)
+
+
+# ---------------------------------------------------------------------------------------- checkpoint
+def test_checkpoint_round_trip_and_interrupted_save(tmp_path, monkeypatch):
+    path = tmp_path / "run" / "checkpoint.pt"
+    torch.manual_seed(7)
+    a = BNSP()
+    with torch.no_grad():
+        a.log_sigma_env.add_(0.5)
+        a.log_sigma_obs.add_(torch.linspace(0, 1, F))
+    ck = Checkpoint(path, a, extra={"config": {"seed": 7}})
+    ck.save("phase1", {"step": 5, "done": False})
+    saved = {k: v.clone() for k, v in a.state_dict().items()}
+    saved_q_env = (float(a.mu_env), float(a.sigma_env))
+
+    b = BNSP()  # other random init
+    ck_b = Checkpoint(path, b)
+    assert ck_b.phase_state("phase1") == {"step": 5, "done": False}
+    assert ck_b.state["extra"] == {"config": {"seed": 7}}
+    assert saved.keys() == b.state_dict().keys()
+    for k, v in b.state_dict().items():
+        assert torch.equal(v, saved[k]), k
+
+    # an interrupted save (partial temporary file, then a crash) leaves the previous checkpoint intact
+    with torch.no_grad():
+        a.log_sigma_env.add_(1.0)
+
+    def crash(obj, f, *args, **kwargs):
+        with open(f, "wb") as fh:
+            fh.write(b"PK\x03\x04 partial")
+        raise KeyboardInterrupt("killed mid-save")
+
+    monkeypatch.setattr(torch, "save", crash)
+    with pytest.raises(KeyboardInterrupt):
+        ck.save("phase1", {"step": 6, "done": False})
+    with pytest.raises(KeyboardInterrupt):
+        save_atomic({"x": 1}, path)
+    monkeypatch.undo()
+    c = BNSP()
+    assert Checkpoint(path, c).phase_state("phase1")["step"] == 5
+    assert (float(c.mu_env), float(c.sigma_env)) == saved_q_env
+    for k, v in c.state_dict().items():
+        assert torch.equal(v, saved[k]), k
+
+
+# ---------------------------------------------------------------------------------------- recovery
+RECOVERY_STEPS = 80
+
+
+def test_recovery_of_k_env_and_k_goal_on_the_synthetic_crowd(tmp_path, monkeypatch, train_split):
+    """Simulate with known coefficients, fit phase 1 briefly through ``inference.svi.train``, check the
+    truth against the posterior.
+
+    Criteria (issue): the 90% central interval of q(k_env) holds TRUE_PARAMETERS' k_env, and the mean
+    of the guide's k_goal means over scored agents and steps is within 15% of the simulated k_goal mean.
+    Caveat: both already hold at initialisation (mu_env starts at the prior mean 65 = the truth, and the
+    goal network starts at the prior mean 1.1216, 12.5% above the simulated 0.997), so this test guards
+    against training *destroying* the calibration, not (yet) that a short run recovers it.
+    """
+    import inference.svi as svi_mod
+    from inference.config import TrainConfig
+
+    full = svi_mod.load_split
+
+    def small_eval(spec, split):  # the final test evaluation plays no part in recovery: keep it tiny
+        w = full(spec, split)
+        return w if split == "train" else w.index(torch.arange(8))
+
+    monkeypatch.setattr(svi_mod, "load_split", small_eval)
+    cfg = TrainConfig(phase1_steps=RECOVERY_STEPS, phase2_steps=1, batch_size=16, val_windows=8, val_samples=2,
+                      test_samples=2, eval_every=RECOVERY_STEPS, checkpoint_every=RECOVERY_STEPS, patience=100)
+    res = svi_mod.train(cfg, tmp_path / "run", resume=False, progress=False, log=lambda *a: None)
+    assert res["phase1"]["step"] == RECOVERY_STEPS
+
+    model = BNSP(cfg.model)
+    model.load_state_dict(torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)["model"])
+    mu, sd = float(model.mu_env), float(model.sigma_env)
+    z90 = 1.6448536269514722
+    k_env = TRUE_PARAMETERS["k_env"]["value"]
+    assert mu - z90 * sd <= k_env <= mu + z90 * sd, (mu, sd)
+
+    win, grid = train_split
+    sub = win.index(torch.arange(64))
+    pyro.set_rng_seed(8)
+    with torch.no_grad():
+        tr = poutine.trace(model.guide).get_trace(rollout_batch(sub, grid, num_windows=len(win)))
+    locs = torch.stack([tr.nodes[S.step_site(S.K_GOAL, t)]["fn"].base_dist.loc[..., 0] for t in STEPS], -1)
+    learned = float(locs[sub.scored].mean())  # [W, A, F] -> scored agents and steps
+    true_mean = float(simulate_record(split_config("train")).k_goal.mean())
+    assert abs(learned - true_mean) <= 0.15 * true_mean, (learned, true_mean)
