@@ -1,7 +1,13 @@
-"""Forecasting and scoring a trained BNSP on a split (oracle goals until the goal sampler lands)."""
+"""Forecasting and scoring a trained BNSP on a split, from the history alone.
+
+Standard sampling (DESIGN section 6): K goals, one joint trajectory sample per goal. Every agent visible
+at the last observed frame is rolled out jointly, as each other's neighbours (predicted, never their
+true future). ``k_env`` is global, so its K draws are taken once and shared by every chunk of windows.
+"""
 from __future__ import annotations
 
-import numpy as np
+from typing import Callable
+
 import torch
 from tqdm.auto import tqdm
 
@@ -9,37 +15,72 @@ from bnsp_pyro.data.batch import SceneWindows
 from bnsp_pyro.metrics import ade_fde
 from bnsp_pyro.obstacles import ObstacleGrid
 from bnsp_pyro.predictions import from_windows, model_to_world
+from models import sites as S
 from models.bnsp import BNSP, rollout_batch, sample_posterior_predictive, true_goals
+
+
+def oracle_goals(win: SceneWindows, num_samples: int) -> torch.Tensor:
+    """The true endpoint, K times: [K, W, A, 2] px. An ORACLE: label every number it produces."""
+    goal, _ = true_goals(win)
+    return goal.expand(num_samples, *goal.shape)
 
 
 @torch.no_grad()
 def forecast(bnsp: BNSP, windows: SceneWindows, grid: ObstacleGrid, num_samples: int, residual: bool,
-             goals: str = "oracle", chunk: int = 32, device="cpu", progress: bool = False,
-             desc: str = "forecast") -> torch.Tensor:
-    """K joint samples of every rolled-out agent's future, from the history alone.
+             goals: Callable | str = "oracle", chunk: int = 32, device="cpu", progress: bool = False,
+             desc: str = "forecast", record: bool = False, generator: torch.Generator | None = None):
+    """K joint samples of every rolled-out agent's future.
 
     Args:
-        windows: the split (its future is only read for ``goals="oracle"``).
-        goals: ``"oracle"`` (the true endpoint, labelled as an oracle wherever it is printed).
+        windows: the split (its future is read only by ``goals="oracle"``).
+        goals: ``"oracle"`` or ``goals(win_chunk, K) -> [K, w, a, 2]`` px (e.g. a goal sampler).
+        record: also return per-step coefficients and forces of the scored agents (``posterior.nc``).
 
     Returns:
-        float32 [K, W, A, F, 2] world units (CPU).
+        pred float32 [K, W, A, F, 2] world units (CPU); with ``record``, ``(pred, rec)`` where ``rec`` has
+        ``k_goal`` [K, N, F], ``k_col`` [K, N, F, Nn], ``neighbour_id`` [K, N, F, Nn] (-1 = none),
+        ``F_goal``/``F_col``/``F_env`` [K, N, F, 2] px/s^2 and ``k_env`` [K], N = scored agents in
+        window-major order (the order of ``predictions.npz``).
     """
-    if goals != "oracle":
-        raise NotImplementedError("only oracle goals are available until the goal sampler exists")
+    goal_fn = oracle_goals if goals == "oracle" else goals
     grid = grid.to(device)
-    out = []
-    starts = range(0, len(windows), chunk)
-    for s in tqdm(starts, desc=desc, disable=not progress, leave=False):
-        idx = torch.arange(s, min(s + chunk, len(windows)))
-        win = windows.index(idx).to(device)
-        goal, _ = true_goals(win)
-        rb = rollout_batch(win, grid, goal=goal.expand(num_samples, *goal.shape), observe_future=False)
-        px = sample_posterior_predictive(bnsp, rb, residual=residual)  # [K, w, a, F, 2]
+    k_env = torch.distributions.Normal(bnsp.mu_env.detach(), bnsp.sigma_env.detach()).sample((num_samples,))
+    cond = {S.K_ENV: k_env.reshape(num_samples, 1, 1, 1).to(device)}
+    out, recs = [], []
+    nn_max = min(bnsp.cfg.physics.max_neighbours, max(windows.num_agents - 1, 1))
+    for s in tqdm(range(0, len(windows), chunk), desc=desc, disable=not progress, leave=False):
+        win = windows.index(torch.arange(s, min(s + chunk, len(windows)))).to(device)
+        rb = rollout_batch(win, grid, goal=goal_fn(win, num_samples).to(device), observe_future=False)
+        rec = {} if record else None
+        px = sample_posterior_predictive(bnsp, rb, residual=residual, record=rec, condition=cond)  # [K, w, a, F, 2]
         world = model_to_world(win, px, window_dim=1)
         pad = windows.num_agents - world.shape[2]
         out.append(torch.nn.functional.pad(world, (0, 0, 0, 0, 0, pad)))
-    return torch.cat(out, 1)
+        if record:
+            recs.append(_scored_record(win, rec, nn_max))
+    pred = torch.cat(out, 1)
+    if not record:
+        return pred
+    merged = {k: torch.cat([r[k] for r in recs], 1) for k in recs[0]}
+    merged["k_env"] = k_env.cpu()
+    return pred, merged
+
+
+def _scored_record(win: SceneWindows, rec: dict, nn_max: int) -> dict:
+    w_idx, a_idx = win.scored.nonzero(as_tuple=True)
+
+    def pick(key):  # list over steps of [K, w, a, ...] -> [K, n, F, ...]
+        return torch.stack([v[:, w_idx, a_idx] for v in rec[key]], 2).cpu()
+
+    k_col, idx, m = pick("k_col"), pick("neighbour_idx"), pick("neighbour_mask")
+    ids_all = win.agent_id.cpu()[w_idx]  # [n, a]
+    nid = torch.gather(ids_all[None, :, None, :].expand(idx.shape[0], -1, idx.shape[2], -1), -1, idx)
+    nid = torch.where(m, nid, torch.full_like(nid, -1))
+    k_col = torch.where(m, k_col, torch.full_like(k_col, float("nan")))
+    padn = nn_max - k_col.shape[-1]
+    return {"k_goal": pick("k_goal"), "k_col": torch.nn.functional.pad(k_col, (0, padn), value=float("nan")),
+            "neighbour_id": torch.nn.functional.pad(nid, (0, padn), value=-1),
+            "F_goal": pick("F_goal"), "F_col": pick("F_col"), "F_env": pick("F_env")}
 
 
 def score(windows: SceneWindows, pred_world: torch.Tensor) -> dict:

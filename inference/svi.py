@@ -33,7 +33,8 @@ from inference.config import TrainConfig, from_dict, load_config, to_dict
 from inference.fit import Checkpoint, PhaseSpec, fit
 from inference.forecast import forecast, score, straight_line_to_goal
 from models.bnsp import BNSP, rollout_batch
-from models.residual import residual_errors, residual_guide, residual_model, teacher_forced
+from models.residual import (no_residual_nll, residual_errors, residual_guide, residual_model, residual_rms,
+                             teacher_forced)
 
 ORACLE = "oracle goals"
 
@@ -191,7 +192,11 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
     log(f"evaluating on test ({test_w.num_scored} scored agents, K={cfg.test_samples}, {ORACLE}) ...")
     r_test = residuals(test_w, grids["test"])
     res_err = residual_errors(model, r_test)
-    res_elbo = elbo.loss(r_model, r_guide, r_test) / max(int(r_test.mask.sum()), 1)
+    # Negative ELBO per residual (an upper bound on the CVAE's NLL, nats; scale factor N/B is 1 here since
+    # the whole split is one batch) against the no-residual model r ~ N(0, s^2), s fitted on train.
+    r_test.num_windows = r_test.mask.shape[0]
+    res_elbo = float(np.mean([elbo.loss(r_model, r_guide, r_test) for _ in range(4)])) / max(int(r_test.mask.sum()), 1)
+    res_none = no_residual_nll(r_test, residual_rms(r_train))
     pred1 = forecast(model, test_w, grids["test"], cfg.test_samples, residual=False, chunk=cfg.eval_chunk,
                      device=device, progress=progress, desc="test phase 1")
     pred2 = forecast(model, test_w, grids["test"], cfg.test_samples, residual=True, chunk=cfg.eval_chunk,
@@ -208,7 +213,7 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
     result = {
         "run_dir": str(out), "data": cfg.data, "units": unit, "goals": "oracle", "K": cfg.test_samples,
         "test": {"phase1": m1, "phase1+2": m2, "straight_line_to_true_goal": line},
-        "test_residual": {**res_err, "elbo_per_residual": res_elbo},
+        "test_residual": {**res_err, "neg_elbo_per_residual_cvae": res_elbo, "nll_per_residual_no_residual": res_none},
         "phase1": {k: st1[k] for k in ("step", "best_step", "best_score", "history", "elapsed_s")},
         "phase2": {k: st2[k] for k in ("step", "best_step", "best_score", "history", "elapsed_s")},
         "k_env_posterior": {"mean": float(model.mu_env), "sd": float(model.sigma_env)},
@@ -223,7 +228,10 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
                     (f"BNSP phase 1+2, best-of-{cfg.test_samples}", m2)):
         log(f"  {name:38s} {m['ade']:7.3f} {m['fde']:7.3f} {m['ade_mean']:8.3f} {m['fde_mean']:8.3f}")
     log(f"  one-step residual RMSE on test: no residual {res_err['rmse_no_residual_px']:.2f} px, "
-        f"CVAE mean {res_err['rmse_cvae_mean_px']:.2f} px")
+        f"CVAE mean {res_err['rmse_cvae_mean_px']:.2f} px; best of 20 CVAE draws {res_err['mean_best_of_k_error_px']:.2f} px "
+        f"vs {res_err['mean_error_no_residual_px']:.2f} px mean error without residual")
+    log(f"  one-step residual NLL per residual on test: CVAE (negative ELBO) {res_elbo:.3f} nats, "
+        f"no residual N(0, s^2) {res_none:.3f} nats")
     log(f"  q(k_env) = Normal({float(model.mu_env):.2f}, {float(model.sigma_env):.2f})")
     log(f"wrote {out / 'config.json'}, {out / 'checkpoint.pt'}, {out / 'metrics.json'}, "
         f"{out / 'predictions.npz'} ({ORACLE}), {out / 'predictions_phase1.npz'}")

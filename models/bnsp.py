@@ -215,21 +215,27 @@ class BNSP(nn.Module):
         return self.log_sigma_env.exp()
 
     # ----------------------------------------------------------------------------- model / guide
-    def model(self, batch: RolloutBatch, residual: bool = False, latent_scale: float = 1.0):
+    def model(self, batch: RolloutBatch, residual: bool = False, latent_scale: float = 1.0, record: dict | None = None):
         """The generative story above; observes ``pos_t`` where ``batch.future`` is given.
+
+        Args:
+            record: if a dict, each step appends its coefficients and force vectors to lists under
+                ``k_goal`` [..., W, A], ``k_col`` [..., W, A, N], ``k_env`` [...], ``F_goal``/``F_col``/``F_env``
+                [..., W, A, 2] (px/s^2), ``neighbour_idx``/``neighbour_mask`` [..., W, A, N] (diagnostics).
 
         Returns:
             float32 [..., W, A, F, 2] the rolled-out positions (model units).
         """
         pyro.module("bnsp", self)
-        return self._rollout(batch, role="model", residual=residual, latent_scale=latent_scale)
+        return self._rollout(batch, role="model", residual=residual, latent_scale=latent_scale, record=record)
 
-    def guide(self, batch: RolloutBatch, residual: bool = False, latent_scale: float = 1.0):
+    def guide(self, batch: RolloutBatch, residual: bool = False, latent_scale: float = 1.0, record: dict | None = None):
         """Amortised guide of ``k_env``, ``k_goal_t``, ``k_col_t`` (never reads ``batch.future``)."""
         pyro.module("bnsp", self)
         return self._rollout(batch.without_future(), role="guide", residual=residual, latent_scale=latent_scale)
 
-    def _rollout(self, batch: RolloutBatch, role: str, residual: bool, latent_scale: float):
+    def _rollout(self, batch: RolloutBatch, role: str, residual: bool, latent_scale: float,
+                 record: dict | None = None):
         cfg, pc, pr = self.cfg, self.cfg.physics, self.cfg.priors
         is_guide = role == "guide"
         shape = batch.sample_shape
@@ -280,8 +286,15 @@ class BNSP(nn.Module):
                 k_goal = pyro.sample(S.step_site(S.K_GOAL, t), d_goal.mask(agent_mask))
                 with neighbour_plate:
                     k_col = pyro.sample(S.step_site(S.K_COL, t), d_col.mask(nmask & agent_mask))
-                force = (k_goal * gdir + (k_col[..., None] * cdir * nmask[..., None]).sum(-2)
-                         + _k_env_b(k_env) * edir)
+                f_goal = k_goal * gdir
+                f_col = (k_col[..., None] * cdir * nmask[..., None]).sum(-2)
+                f_env = _k_env_b(k_env) * edir
+                force = f_goal + f_col + f_env
+                if record is not None and not is_guide:
+                    for key, val in (("k_goal", k_goal[..., 0]), ("k_col", k_col), ("k_env", k_env),
+                                     ("F_goal", f_goal), ("F_col", f_col), ("F_env", f_env),
+                                     ("neighbour_idx", idx), ("neighbour_mask", nmask & agent_mask)):
+                        record.setdefault(key, []).append(val)
                 p, v, p_bar = physics.step(p, v, force, pc.dt)
                 if residual and not is_guide:
                     # Epistemic residual (paper Fig. cvae): z from the (inflated) prior, decoded with E4.
@@ -308,7 +321,8 @@ class BNSP(nn.Module):
 
 @torch.no_grad()
 def sample_posterior_predictive(bnsp: BNSP, batch: RolloutBatch, residual: bool = True,
-                                latent_scale: float | None = None, return_trace: bool = False):
+                                latent_scale: float | None = None, return_trace: bool = False,
+                                record: dict | None = None, condition: dict | None = None):
     """Joint posterior-predictive draws, vectorised over the leading sample dim of ``batch.goal``.
 
     One draw per goal: ``k ~ q`` (the guide, run on the draw's own rolled-out states), ``z`` from the
@@ -319,6 +333,8 @@ def sample_posterior_predictive(bnsp: BNSP, batch: RolloutBatch, residual: bool 
     Args:
         batch: with ``goal`` [K, W, A, 2] (K draws) and no future.
         latent_scale: z prior scale (default ``cfg.sigma_latent`` = 1.3).
+        record: forwarded to :meth:`BNSP.model` (per-step coefficients and forces).
+        condition: fixed guide values, e.g. ``{"k_env": [K, 1, 1, 1]}`` shared across chunks of windows.
 
     Returns:
         float32 [K, W, A, F, 2] positions (model units), and the model trace if ``return_trace``.
@@ -327,9 +343,11 @@ def sample_posterior_predictive(bnsp: BNSP, batch: RolloutBatch, residual: bool 
 
     scale = bnsp.cfg.sigma_latent if latent_scale is None else latent_scale
     batch = batch.without_future()
-    guide_tr = poutine.trace(bnsp.guide).get_trace(batch, residual=residual, latent_scale=scale)
-    model_tr = poutine.trace(poutine.replay(bnsp.model, trace=guide_tr)).get_trace(
-        batch, residual=residual, latent_scale=scale)
+    guide = poutine.condition(bnsp.guide, data=condition) if condition else bnsp.guide
+    guide_tr = poutine.trace(guide).get_trace(batch, residual=residual, latent_scale=scale)
+    model = poutine.condition(bnsp.model, data=condition) if condition else bnsp.model
+    model_tr = poutine.trace(poutine.replay(model, trace=guide_tr)).get_trace(
+        batch, residual=residual, latent_scale=scale, record=record)
     traj = model_tr.nodes["_RETURN"]["value"]
     return (traj, model_tr) if return_trace else traj
 

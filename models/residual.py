@@ -132,6 +132,20 @@ def residual_guide(bnsp: BNSP, data: ResidualBatch):
 
 
 @torch.no_grad()
+def no_residual_nll(data: ResidualBatch, sigma: float) -> float:
+    """Mean negative log-likelihood per residual (2-D, nats) of the "no residual" model
+    ``r ~ Normal(0, sigma^2 I)``: the baseline that the CVAE's negative ELBO per residual must beat."""
+    r = data.residual[data.mask]  # [R, 2]
+    return float(dist.Normal(0.0, sigma).log_prob(r).sum(-1).neg().mean())
+
+
+@torch.no_grad()
+def residual_rms(data: ResidualBatch) -> float:
+    """Per-coordinate RMS of the residuals (px): the ML scale of the no-residual model."""
+    return float(data.residual[data.mask].pow(2).mean().sqrt())
+
+
+@torch.no_grad()
 def residual_errors(bnsp: BNSP, data: ResidualBatch, num_samples: int = 20, latent_scale: float = 1.0) -> dict:
     """Held-out one-step residual error: RMSE of the residual with no CVAE (predict 0), with the CVAE's
     decoded mean at z = 0, and the best-of-``num_samples`` error with z from the prior (px)."""

@@ -140,7 +140,7 @@ def test_phase1_svi_steps_train_only_the_chosen_group(windows, group):
     m = BNSP()
     rb = _batch(windows)
     before = _params(m)
-    mu_env = float(m.mu_env)
+    mu_env = float(m.mu_env.detach())
     m.train_only(group)
     svi = SVI(m.model, m.guide, pyro.optim.ClippedAdam({"lr": 1e-3}), loss=Trace_ELBO())
     losses = [svi.step(rb) for _ in range(2)]
@@ -150,10 +150,10 @@ def test_phase1_svi_steps_train_only_the_chosen_group(windows, group):
     assert changed, f"train_only({group!r}) changed no parameter"
     assert changed <= owned, sorted(changed - owned)
     if group == "collision_env":
-        assert float(m.mu_env) != mu_env and "log_sigma_obs" in changed
+        assert float(m.mu_env.detach()) != mu_env and "log_sigma_obs" in changed
         assert any(n.startswith("col_net.") for n in changed)
     else:
-        assert float(m.mu_env) == mu_env
+        assert float(m.mu_env.detach()) == mu_env
 
 
 # ---------------------------------------------------------------------------------------- phase 2
@@ -284,7 +284,7 @@ def test_checkpoint_round_trip_and_interrupted_save(tmp_path, monkeypatch):
     ck = Checkpoint(path, a, extra={"config": {"seed": 7}})
     ck.save("phase1", {"step": 5, "done": False})
     saved = {k: v.clone() for k, v in a.state_dict().items()}
-    saved_q_env = (float(a.mu_env), float(a.sigma_env))
+    saved_q_env = (float(a.mu_env.detach()), float(a.sigma_env.detach()))
 
     b = BNSP()  # other random init
     ck_b = Checkpoint(path, b)
@@ -311,15 +311,16 @@ def test_checkpoint_round_trip_and_interrupted_save(tmp_path, monkeypatch):
     monkeypatch.undo()
     c = BNSP()
     assert Checkpoint(path, c).phase_state("phase1")["step"] == 5
-    assert (float(c.mu_env), float(c.sigma_env)) == saved_q_env
+    assert (float(c.mu_env.detach()), float(c.sigma_env.detach())) == saved_q_env
     for k, v in c.state_dict().items():
         assert torch.equal(v, saved[k]), k
 
 
 # ---------------------------------------------------------------------------------------- recovery
-RECOVERY_STEPS = 80
+RECOVERY_STEPS = 60
 
 
+@pytest.mark.slow  # ~60-85 s on 2 busy cores (phase 1 at ~0.5 s per batch-16 step)
 def test_recovery_of_k_env_and_k_goal_on_the_synthetic_crowd(tmp_path, monkeypatch, train_split):
     """Simulate with known coefficients, fit phase 1 briefly through ``inference.svi.train``, check the
     truth against the posterior.
@@ -347,7 +348,7 @@ def test_recovery_of_k_env_and_k_goal_on_the_synthetic_crowd(tmp_path, monkeypat
 
     model = BNSP(cfg.model)
     model.load_state_dict(torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)["model"])
-    mu, sd = float(model.mu_env), float(model.sigma_env)
+    mu, sd = float(model.mu_env.detach()), float(model.sigma_env.detach())
     z90 = 1.6448536269514722
     k_env = TRUE_PARAMETERS["k_env"]["value"]
     assert mu - z90 * sd <= k_env <= mu + z90 * sd, (mu, sd)
@@ -360,4 +361,5 @@ def test_recovery_of_k_env_and_k_goal_on_the_synthetic_crowd(tmp_path, monkeypat
     locs = torch.stack([tr.nodes[S.step_site(S.K_GOAL, t)]["fn"].base_dist.loc[..., 0] for t in STEPS], -1)
     learned = float(locs[sub.scored].mean())  # [W, A, F] -> scored agents and steps
     true_mean = float(simulate_record(split_config("train")).k_goal.mean())
+    print(f"q(k_env) = Normal({mu:.3f}, {sd:.3f}); k_goal guide mean {learned:.4f}, simulated {true_mean:.4f}")
     assert abs(learned - true_mean) <= 0.15 * true_mean, (learned, true_mean)

@@ -1,0 +1,143 @@
+"""``python -m inference.predict --run DIR``: posterior-predictive forecasts of a trained run.
+
+Writes ``DIR/predictions.npz`` (DESIGN section 6, world units, ``meta`` saying goals, neighbours and
+selection) and ``DIR/posterior.nc`` (ArviZ DataTree of the coefficient and force draws; see
+:mod:`inference.posterior`). Neighbours are always the model's own predictions of the other agents.
+
+Goal sources: ``model`` (the run's goal sampler, when the run has one), ``ynet`` (the precomputed Y-net
+goals of the SDD NSP test set, ``--data sdd:nsp``: K = 20), ``oracle`` (the true endpoint; an ORACLE,
+labelled as such everywhere). Selection: ``best-of-k`` (standard sampling: all K samples are written)
+or ``per-step-oracle`` (the paper's "ultra-sampling": at each step the sample nearest the truth; an
+ORACLE, written as K = 1 and labelled).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from bnsp_pyro.data import load_split
+from bnsp_pyro.errors import DataError, cli_errors
+from bnsp_pyro.obstacles import grid_for_scenes
+from bnsp_pyro.predictions import from_windows, save_predictions
+from inference.config import from_dict
+from inference.forecast import forecast, score
+from inference.posterior import build_posterior, save_posterior
+from models.bnsp import BNSP
+
+
+def load_run(run: Path, device="cpu"):
+    """(TrainConfig, BNSP with the run's trained parameters) from a run directory."""
+    run = Path(run)
+    cfg_path, ckpt_path = run / "config.json", run / "checkpoint.pt"
+    for p in (cfg_path, ckpt_path):
+        if not p.exists():
+            raise DataError(f"{p}: missing (is {run} a run directory of python -m inference.svi?)")
+    cfg = from_dict(json.loads(cfg_path.read_text()), str(cfg_path))
+    state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    if "phase2" not in state.get("phases", {}) or not state["phases"]["phase2"].get("done"):
+        print(f"warning: {run} has not finished phase 2; forecasting with its latest parameters")
+    model = BNSP(cfg.model)
+    model.load_state_dict(state["model"])
+    model.train_only()  # everything frozen
+    return cfg, model.to(device).eval()
+
+
+def per_step_oracle(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """At each step, the sample nearest the truth: [N, K, F, 2] -> [N, 1, F, 2]. An ORACLE."""
+    d = np.linalg.norm(pred - gt[:, None], axis=-1)  # [N, K, F]
+    k = d.argmin(1)  # [N, F]
+    return np.take_along_axis(pred, k[:, None, :, None], 1)
+
+
+def parse_args(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m inference.predict", description=__doc__.split("\n")[0])
+    ap.add_argument("--run", required=True, help="run directory written by python -m inference.svi")
+    ap.add_argument("--data", help="data spec (default: the run's)")
+    ap.add_argument("--split", default="test", choices=["val", "test"])
+    ap.add_argument("--num-samples", type=int, default=20, help="K samples per agent (default 20)")
+    ap.add_argument("--goals", default="model", choices=["model", "ynet", "oracle"])
+    ap.add_argument("--selection", default="best-of-k", choices=["best-of-k", "per-step-oracle"])
+    ap.add_argument("--no-residual", action="store_true", help="phase-1 physics only (aleatoric)")
+    ap.add_argument("--no-posterior", action="store_true", help="skip posterior.nc")
+    ap.add_argument("--out", help="output folder (default: the run directory)")
+    ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--chunk", type=int, default=32, help="windows per forward pass")
+    ap.add_argument("--no-progress", action="store_true")
+    return ap.parse_args(argv)
+
+
+@cli_errors
+def main(argv=None) -> dict:
+    args = parse_args(argv)
+    if args.num_samples < 1:
+        raise DataError("--num-samples must be >= 1")
+    if args.device == "cuda" and not torch.cuda.is_available():
+        raise DataError("--device cuda: no CUDA device is available on this machine")
+    run = Path(args.run)
+    cfg, model = load_run(run, args.device)
+    spec = args.data or cfg.data
+    out = Path(args.out) if args.out else run
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(args.seed)
+    t0 = time.time()
+    windows = load_split(spec, args.split)
+    grid = grid_for_scenes(windows.scenes, cfg.model.physics)
+    if args.goals == "model":
+        from inference.goals import goal_source  # the run's goal sampler (phase 0)
+
+        goals = goal_source(run, args.device)
+    elif args.goals == "ynet":
+        if spec != "sdd:nsp" or args.split != "test":
+            raise DataError("--goals ynet exists only for --data sdd:nsp --split test (the NSP SDD test set)")
+        if args.num_samples != 20:
+            raise DataError("--goals ynet provides exactly 20 goals per agent; use --num-samples 20")
+        from bnsp_pyro.data import sdd
+
+        g = torch.as_tensor(sdd.ynet_goals()).permute(1, 0, 2)[:, :, None, :]  # [20, W, 1, 2] px
+
+        def goals(win, k, _g=g, _keys={int(i): n for n, i in enumerate(windows.agent_id[:, 0].tolist())}):
+            rows = torch.as_tensor([_keys[int(i)] for i in win.agent_id[:, 0].tolist()])  # window -> NSP row
+            return _g[:, rows]
+    else:
+        goals = "oracle"
+    oracle = args.goals == "oracle" or args.selection == "per-step-oracle"
+    label = "ORACLE " if oracle else ""
+    print(f"{label}forecasting {spec} {args.split}: {windows.summary()}, K={args.num_samples}, goals={args.goals}, "
+          f"neighbours=predicted, selection={args.selection}")
+    pred, rec = forecast(model, windows, grid, args.num_samples, residual=not args.no_residual, goals=goals,
+                         chunk=args.chunk, device=args.device, progress=not args.no_progress, record=True)
+    arrays = from_windows(windows, pred, layout="KWA")
+    pred_np = arrays["pred"].numpy()
+    if args.selection == "per-step-oracle":
+        pred_np = per_step_oracle(pred_np, arrays["gt"].numpy())
+    meta = {"units": windows.scenes[0].unit, "K": int(pred_np.shape[1]), "goals": args.goals,
+            "neighbours": "predicted", "selection": args.selection, "run_id": run.name, "data": spec,
+            "split": args.split, "residual": not args.no_residual, "samples_drawn": args.num_samples,
+            "collision_radius": float(windows.scenes[0].collision_radius), "seed": args.seed}
+    arrays["pred"] = pred_np
+    npz = save_predictions(out / "predictions.npz", **arrays, meta=meta)
+    m = score(windows, pred) if args.selection == "best-of-k" else None
+    written = [str(npz)]
+    if not args.no_posterior:
+        dt = build_posterior(arrays["pred"] if args.selection == "best-of-k" else from_windows(windows, pred, layout="KWA")["pred"].numpy(),
+                             np.asarray(arrays["obs"]), np.asarray(arrays["gt"]), arrays["scene"], arrays["frame"],
+                             arrays["agent_id"], {k: v.numpy() for k, v in rec.items()}, meta)
+        written.append(str(save_posterior(dt, out / "posterior.nc")))
+    result = {"files": written, "meta": meta, "wall_time_s": time.time() - t0}
+    if m is not None:
+        result["metrics"] = m
+        print(f"{label}best-of-{args.num_samples} ADE {m['ade']:.3f} FDE {m['fde']:.3f} {meta['units']} "
+              f"(sample mean {m['ade_mean']:.3f}/{m['fde_mean']:.3f}) over {m['num_agents']} agents")
+    print("wrote " + ", ".join(written))
+    print(f"score it with: python -m inference.evaluate {npz}")
+    return result
+
+
+if __name__ == "__main__":
+    main()
