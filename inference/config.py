@@ -21,6 +21,8 @@ class TrainConfig:
     data: str = "synthetic"
     seed: int = 0
     device: str = "cpu"
+    threads: int = 1                # torch CPU threads (0 = torch's default). One is the safe default: on a
+                                    # loaded 2-core machine two threads made small LSTM steps 50-100x slower
     batch_size: int = 16            # windows per SVI step
     phase1_steps: int = 250
     phase2_steps: int = 150

@@ -216,7 +216,7 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
         "test_residual": {**res_err, "neg_elbo_per_residual_cvae": res_elbo, "nll_per_residual_no_residual": res_none},
         "phase1": {k: st1[k] for k in ("step", "best_step", "best_score", "history", "elapsed_s")},
         "phase2": {k: st2[k] for k in ("step", "best_step", "best_score", "history", "elapsed_s")},
-        "k_env_posterior": {"mean": float(model.mu_env), "sd": float(model.sigma_env)},
+        "k_env_posterior": {"mean": float(model.mu_env.detach()), "sd": float(model.sigma_env.detach())},
         "sigma_obs_px": model.log_sigma_obs.exp().tolist(),
         "wall_time_s": time.time() - t_start,
     }
@@ -232,7 +232,7 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
         f"vs {res_err['mean_error_no_residual_px']:.2f} px mean error without residual")
     log(f"  one-step residual NLL per residual on test: CVAE (negative ELBO) {res_elbo:.3f} nats, "
         f"no residual N(0, s^2) {res_none:.3f} nats")
-    log(f"  q(k_env) = Normal({float(model.mu_env):.2f}, {float(model.sigma_env):.2f})")
+    log(f"  q(k_env) = Normal({float(model.mu_env.detach()):.2f}, {float(model.sigma_env.detach()):.2f})")
     log(f"wrote {out / 'config.json'}, {out / 'checkpoint.pt'}, {out / 'metrics.json'}, "
         f"{out / 'predictions.npz'} ({ORACLE}), {out / 'predictions_phase1.npz'}")
     return result
@@ -243,7 +243,8 @@ def main(argv=None) -> dict:
     args = parse_args(argv)
     cfg = resolve(args)
     out = run_dir(args, cfg)
-    torch.set_num_threads(max(torch.get_num_threads(), 1))
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
     return train(cfg, out, resume=args.resume, progress=not args.no_progress)
 
 

@@ -22,7 +22,7 @@ site               distribution                batch shape  event   plates
 ``k_env``          Normal(65, 10)              ()           ()      none
 ``k_goal_{t}``     Normal(1.1216, 0.1255)      [W, A, 1]    ()      windows, agents
 ``k_col_{t}``      Normal(50, 10)              [W, A, N]    ()      windows, agents, neighbours
-``z_residual_{t}`` Normal(0, s^2)              [W, A, 1]    [16]    windows, agents
+``z_residual_{t}`` Normal(0, s^2)              [W, A, 1]    [16]    windows, agents (residual=True)
 ``pos_{t}``        Normal(p_t, sigma_obs_t)    [W, A, 1]    [2]     windows, agents
 ``loc_{t}``        Delta(p_t) (deterministic)  [W, A, 1]    [2]     windows, agents
 =================  ==========================  ===========  ======  ==============================
@@ -30,8 +30,9 @@ site               distribution                batch shape  event   plates
 The guide is amortised and conditions only on what is known at prediction time (the current rolled-out
 state and the goal, never the future): ``q(k_goal_t) = Normal(GN(p, v, p_T))``,
 ``q(k_col_t[j]) = Normal(CN(state_i, state_j))``, ``q(k_env) = Normal(mu_env, sigma_env)``. The residual
-latents have their own guide in :mod:`models.residual` (phase 2); when forecasting they are drawn
-from the model's inflated prior. ``sigma_obs_t`` (one per future step) is learned by maximum likelihood:
+latents have their own amortised guide in :mod:`models.residual` (phase 2, where the residual is
+observed); when forecasting, the guide draws them from the model's inflated prior and applies the same
+residual, so guide and model roll out identical states. ``sigma_obs_t`` (one per future step) is learned by maximum likelihood:
 the paper fixes the likelihood scale at 1, which in pixels makes the KL terms vanish against the
 data term; a learned scale keeps the posterior of the coefficients meaningful (see README).
 """
@@ -296,8 +297,10 @@ class BNSP(nn.Module):
                                      ("neighbour_idx", idx), ("neighbour_mask", nmask & agent_mask)):
                         record.setdefault(key, []).append(val)
                 p, v, p_bar = physics.step(p, v, force, pc.dt)
-                if residual and not is_guide:
+                if residual:
                     # Epistemic residual (paper Fig. cvae): z from the (inflated) prior, decoded with E4.
+                    # The guide draws z the same way and applies the same residual, so that its networks
+                    # see the very states (and neighbour slots) the model rolls out; the model replays z.
                     zshape = (*agent_mask.shape, cfg.cvae.z_dim)  # [..., W, A, 1, z]
                     z = pyro.sample(S.step_site(S.Z_RESIDUAL, t),
                                     dist.Normal(torch.zeros(zshape, device=dev), float(latent_scale))

@@ -150,13 +150,13 @@ def residual_errors(bnsp: BNSP, data: ResidualBatch, num_samples: int = 20, late
     """Held-out one-step residual error: RMSE of the residual with no CVAE (predict 0), with the CVAE's
     decoded mean at z = 0, and the best-of-``num_samples`` error with z from the prior (px)."""
     m = data.mask
-    cond = bnsp.cvae.encode_condition(data.recent, data.p_bar)  # [W, A, F, 16]
-    z0 = torch.zeros(*cond.shape[:-1], bnsp.cfg.cvae.z_dim, device=cond.device)
-    r = data.residual
-    none = (r.norm(dim=-1)[m] ** 2).mean().sqrt()
-    mean = ((r - bnsp.cvae.decode(z0, cond)).norm(dim=-1)[m] ** 2).mean().sqrt()
+    cond = bnsp.cvae.encode_condition(data.recent[m], data.p_bar[m])  # [R, 16] real residuals only
+    r = data.residual[m]  # [R, 2]
+    z0 = torch.zeros(r.shape[0], bnsp.cfg.cvae.z_dim, device=cond.device)
+    none = (r.norm(dim=-1) ** 2).mean().sqrt()
+    mean = ((r - bnsp.cvae.decode(z0, cond)).norm(dim=-1) ** 2).mean().sqrt()
     z = torch.randn(num_samples, *z0.shape, device=cond.device) * latent_scale
     dec = bnsp.cvae.decode(z, cond.expand(num_samples, *cond.shape))
-    best = (r - dec).norm(dim=-1).min(0).values[m].mean()
+    best = (r - dec).norm(dim=-1).min(0).values.mean()
     return {"rmse_no_residual_px": float(none), "rmse_cvae_mean_px": float(mean),
-            "mean_best_of_k_error_px": float(best), "mean_error_no_residual_px": float(r.norm(dim=-1)[m].mean())}
+            "mean_best_of_k_error_px": float(best), "mean_error_no_residual_px": float(r.norm(dim=-1).mean())}

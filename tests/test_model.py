@@ -87,10 +87,12 @@ def test_model_and_guide_trace_the_same_latents_with_documented_shapes(windows, 
     model_tr = poutine.trace(poutine.replay(m.model, trace=guide_tr)).get_trace(rb, residual=residual)
     g, mo = _sample_sites(guide_tr), _sample_sites(model_tr)
 
-    assert set(g) == LATENTS  # the guide never samples z (phase 2 has its own guide) or pos
+    # with the residual (forecasting), the guide draws z from the model's prior so that both roll out the
+    # same states; phase 2 trains z's amortised guide separately (models.residual)
+    assert set(g) == LATENTS | (Z_SITES if residual else set())
     latent_model = {n for n, s in mo.items() if not s["is_observed"]}
     assert latent_model == LATENTS | (Z_SITES if residual else set())
-    for name in LATENTS:  # replay: the model's latents are the guide's draws
+    for name in set(g):  # replay: the model's latents are the guide's draws
         assert torch.equal(mo[name]["value"], g[name]["value"])
 
     def shape(site):

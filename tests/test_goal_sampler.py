@@ -1,0 +1,135 @@
+"""Goal sampler (phase 0): site shapes, a short fit, sampling shapes, k-means, no peeking at the future."""
+from __future__ import annotations
+
+import pyro
+import pytest
+import torch
+from pyro import poutine
+from pyro.infer import SVI, Trace_ELBO
+
+from bnsp_pyro.data.batch import H_OBS
+from models import sites as S
+from models.goal_sampler import GOAL_Z, GoalBatch, GoalSampler, GoalSamplerConfig, goal_batches, kmeans
+
+SMALL = GoalSamplerConfig(hist_hidden=(32,), feat_dim=16, enc_hidden=(32,), dec_hidden=(32,), z_dim=4,
+                          num_candidates=200)
+F = 12  # future steps: the goal is p^{H-1} + F v for the constant-velocity toy
+
+
+def toy(W=16, A=4, seed=0):
+    """Constant-velocity agents (px): goal = last observed position + F * last step."""
+    g = torch.Generator().manual_seed(seed)
+    start = torch.rand(W, A, 1, 2, generator=g) * 400
+    step = (torch.rand(W, A, 1, 2, generator=g) - 0.5) * 20
+    pos = start + step * torch.arange(H_OBS + F).view(1, 1, -1, 1)  # [W, A, T, 2]
+    valid = torch.rand(W, A, generator=g) > 0.2
+    valid[:, 0] = True
+    return pos, valid
+
+
+def site_shapes(trace):
+    return {n: (tuple(s["fn"].batch_shape), tuple(s["fn"].event_shape), s["is_observed"])
+            for n, s in trace.nodes.items() if s["type"] == "sample" and n not in (S.WINDOWS_PLATE, S.AGENTS_PLATE)}
+
+
+def test_model_guide_sites_and_shapes():
+    pos, valid = toy(W=3, A=5)
+    gs = GoalSampler(SMALL)
+    batch = GoalBatch(pos[:, :, :H_OBS], valid, pos[:, :, -1], num_windows=30)
+    guide_tr = poutine.trace(gs.guide).get_trace(batch)
+    model_tr = poutine.trace(poutine.replay(gs.model, trace=guide_tr)).get_trace(batch)
+    assert site_shapes(guide_tr) == {GOAL_Z: ((3, 5, 1), (4,), False)}
+    assert site_shapes(model_tr) == {GOAL_Z: ((3, 5, 1), (4,), False), S.GOAL: ((3, 5, 1), (2,), True)}
+    assert model_tr.nodes[S.WINDOWS_PLATE]["fn"].size == 30
+    assert S.GOAL == "goal" and GOAL_Z == "goal_z"
+    # Without a goal the model samples it (prediction mode), same shapes.
+    free = poutine.trace(gs.model).get_trace(pos[:, :, :H_OBS], valid)
+    assert not free.nodes[S.GOAL]["is_observed"] and free.nodes[S.GOAL]["value"].shape == (3, 5, 1, 2)
+
+
+def test_svi_learns_constant_velocity_and_sample_centres_on_it():
+    torch.manual_seed(0)
+    pyro.set_rng_seed(0)
+    pyro.clear_param_store()
+    pos, valid = toy()
+    hist, _, goal = goal_batches(type("W", (), {"pos": pos, "scored": valid})())
+    gs = GoalSampler(GoalSamplerConfig(hist_hidden=(64,), feat_dim=32, enc_hidden=(32,), dec_hidden=(64,),
+                                       z_dim=2, sigma_goal_px=5.0))
+    batch = GoalBatch(hist, valid, goal)
+    svi = SVI(gs.model, gs.guide, pyro.optim.Adam({"lr": 3e-3}), Trace_ELBO())
+    first = sum(svi.evaluate_loss(batch) for _ in range(5)) / 5
+    for _ in range(400):
+        svi.step(batch)
+    last = sum(svi.evaluate_loss(batch) for _ in range(5)) / 5
+    assert last < first
+    g = gs.sample(hist, valid, 20, num_candidates=200, generator=torch.Generator().manual_seed(1))  # [K, W, A, 2]
+    err = (g.mean(0) - goal).norm(dim=-1)[valid]
+    travel = (goal - hist[:, :, -1]).norm(dim=-1)[valid]
+    assert err.mean() < 0.2 * travel.mean(), (err.mean(), travel.mean())
+
+
+def test_sample_shape_finite_and_padding():
+    pos, valid = toy(W=5, A=3)
+    gs = GoalSampler(SMALL)
+    for cluster in (True, False):
+        out = gs.sample(pos[:, :, :H_OBS], valid, 7, cluster=cluster)
+        assert out.shape == (7, 5, 3, 2) and torch.isfinite(out).all()
+    # Agents that are not valid get their last observed position.
+    assert torch.equal(out[:, ~valid], pos[:, :, H_OBS - 1][~valid].expand(7, -1, -1))
+
+
+def test_kmeans_distinct_and_deterministic():
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(6, 300, 2, generator=g) * 10
+    a = kmeans(x, 20, 10, torch.Generator().manual_seed(3))
+    b = kmeans(x, 20, 10, torch.Generator().manual_seed(3))
+    assert a.shape == (6, 20, 2) and torch.equal(a, b)
+    d = torch.cdist(a, a) + torch.eye(20) * 1e9
+    assert (d.min(-1).values > 1e-4).all()  # K distinct centres per batch row
+    gs = GoalSampler(SMALL)
+    pos, valid = toy(W=4, A=3)
+    s1 = gs.sample(pos[:, :, :H_OBS], valid, 20, generator=torch.Generator().manual_seed(5))
+    s2 = gs.sample(pos[:, :, :H_OBS], valid, 20, generator=torch.Generator().manual_seed(5))
+    assert torch.equal(s1, s2)
+    cent = s1.permute(1, 2, 0, 3)[valid]  # [B, K, 2]
+    assert ((torch.cdist(cent, cent) + torch.eye(20) * 1e9).min(-1).values > 1e-6).all()
+
+
+def test_sampler_never_reads_the_future():
+    pos, valid = toy(W=4, A=3)
+    poisoned = pos.clone()
+    poisoned[:, :, H_OBS:] = float("nan")
+    hist, v, _ = goal_batches(type("W", (), {"pos": poisoned, "scored": valid})())
+    gs = GoalSampler(SMALL)
+    out = gs.sample(hist, v, 10, generator=torch.Generator().manual_seed(0))
+    clean = gs.sample(pos[:, :, :H_OBS], valid, 10, generator=torch.Generator().manual_seed(0))
+    assert torch.isfinite(out).all() and torch.equal(out, clean)
+
+
+@pytest.mark.parametrize("rotate", [False, True])
+def test_translation_invariance(rotate):
+    pos, valid = toy(W=3, A=2)
+    gs = GoalSampler(GoalSamplerConfig(**{**SMALL.__dict__, "rotate": rotate}))
+    shift = torch.tensor([123.0, -45.0])
+    a = gs.sample(pos[:, :, :H_OBS], valid, 5, cluster=False, generator=torch.Generator().manual_seed(0))
+    b = gs.sample(pos[:, :, :H_OBS] + shift, valid, 5, cluster=False, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(b[:, valid], a[:, valid] + shift, atol=1e-3, rtol=0)
+
+
+def test_train_goal_sampler_phase0_checkpoint(tmp_path):
+    from bnsp_pyro.data import load_split
+    from inference.fit import Checkpoint
+    from models.goal_sampler import train_goal_sampler
+
+    win = load_split("synthetic", "val")
+    train, val = win.index(slice(0, 40)), win.index(slice(40, 60))
+    ckpt = Checkpoint(tmp_path / "ckpt.pt", GoalSampler(SMALL))
+    kw = dict(steps=6, batch_size=64, lr=1e-3, seed=0, log=lambda *a: None, progress=False, eval_every=3,
+              val_agents=100, val_candidates=50)
+    gs, st = train_goal_sampler(train, val, SMALL, ckpt=ckpt, **kw)
+    assert st["step"] == 6 and st["done"] and float(gs.latent_scale) in SMALL.latent_scales
+    assert (tmp_path / "ckpt.pt").exists() and not any(p.requires_grad for p in gs.parameters())
+    again = Checkpoint(tmp_path / "ckpt.pt", GoalSampler(SMALL))  # resume: the phase is already done
+    assert float(again.module.latent_scale) == float(gs.latent_scale)
+    _, st2 = train_goal_sampler(train, val, SMALL, ckpt=again, **kw)
+    assert st2["best_step"] == st["best_step"]
