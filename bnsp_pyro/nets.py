@@ -153,6 +153,9 @@ class CollisionNetConfig:
     prior_sd: float = K_COL_PRIOR_SD
     log_ratio_min: float = -6.0
     log_ratio_max: float = 2.0
+    # Where the guide's mean starts (px/s^2); None = the prior mean. The prior stays N(50, 10): this only
+    # moves the initialisation (on ETH/UCY a constant k_col of even 5 px/s^2 worsens a goal-only rollout).
+    init_mean: float | None = None
 
 
 class GoalNetwork(nn.Module):
@@ -217,6 +220,9 @@ class CollisionNetwork(nn.Module):
         self.neighbour_enc = mlp((cfg.neighbour_input_dim, *cfg.neighbour_hidden, cfg.feat_dim))
         self.dec = mlp((2 * cfg.feat_dim, *cfg.dec_hidden, 2))
         _zero_last(self.dec)
+        if cfg.init_mean is not None:
+            with torch.no_grad():
+                self.dec[-1].bias[0] = (cfg.init_mean - cfg.prior_mean) / cfg.prior_sd
 
     def init_hidden(self, batch_shape, device=None) -> tuple[Tensor, Tensor]:
         """Zero LSTM state ``(h, c)``, each float32 [*batch_shape, rnn_dim] (batch_shape ends in A)."""

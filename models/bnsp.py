@@ -72,7 +72,8 @@ class BNSPConfig:
     physics: physics.PhysicsConfig = field(default_factory=physics.PhysicsConfig)
     priors: PriorConfig = field(default_factory=PriorConfig)
     goal_net: GoalNetConfig = field(default_factory=GoalNetConfig)
-    col_net: CollisionNetConfig = field(default_factory=CollisionNetConfig)
+    # The collision guide starts at no repulsion (init_mean 0; prior unchanged), see CollisionNetConfig.
+    col_net: CollisionNetConfig = field(default_factory=lambda: CollisionNetConfig(init_mean=0.0))
     cvae: CVAEConfig = field(default_factory=CVAEConfig)
     future_steps: int = F_FUT
     history_steps: int = H_OBS
