@@ -8,6 +8,7 @@ from pathlib import Path
 
 from bnsp_pyro.errors import DataError
 from models.bnsp import BNSPConfig
+from models.goal_sampler import GoalSamplerConfig
 
 
 @dataclass(frozen=True)
@@ -23,6 +24,9 @@ class TrainConfig:
     device: str = "cpu"
     threads: int = 1                # torch CPU threads (0 = torch's default). One is the safe default: on a
                                     # loaded 2-core machine two threads made small LSTM steps 50-100x slower
+    phase0_steps: int = 1500        # goal sampler (phase 0); 0 = none (forecasts then need --goals oracle)
+    phase0_batch_size: int = 512    # scored agents per phase-0 SVI step
+    lr_phase0: float = 1e-3
     batch_size: int = 16            # windows per SVI step
     phase1_steps: int = 250
     phase2_steps: int = 150
@@ -33,10 +37,11 @@ class TrainConfig:
     checkpoint_every: int = 25
     patience: int = 6               # evaluations without validation improvement before stopping
     val_windows: int = 64           # seeded subset of the validation split used for model selection
-    val_samples: int = 5            # K for validation best-of-K ADE (oracle goals until a goal sampler exists)
+    val_samples: int = 5            # K for validation best-of-K ADE (model goals, or oracle goals without phase 0)
     test_samples: int = 20          # K for the final test evaluation (best-of-20)
     eval_chunk: int = 32            # windows per forward pass when evaluating
     model: BNSPConfig = field(default_factory=BNSPConfig)
+    goal: GoalSamplerConfig = field(default_factory=GoalSamplerConfig)
 
 
 def to_dict(cfg) -> dict:

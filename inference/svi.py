@@ -1,13 +1,15 @@
 """``python -m inference.svi``: train BNSP-SFM with SVI (Trace_ELBO) in two phases, then evaluate.
 
-Phase 1 (aleatoric, paper Algorithm 1): the free-running force rollout from the history to the 12
+Phase 0 trains the goal sampler (a conditional latent-variable model of the endpoint given the
+observed history, its own Pyro model/guide pair). Phase 1 (aleatoric, paper Algorithm 1): the free-running force rollout from the history to the 12
 future positions; SVI alternates the Goal Network with the Collision Network + ``mu_env, sigma_env``
 (+ the learned observation scale). Phase 2 (epistemic): the residual CVAE on one-step residuals of
 the frozen phase-1 physics, every phase-1 parameter frozen. Model selection and early stopping use
 the validation split only; the test split is touched once, at the end.
 
-Until the goal sampler exists, every validation and test number uses the true endpoint as the goal
-and is printed as "oracle goals".
+Validation (model selection) and the headline test numbers use the goal sampler's goals ("model
+goals", from the history alone). The test table also shows the same model with the true endpoint as
+its goal, printed as "oracle goals", for analysis only.
 """
 from __future__ import annotations
 
@@ -32,6 +34,8 @@ from bnsp_pyro.predictions import from_windows, save_predictions
 from inference.config import TrainConfig, from_dict, load_config, to_dict
 from inference.fit import Checkpoint, PhaseSpec, fit
 from inference.forecast import forecast, score, straight_line_to_goal
+from inference.goals import GOAL_SAMPLER_FILE, model_goals
+from models.goal_sampler import GoalSampler, train_goal_sampler
 from models.bnsp import BNSP, rollout_batch
 from models.residual import (no_residual_nll, residual_errors, residual_guide, residual_model, residual_rms,
                              teacher_forced)
@@ -44,6 +48,7 @@ def parse_args(argv=None):
     ap.add_argument("--data", help="synthetic (default), eth_ucy:<scene>, sdd, sdd:nsp, or a path")
     ap.add_argument("--out", help="run directory (default runs/<data>-<timestamp>)")
     ap.add_argument("--config", help="JSON file of TrainConfig fields (see inference/config.py)")
+    ap.add_argument("--phase0-steps", type=int, help="goal sampler SVI steps (0 = no goal sampler)")
     ap.add_argument("--phase1-steps", type=int)
     ap.add_argument("--phase2-steps", type=int)
     ap.add_argument("--batch-size", type=int)
@@ -57,7 +62,7 @@ def parse_args(argv=None):
 
 def resolve(args) -> TrainConfig:
     cfg = load_config(args.config)
-    over = {"data": args.data, "phase1_steps": args.phase1_steps, "phase2_steps": args.phase2_steps,
+    over = {"data": args.data, "phase0_steps": args.phase0_steps, "phase1_steps": args.phase1_steps, "phase2_steps": args.phase2_steps,
             "batch_size": args.batch_size, "test_samples": args.num_samples, "device": args.device,
             "seed": args.seed}
     cfg = dataclasses.replace(cfg, **{k: v for k, v in over.items() if v is not None})
@@ -133,14 +138,32 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
     val_sub = val_w.index(val_sel)
     log(f"  model selection on {len(val_sub)} validation windows ({val_sub.num_scored} scored agents)")
 
+    # ---------------- phase 0: goal sampler
+    goal_fn, goals_label = "oracle", ORACLE
+    sampler = None
+    if cfg.phase0_steps > 0:
+        log(f"phase 0: goal sampler, {cfg.phase0_steps} SVI steps, batch {cfg.phase0_batch_size} agents")
+        sampler = GoalSampler(cfg.goal).to(device)
+        ckpt0 = Checkpoint(out / GOAL_SAMPLER_FILE, sampler, extra={"config": to_dict(cfg)})
+        sampler, _ = train_goal_sampler(train_w, val_w, cfg.goal, steps=cfg.phase0_steps,
+                                        batch_size=cfg.phase0_batch_size, lr=cfg.lr_phase0, ckpt=ckpt0,
+                                        seed=cfg.seed, log=log, progress=progress,
+                                        eval_every=max(cfg.phase0_steps // 6, 1),
+                                        checkpoint_every=max(cfg.phase0_steps // 6, 1))
+        goal_fn, goals_label = model_goals(sampler, seed=cfg.seed), "model goals"
+    else:
+        log("no goal sampler (phase0_steps = 0): validation and test use oracle goals")
+
     model = BNSP(cfg.model).to(device)
     ckpt = Checkpoint(ckpt_path, model, extra={"config": to_dict(cfg)})
     fit_kw = dict(eval_every=cfg.eval_every, checkpoint_every=cfg.checkpoint_every, patience=cfg.patience)
 
     # ---------------- phase 1: aleatoric, alternating GN <-> CN + env
+    val_goals = model_goals(sampler, num_candidates=200, seed=cfg.seed) if sampler is not None else "oracle"
+
     def val_phase1():
         pred = forecast(model, val_sub, grids["val"], cfg.val_samples, residual=False, chunk=cfg.eval_chunk,
-                        device=device)
+                        device=device, goals=val_goals)
         m = score(val_sub, pred)
         return {"score": m["ade"], "val_ade": m["ade"], "val_fde": m["fde"]}
 
@@ -148,7 +171,7 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
     p1 = PhaseSpec("phase1", model.model, model.guide, [("goal",), ("collision_env",)], cfg.lr_phase1,
                    _batcher(train_w, grids["train"], cfg, device, build1), val_phase1, cfg.phase1_steps,
                    alternate_every=cfg.alternate_every, **fit_kw)
-    log(f"phase 1 ({ORACLE} for validation): {cfg.phase1_steps} SVI steps, batch {cfg.batch_size} windows")
+    log(f"phase 1 ({goals_label} for validation): {cfg.phase1_steps} SVI steps, batch {cfg.batch_size} windows")
     st1 = fit(model, p1, ckpt, model.train_only, log=log, progress=progress)
 
     # ---------------- phase 2: residual CVAE, phase-1 frozen
@@ -189,30 +212,40 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
     model.train_only()  # freeze all for evaluation
 
     # ---------------- test, once
-    log(f"evaluating on test ({test_w.num_scored} scored agents, K={cfg.test_samples}, {ORACLE}) ...")
+    log(f"evaluating on test ({test_w.num_scored} scored agents, K={cfg.test_samples}, {goals_label}) ...")
     r_test = residuals(test_w, grids["test"])
     res_err = residual_errors(model, r_test)
-    # Negative ELBO per residual (an upper bound on the CVAE's NLL, nats; scale factor N/B is 1 here since
-    # the whole split is one batch) against the no-residual model r ~ N(0, s^2), s fitted on train.
-    r_test.num_windows = r_test.mask.shape[0]
+    # Negative ELBO per residual (an upper bound on the CVAE's NLL, nats; the whole split is one batch,
+    # scale 1) against the no-residual model r ~ N(0, s^2) with s fitted on the training residuals.
     res_elbo = float(np.mean([elbo.loss(r_model, r_guide, r_test) for _ in range(4)])) / max(int(r_test.mask.sum()), 1)
     res_none = no_residual_nll(r_test, residual_rms(r_train))
-    pred1 = forecast(model, test_w, grids["test"], cfg.test_samples, residual=False, chunk=cfg.eval_chunk,
-                     device=device, progress=progress, desc="test phase 1")
-    pred2 = forecast(model, test_w, grids["test"], cfg.test_samples, residual=True, chunk=cfg.eval_chunk,
-                     device=device, progress=progress, desc="test phase 1+2")
+    ev = dict(chunk=cfg.eval_chunk, device=device, progress=progress)
+    pred1 = forecast(model, test_w, grids["test"], cfg.test_samples, residual=False, goals=goal_fn,
+                     desc="test phase 1", **ev)
+    pred2 = forecast(model, test_w, grids["test"], cfg.test_samples, residual=True, goals=goal_fn,
+                     desc="test phase 1+2", **ev)
     m1, m2, line = score(test_w, pred1), score(test_w, pred2), straight_line_to_goal(test_w)
+    rows = {}
+    if sampler is not None:
+        pred_o = forecast(model, test_w, grids["test"], cfg.test_samples, residual=True, goals="oracle",
+                          desc="test oracle goals", **ev)
+        rows["oracle"] = score(test_w, pred_o)
+        gl = _straight_line_with_goals(test_w, goal_fn, cfg.test_samples)
+        rows["goal_line"] = gl
     unit = test_w.scenes[0].unit
+    goals_meta = "model" if sampler is not None else "oracle"
     arrays = from_windows(test_w, pred2, layout="KWA")
-    meta = {"units": unit, "K": cfg.test_samples, "goals": "oracle", "neighbours": "predicted",
+    meta = {"units": unit, "K": cfg.test_samples, "goals": goals_meta, "neighbours": "predicted",
             "selection": "best-of-k", "run_id": out.name, "model": "bnsp (phase 1+2)", "data": cfg.data,
             "split": "test", "dt": 0.4, "collision_radius": float(test_w.scenes[0].collision_radius)}
     save_predictions(out / "predictions.npz", **arrays, meta=meta)
     arrays1 = from_windows(test_w, pred1, layout="KWA")
     save_predictions(out / "predictions_phase1.npz", **arrays1, meta={**meta, "model": "bnsp (phase 1 only)"})
     result = {
-        "run_dir": str(out), "data": cfg.data, "units": unit, "goals": "oracle", "K": cfg.test_samples,
-        "test": {"phase1": m1, "phase1+2": m2, "straight_line_to_true_goal": line},
+        "run_dir": str(out), "data": cfg.data, "units": unit, "goals": goals_meta, "K": cfg.test_samples,
+        "test": {"phase1": m1, "phase1+2": m2, "straight_line_to_true_goal (oracle)": line,
+                 **({"phase1+2 with oracle goals (oracle)": rows["oracle"],
+                     "goal sampler + straight line": rows["goal_line"]} if rows else {})},
         "test_residual": {**res_err, "neg_elbo_per_residual_cvae": res_elbo, "nll_per_residual_no_residual": res_none},
         "phase1": {k: st1[k] for k in ("step", "best_step", "best_score", "history", "elapsed_s")},
         "phase2": {k: st2[k] for k in ("step", "best_step", "best_score", "history", "elapsed_s")},
@@ -222,11 +255,17 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
     }
     (out / "metrics.json").write_text(json.dumps(result, indent=2))
     log("")
-    log(f"test results, {cfg.data}, {test_w.num_scored} agents, {unit}, {ORACLE} (ORACLE: true endpoint as goal)")
-    log(f"  {'model':38s} {'ADE':>7s} {'FDE':>7s} {'ADEmean':>8s} {'FDEmean':>8s}")
-    for name, m in (("straight line to true goal (oracle)", line), (f"BNSP phase 1, best-of-{cfg.test_samples}", m1),
-                    (f"BNSP phase 1+2, best-of-{cfg.test_samples}", m2)):
-        log(f"  {name:38s} {m['ade']:7.3f} {m['fde']:7.3f} {m['ade_mean']:8.3f} {m['fde_mean']:8.3f}")
+    log(f"test results, {cfg.data}, {test_w.num_scored} agents, {unit}, best-of-{cfg.test_samples}, {goals_label}")
+    log(f"  {'model':44s} {'ADE':>7s} {'FDE':>7s} {'ADEmean':>8s} {'FDEmean':>8s}")
+    table = []
+    if rows:
+        table.append(("goal sampler + straight line", rows["goal_line"]))
+    table += [(f"BNSP phase 1 ({goals_label})", m1), (f"BNSP phase 1+2 ({goals_label})", m2)]
+    if rows:
+        table.append(("BNSP phase 1+2, ORACLE goals", rows["oracle"]))
+    table.append(("straight line to the true goal, ORACLE", line))
+    for name, m in table:
+        log(f"  {name:44s} {m['ade']:7.3f} {m['fde']:7.3f} {m['ade_mean']:8.3f} {m['fde_mean']:8.3f}")
     log(f"  one-step residual RMSE on test: no residual {res_err['rmse_no_residual_px']:.2f} px, "
         f"CVAE mean {res_err['rmse_cvae_mean_px']:.2f} px; best of 20 CVAE draws {res_err['mean_best_of_k_error_px']:.2f} px "
         f"vs {res_err['mean_error_no_residual_px']:.2f} px mean error without residual")
@@ -234,8 +273,23 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
         f"no residual N(0, s^2) {res_none:.3f} nats")
     log(f"  q(k_env) = Normal({float(model.mu_env.detach()):.2f}, {float(model.sigma_env.detach()):.2f})")
     log(f"wrote {out / 'config.json'}, {out / 'checkpoint.pt'}, {out / 'metrics.json'}, "
-        f"{out / 'predictions.npz'} ({ORACLE}), {out / 'predictions_phase1.npz'}")
+        f"{out / 'predictions.npz'} ({goals_label}), {out / 'predictions_phase1.npz'}"
+        + (f", {out / GOAL_SAMPLER_FILE}" if sampler is not None else ""))
     return result
+
+
+def _straight_line_with_goals(windows, goal_fn, K: int) -> dict:
+    """Baseline: the goal sampler's K goals, each joined to the last observed position by a straight line
+    at constant speed (same goals and K as BNSP; world units)."""
+    goal_px = goal_fn(windows, K)  # [K, W, A, 2]
+    from bnsp_pyro.predictions import model_to_world
+
+    gw = model_to_world(windows, goal_px, window_dim=1)  # [K, W, A, 2] world
+    last = windows.world[:, :, 7]  # [W, A, 2]
+    F = windows.world.shape[2] - 8
+    frac = torch.arange(1, F + 1, dtype=torch.float32)[:, None] / F  # [F, 1]
+    line = last[None, :, :, None] + frac * (gw - last[None])[:, :, :, None]  # [K, W, A, F, 2]
+    return score(windows, line)
 
 
 @cli_errors

@@ -1,0 +1,44 @@
+"""Goal sources for forecasting: the run's goal sampler (``model``) or the true endpoint (``oracle``)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from bnsp_pyro.errors import DataError
+from models.goal_sampler import GoalSampler, GoalSamplerConfig, observed_history
+
+GOAL_SAMPLER_FILE = "goal_sampler.pt"
+
+
+def model_goals(sampler: GoalSampler, num_candidates: int | None = None, seed: int = 0):
+    """``goals(win, K) -> [K, w, a, 2]`` px drawn by the goal sampler from the observed history alone."""
+    gen = torch.Generator().manual_seed(seed)
+
+    def fn(win, k):
+        hist, rolled = observed_history(win)
+        return sampler.sample(hist, rolled, k, num_candidates=num_candidates, generator=gen)
+
+    return fn
+
+
+def load_goal_sampler(run: Path, cfg: GoalSamplerConfig, device="cpu") -> GoalSampler:
+    path = Path(run) / GOAL_SAMPLER_FILE
+    if not path.exists():
+        raise DataError(f"{path}: this run has no goal sampler (trained with phase0_steps = 0?); "
+                        "use --goals oracle (labelled as an oracle)")
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    gs = GoalSampler(cfg)
+    gs.load_state_dict(state["model"])
+    gs.train_only()
+    return gs.to(device).eval()
+
+
+def goal_source(run: Path, device="cpu", seed: int = 0):
+    """The ``model`` goal source of a run directory."""
+    import json
+
+    from inference.config import from_dict
+
+    cfg = from_dict(json.loads((Path(run) / "config.json").read_text()))
+    return model_goals(load_goal_sampler(run, cfg.goal, device), seed=seed)
