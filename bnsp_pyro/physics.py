@@ -78,6 +78,9 @@ class PhysicsConfig:
     env_reach: float = 50.0
     env_reduce: str = "mean"
     eps: float = 1e-6
+    # Numerical safeguards (ours), far outside what pedestrians do (40 px ~ 1 m in ETH/UCY pixels):
+    env_min_dist: float = 5.0       # px; |p - c| is clamped here, so F_env <= k_env / 5 px
+    max_force: float = 1000.0       # px/s^2; the total force's magnitude is clamped to this
 
 
 # Half a pixel: the reference crops a 1-px line of the map when one velocity component is 0.
@@ -239,12 +242,18 @@ def environment_direction(pos: Tensor, vel: Tensor, obs_pts: Tensor, obs_mask: T
         count = w.sum(-2)  # [..., A, 1]
         centroid = (w * pts).sum(-2) / count.clamp_min(1)
         diff = pos - centroid  # [..., A, 2]
-        out = diff / diff.square().sum(-1, keepdim=True).clamp_min(cfg.eps)
+        out = diff / diff.square().sum(-1, keepdim=True).clamp_min(max(cfg.env_min_dist ** 2, cfg.eps))
         return torch.where(count > 0, out, torch.zeros_like(out))
     if cfg.env_reduce == "sum":
         diff = pos.unsqueeze(-2) - pts  # [..., A, K, 2]
-        return (w * diff / diff.square().sum(-1, keepdim=True).clamp_min(cfg.eps)).sum(-2)
+        return (w * diff / diff.square().sum(-1, keepdim=True).clamp_min(max(cfg.env_min_dist ** 2, cfg.eps))).sum(-2)
     raise ValueError(f"env_reduce must be 'mean' or 'sum', got {cfg.env_reduce!r}")
+
+
+def clamp_force(force: Tensor, max_force: float) -> Tensor:
+    """Scale force vectors [..., 2] down to at most ``max_force`` in magnitude (numerical safeguard)."""
+    norm = force.norm(dim=-1, keepdim=True)
+    return force * (max_force / norm.clamp_min(max_force))
 
 
 def total_force(k_goal: Tensor, goal_dir: Tensor, k_col: Tensor, col_dirs: Tensor, k_env,

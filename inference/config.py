@@ -16,7 +16,7 @@ class TrainConfig:
     """``python -m inference.svi`` settings (steps are SVI steps; a batch is ``batch_size`` windows).
 
     Learning rates: the paper uses Adam with 3e-6..3e-5 (forces) and 1e-7..1e-6 (CVAE) for days of
-    GPU training; these defaults (5e-3, 1e-3, Adam with gradient-norm clipping) converge in minutes on a CPU.
+    GPU training; these defaults (2e-3, 1e-3, Adam with gradient-norm clipping) converge in minutes on a CPU.
     """
 
     data: str = "synthetic"
@@ -30,7 +30,7 @@ class TrainConfig:
     batch_size: int = 16            # windows per SVI step
     phase1_steps: int = 250
     phase2_steps: int = 150
-    lr_phase1: float = 5e-3
+    lr_phase1: float = 2e-3
     lr_phase2: float = 1e-3
     alternate_every: int = 1        # Algorithm 1: alternate goal net <-> collision net + env every N steps
     eval_every: int = 25

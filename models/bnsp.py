@@ -291,7 +291,7 @@ class BNSP(nn.Module):
                 f_goal = k_goal * gdir
                 f_col = (k_col[..., None] * cdir * nmask[..., None]).sum(-2)
                 f_env = _k_env_b(k_env) * edir
-                force = f_goal + f_col + f_env
+                force = physics.clamp_force(f_goal + f_col + f_env, pc.max_force)
                 if record is not None and not is_guide:
                     for key, val in (("k_goal", k_goal[..., 0]), ("k_col", k_col), ("k_env", k_env),
                                      ("F_goal", f_goal), ("F_col", f_col), ("F_env", f_env),

@@ -81,7 +81,8 @@ def teacher_forced(bnsp: BNSP, win: SceneWindows, grid: ObstacleGrid) -> Residua
         cdir = physics.collision_directions(p, idx, nmask, pc.r_col)
         pts, pm = lookup(grid, win.scene_idx, p)
         edir = physics.environment_direction(p, v, pts, pm, pc)
-        force = mg[..., None] * gdir + (mc[..., None] * cdir * nmask[..., None]).sum(-2) + bnsp.mu_env * edir
+        force = physics.clamp_force(mg[..., None] * gdir + (mc[..., None] * cdir * nmask[..., None]).sum(-2)
+                                    + bnsp.mu_env * edir, pc.max_force)
         _, _, p_bar = physics.step(p, v, force, pc.dt)
         p_bars.append(torch.where(valid[..., None], p_bar, torch.zeros_like(p_bar)))
         recents.append(pos[:, :, c - M:c + 1])
