@@ -343,7 +343,7 @@ def test_recovery_of_k_env_and_k_goal_on_the_synthetic_crowd(tmp_path, monkeypat
         return w if split == "train" else w.index(torch.arange(8))
 
     monkeypatch.setattr(svi_mod, "load_split", small_eval)
-    cfg = TrainConfig(phase1_steps=RECOVERY_STEPS, phase2_steps=1, batch_size=16, val_windows=8, val_samples=2,
+    cfg = TrainConfig(phase0_steps=0, phase1_steps=RECOVERY_STEPS, phase2_steps=1, batch_size=16, val_windows=8, val_samples=2,
                       test_samples=2, eval_every=RECOVERY_STEPS, checkpoint_every=RECOVERY_STEPS, patience=100)
     res = svi_mod.train(cfg, tmp_path / "run", resume=False, progress=False, log=lambda *a: None)
     assert res["phase1"]["step"] == RECOVERY_STEPS

@@ -23,7 +23,7 @@ pytestmark = pytest.mark.filterwarnings("ignore:.*requires_grad=False")
 
 # seed, simulated seconds per split: enough for 16-50 20-frame windows each
 SPLITS = {"train": (1, 30.0), "val": (2, 16.0), "test": (3, 16.0)}
-TINY = {"batch_size": 4, "val_windows": 4, "val_samples": 1, "test_samples": 2, "eval_every": 2,
+TINY = {"phase0_steps": 12, "phase0_batch_size": 64, "batch_size": 4, "val_windows": 4, "val_samples": 1, "test_samples": 2, "eval_every": 2,
         "checkpoint_every": 1, "eval_chunk": 16}
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}  # threads thrash on a busy 2-core box
 
@@ -73,17 +73,17 @@ def test_cli_trains_both_phases_and_writes_the_run(cli_run, crowd):
     assert saved["phase1_steps"] == 2 and saved["batch_size"] == TINY["batch_size"]
     assert saved["data"] == str(crowd[0])
     metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["goals"] == "oracle" and metrics["phase1"]["step"] == 2 and metrics["phase2"]["step"] == 2
+    assert metrics["goals"] == "model" and metrics["phase1"]["step"] == 2 and metrics["phase2"]["step"] == 2
     for key in ("phase1", "phase1+2"):
         assert np.isfinite(metrics["test"][key]["ade"])
     pred = load_predictions(out / "predictions.npz")
-    assert pred.meta["goals"] == "oracle" and pred.meta["K"] == TINY["test_samples"]
+    assert pred.meta["goals"] == "model" and pred.meta["K"] == TINY["test_samples"]
     assert pred.pred.shape[1] == TINY["test_samples"]
     ckpt = torch.load(out / "checkpoint.pt", weights_only=False)
     assert ckpt["phases"]["phase1"]["done"] and ckpt["phases"]["phase2"]["done"]
     assert f"run directory: {out}" in proc.stdout
     assert f"wrote {out / 'config.json'}" in proc.stdout
-    assert "oracle" in proc.stdout
+    assert "ORACLE" in proc.stdout  # the oracle-goal rows of the table are labelled
 
 
 def test_existing_run_dir_without_resume_is_refused(cli_run, capsys):
@@ -105,8 +105,8 @@ def _params(run) -> dict:
 def test_resume_after_a_kill_continues_from_the_checkpoint(crowd, tmp_path, monkeypatch, capsys):
     data, cfg = crowd
     n1, kill_at = 5, 3
-    argv = ["--data", str(data), "--config", str(cfg), "--phase1-steps", str(n1), "--phase2-steps", "2",
-            "--no-progress"]
+    argv = ["--data", str(data), "--config", str(cfg), "--phase0-steps", "0", "--phase1-steps", str(n1),
+            "--phase2-steps", "2", "--no-progress"]  # phase 0's own resume is tested in test_goal_sampler.py
     step = pyro.infer.SVI.step
     calls = {"n": 0}
 
@@ -166,3 +166,52 @@ def test_cli_bad_config_subprocess_exits_2_with_one_line(tmp_path):
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "unknown TrainConfig keys ['batch_sizes']" in lines[0], proc.stderr
+
+
+# ---------------------------------------------------------------------------------------- predict
+def test_predict_writes_predictions_and_posterior(cli_run, tmp_path):
+    from inference.posterior import load_posterior, select_agent
+    from inference.predict import main as predict_main
+
+    proc, run = cli_run
+    assert proc.returncode == 0
+    assert (run / "goal_sampler.pt").is_file()
+    out = tmp_path / "pred"
+    res = predict_main(["--run", str(run), "--num-samples", "3", "--out", str(out), "--no-progress"])
+    p = load_predictions(out / "predictions.npz")
+    assert p.meta["goals"] == "model" and p.meta["neighbours"] == "predicted" and p.meta["selection"] == "best-of-k"
+    assert p.pred.shape[1:] == (3, 12, 2) and np.isfinite(p.pred).all()
+    dt = load_posterior(out / "posterior.nc")
+    post = dt["posterior"]
+    N = p.pred.shape[0]
+    assert post["k_goal"].dims == ("chain", "draw", "agent", "step") and post["k_goal"].shape == (1, 3, N, 12)
+    assert post["k_col"].dims == ("chain", "draw", "agent", "step", "neighbour")
+    assert post["F_goal"].dims == ("chain", "draw", "agent", "step", "xy")
+    assert post["k_env"].shape == (1, 3)
+    assert dt["posterior_predictive"]["pos"].shape == (1, 3, N, 12, 2)
+    assert dt["observed_data"]["pos"].shape == (N, 12, 2)
+    # coordinates let a user pick one pedestrian by scene, window and id
+    i = select_agent(dt, str(p.scene[5]), int(p.frame[5]), int(p.agent_id[5]))
+    assert i == 5
+    # the force draws are coefficient times direction: F_goal is parallel to k_goal * (goal direction),
+    # so |F_goal| / |k_goal| is the same for every draw that shares the state at step 1
+    np.testing.assert_allclose(dt["posterior_predictive"]["pos"].values[0, :, :, :, :].transpose(1, 0, 2, 3),
+                               p.pred, rtol=1e-5, atol=1e-5)
+    assert res["files"][0].endswith("predictions.npz")
+
+
+def test_predict_oracle_and_per_step_oracle_are_labelled(cli_run, tmp_path, capsys):
+    from inference.predict import main as predict_main
+
+    _, run = cli_run
+    predict_main(["--run", str(run), "--num-samples", "4", "--goals", "oracle", "--selection", "per-step-oracle",
+                  "--out", str(tmp_path), "--no-progress", "--no-posterior"])
+    p = load_predictions(tmp_path / "predictions.npz")
+    assert p.meta["goals"] == "oracle" and p.meta["selection"] == "per-step-oracle" and p.pred.shape[1] == 1
+    assert "ORACLE" in capsys.readouterr().out
+
+
+def test_predict_bad_run_dir_one_line(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "inference.predict", "--run", str(tmp_path / "nope")],
+                          capture_output=True, text=True, env=ENV)
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1 and "config.json" in proc.stderr
