@@ -32,9 +32,9 @@ state and the goal, never the future): ``q(k_goal_t) = Normal(GN(p, v, p_T))``,
 ``q(k_col_t[j]) = Normal(CN(state_i, state_j))``, ``q(k_env) = Normal(mu_env, sigma_env)``. The residual
 latents have their own amortised guide in :mod:`models.residual` (phase 2, where the residual is
 observed); when forecasting, the guide draws them from the model's inflated prior and applies the same
-residual, so guide and model roll out identical states. ``sigma_obs_t`` (one per future step) is learned by maximum likelihood:
+residual, so guide and model roll out identical states. ``sigma_obs_t`` (one per future step) is fixed at 1 px as in the paper or learned by maximum likelihood:
 the paper fixes the likelihood scale at 1, which in pixels makes the KL terms vanish against the
-data term; a learned scale keeps the posterior of the coefficients meaningful (see README).
+data term (``learn_sigma_obs``, off by default: see ``BNSPConfig.sigma_obs_init``).
 """
 from __future__ import annotations
 
@@ -79,7 +79,13 @@ class BNSPConfig:
     history_steps: int = H_OBS
     residual_history: int = 7      # M, paper Table 1 (E4 sees M + 1 = 8 positions + p_bar)
     sigma_latent: float = 1.3      # paper Table 1, z ~ N(0, sigma_latent^2 I) when forecasting
-    sigma_obs_init: float = 10.0   # px, initial observation scale (learned per future step)
+    # Observation scale of pos_t, px. The paper's L_Bayes uses -1/2 |p_bar - p|^2 in pixels, i.e. a fixed
+    # sigma of 1 px, under which the data dominate the per-pair, per-step coefficient priors. Learning
+    # it (learn_sigma_obs=True, one scale per future step) finds the real misfit (~10 px on ETH/UCY),
+    # at which the N(50, 10) prior on every pair and step outweighs the data and pulls k_col back to
+    # the prior even where repulsion makes forecasts worse; so the default follows the paper.
+    sigma_obs_init: float = 1.0
+    learn_sigma_obs: bool = False
     sigma_env_init: float = 5.0    # initial q(k_env) scale
 
 
@@ -197,8 +203,10 @@ class BNSP(nn.Module):
     def parameter_groups(self) -> dict[str, list[nn.Parameter]]:
         return {
             "goal": list(self.goal_net.parameters()),
-            "collision_env": list(self.col_net.parameters()) + [self.env_loc, self.log_sigma_env, self.log_sigma_obs],
+            "collision_env": list(self.col_net.parameters()) + [self.env_loc, self.log_sigma_env]
+            + ([self.log_sigma_obs] if self.cfg.learn_sigma_obs else []),
             "cvae": list(self.cvae.parameters()) + [self.log_sigma_residual],
+            "fixed": [] if self.cfg.learn_sigma_obs else [self.log_sigma_obs],  # never trained
         }
 
     def train_only(self, *groups: str) -> None:

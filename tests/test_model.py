@@ -125,13 +125,15 @@ def _group_names(model: BNSP, group: str) -> set:
 
 def test_parameter_groups_partition_the_module():
     m = BNSP()
-    groups = {g: _group_names(m, g) for g in ("goal", "collision_env", "cvae")}
+    groups = {g: _group_names(m, g) for g in m.parameter_groups()}
     names = {n for n, _ in m.named_parameters()}
     assert set().union(*groups.values()) == names
     assert sum(map(len, groups.values())) == len(names)
     assert groups["goal"] == {n for n in names if n.startswith("goal_net.")}
     assert {n for n in names if n.startswith("col_net.")} < groups["collision_env"]
-    assert {"log_sigma_env", "log_sigma_obs"} < groups["collision_env"]
+    assert {"log_sigma_env"} < groups["collision_env"]
+    # the observation scale is fixed at 1 px (paper) unless learn_sigma_obs
+    assert "log_sigma_obs" in (groups["collision_env"] if m.cfg.learn_sigma_obs else groups["fixed"])
     assert {n for n in names if n.startswith("cvae.")} < groups["cvae"]
 
 
@@ -152,7 +154,8 @@ def test_phase1_svi_steps_train_only_the_chosen_group(windows, group):
     assert changed, f"train_only({group!r}) changed no parameter"
     assert changed <= owned, sorted(changed - owned)
     if group == "collision_env":
-        assert float(m.mu_env.detach()) != mu_env and "log_sigma_obs" in changed
+        assert float(m.mu_env.detach()) != mu_env
+        assert ("log_sigma_obs" in changed) == m.cfg.learn_sigma_obs
         assert any(n.startswith("col_net.") for n in changed)
     else:
         assert float(m.mu_env.detach()) == mu_env
