@@ -29,7 +29,7 @@ FORCE_COLOURS = {"goal": "tab:purple", "collision": "tab:orange", "environment":
 FORCE_KEYS = {"goal": "F_goal", "collision": "F_col", "environment": "F_env"}
 CENTRAL = 0.90            # mass of the bands drawn around medians (5th-95th percentile)
 SAMPLE_ALPHA = 0.35       # transparency of each predicted sample
-ARROW_FRACTION = 1.5      # the longest mean-force arrow is this many median step lengths (auto scale)
+ARROW_FRACTION = 3.0      # the longest mean-force arrow is this many median step lengths (auto scale)
 DT = 0.4                  # s per step (DESIGN section 3)
 
 # priors of the coefficients (DESIGN section 4, prior (code)): drawn as grey bands for reference
@@ -53,14 +53,14 @@ def _prior_band(ax, mean_sd, label):
     ax.axhline(m, color="0.6", lw=1, ls="--", zorder=0)
 
 
-def _xy_axes(ax, units, image, extent, image_frame):
+def _xy_axes(ax, units, image, extent, image_frame, adjustable="box"):
     if image is not None:
         img = plt.imread(image) if isinstance(image, str) else np.asarray(image)
         ext = extent if extent is not None else (0, img.shape[1], img.shape[0], 0)
         ax.imshow(img, extent=ext, cmap="gray" if img.ndim == 2 else None, alpha=0.8, zorder=0)
     if image_frame and image is None:
         ax.invert_yaxis()  # pixel rows grow downwards
-    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_aspect("equal", adjustable=adjustable)
     ax.set_xlabel(f"x [{units}]")
     ax.set_ylabel(f"y [{units}]")
 
@@ -149,7 +149,7 @@ def explanation_figure(history, samples, forces: Mapping[str, np.ndarray], *, tr
         arrow_scale = ARROW_FRACTION * step_len / longest
     for name, m in means.items():
         ax.quiver(base[:, 0], base[:, 1], m[:, 0] * arrow_scale, m[:, 1] * arrow_scale, angles="xy",
-                  scale_units="xy", scale=1, color=FORCE_COLOURS.get(name, "k"), width=0.004, zorder=5,
+                  scale_units="xy", scale=1, color=FORCE_COLOURS.get(name, "k"), width=0.005, zorder=5,
                   label=f"mean {name} force")
     pts = [history, samples.reshape(-1, 2)]
     pts += [base + m * arrow_scale for m in means.values()]
@@ -166,7 +166,11 @@ def explanation_figure(history, samples, forces: Mapping[str, np.ndarray], *, tr
     for r, name in enumerate(("goal", "collision", "environment")):
         a = fig.add_subplot(gs[r, 1])
         if name in forces:
-            _band(a, steps_x, np.linalg.norm(forces[name], axis=-1), FORCE_COLOURS[name], f"|F_{name}|")
+            mag = np.linalg.norm(forces[name], axis=-1)
+            _band(a, steps_x, mag, FORCE_COLOURS[name], f"|F_{name}|")
+            if not np.any(mag > 0):
+                a.text(0.5, 0.5, f"{name} force is zero in every draw\n(nothing within reach)",
+                       transform=a.transAxes, ha="center", va="center", fontsize=9, color="0.3")
         a.set_ylabel(f"|F_{name}| [{force_units}]")
         a.set_title(f"{name} force magnitude", fontsize=10)
         a.set_xlabel("future step (0.4 s each)")
@@ -224,7 +228,7 @@ def _plot_k_col(ax, steps_x, k_col, neighbour_id, max_lines):
     cmap = plt.get_cmap("tab10")
     for c, j in enumerate(ids[np.argsort(-counts)][:max_lines]):
         per = np.where(nid == j, k_col, np.nan)  # [K, F, Nn]
-        with np.errstate(all="ignore"):
+        with np.errstate(all="ignore"), _quiet():
             vals = np.nanmean(per, axis=-1)  # one slot per id and step: [K, F], NaN when j is not a neighbour
         colour = cmap((c + 1) % 10)
         q = (1 - CENTRAL) / 2
@@ -274,7 +278,7 @@ def aleatoric_vs_epistemic_figure(pred_aleatoric, pred_full, obs, gt, *, units="
                                  np.asarray(pred_full, float).reshape(-1, 2)])
     for ax, pred, name in ((a0, pred_aleatoric, "phase 1 only (aleatoric: physics noise)"),
                            (a1, pred_full, "phase 1+2 (aleatoric + epistemic residual)")):
-        _xy_axes(ax, units, None, None, False)
+        _xy_axes(ax, units, None, None, False, adjustable="box")
         plot_trajectories(ax, obs, pred, gt, neighbours)
         ax.set_title(name, fontsize=10)
         ax.legend(fontsize=8, loc="best")
@@ -312,23 +316,57 @@ def coverage_figure(nominal, empirical, *, labels: Sequence[str] | None = None, 
     labels = list(labels) if labels is not None else [f"curve {i}" for i in range(len(emp))]
     fig, ax = plt.subplots(figsize=(6.2, 6), layout="constrained")
     ax.plot([0, 1], [0, 1], color="0.5", ls="--", label="perfect calibration")
-    ax.fill_between([0, 1], [0, 1], [1, 1], color="tab:blue", alpha=0.05, lw=0)
-    ax.fill_between([0, 1], [0, 0], [0, 1], color="tab:red", alpha=0.05, lw=0)
-    ax.text(0.05, 0.93, "under-confident (regions too wide)", fontsize=8, color="tab:blue")
-    ax.text(0.35, 0.04, "over-confident (regions too narrow)", fontsize=8, color="tab:red")
+    ax.fill_between([0, 1], [0, 1], [1, 1], color="tab:blue", alpha=0.06, lw=0,
+                    label="above: under-confident (regions too wide)")
+    ax.fill_between([0, 1], [0, 0], [0, 1], color="tab:red", alpha=0.06, lw=0,
+                    label="below: over-confident (regions too narrow)")
     cmap = plt.get_cmap("tab10")
     for i, (curve, lab) in enumerate(zip(emp, labels)):
         ax.plot(nominal, curve, "o-", ms=3, color=cmap(i % 10), label=lab)
-        for h in highlight:
-            j = int(np.argmin(np.abs(nominal - h)))
-            if abs(nominal[j] - h) < 1e-6:
-                ax.annotate(f"{curve[j]:.2f}", (nominal[j], curve[j]), textcoords="offset points",
-                            xytext=(6, -10 - 10 * i), fontsize=7, color=cmap(i % 10))
+    for h in highlight:
+        ax.axvline(h, color="0.8", lw=0.8, zorder=0)
     ax.set(xlim=(0, 1), ylim=(0, 1), xlabel="nominal mass of the central region",
            ylabel="empirical coverage (fraction of truths inside)", title=title or "calibration of positions")
     ax.set_aspect("equal")
     ax.grid(alpha=0.3)
-    ax.legend(loc="upper left", bbox_to_anchor=(0.0, 0.9), fontsize=8)
+    ax.legend(loc="upper left", fontsize=8)
+    return fig
+
+
+def force_comparison_figure(draws: Mapping[str, Mapping[str, np.ndarray]], *, force_units="px/s^2",
+                            title=None) -> Figure:
+    """Compare the force decomposition of several agents over the steps.
+
+    Args:
+        draws: ``{agent label: {"goal"|"collision"|"environment" (or F_goal/F_col/F_env): [K, F, 2]}}``.
+
+    Returns:
+        Figure, one panel per force: per agent the median magnitude and its 90% band over the draws, and a
+        panel of the collision share |F_col| / (|F_goal| + |F_col| + |F_env|) (posterior median).
+    """
+    fig, axes = plt.subplots(1, 4, figsize=(17, 4.2), layout="constrained")
+    cmap = plt.get_cmap("tab10")
+    for c, (label, forces) in enumerate(draws.items()):
+        mags = {_force_name(k): np.linalg.norm(np.asarray(v, float), axis=-1) for k, v in forces.items()}
+        F = next(iter(mags.values())).shape[1]
+        x = np.arange(1, F + 1)
+        for ax, name in zip(axes[:3], ("goal", "collision", "environment")):
+            if name in mags:
+                _band(ax, x, mags[name], cmap(c % 10), label)
+        total = sum(mags.values())
+        with np.errstate(all="ignore"):
+            share = np.where(total > 0, mags.get("collision", 0 * total) / total, np.nan)
+        with _quiet():
+            axes[3].plot(x, np.nanmedian(share, 0), "o-", ms=3, color=cmap(c % 10), label=label)
+    for ax, name in zip(axes[:3], ("goal", "collision", "environment")):
+        ax.set(title=f"{name} force magnitude", xlabel="future step (0.4 s each)", ylabel=f"|F_{name}| [{force_units}]")
+        ax.set_ylim(bottom=0)
+        ax.legend(fontsize=7)
+    axes[3].set(title="collision share of the total force", xlabel="future step (0.4 s each)",
+                ylabel="|F_col| / sum of |F| (median)", ylim=(0, 1))
+    axes[3].legend(fontsize=7)
+    if title:
+        fig.suptitle(title)
     return fig
 
 

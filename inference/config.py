@@ -28,7 +28,7 @@ class TrainConfig:
     phase0_batch_size: int = 512    # scored agents per phase-0 SVI step
     lr_phase0: float = 1e-3
     batch_size: int = 16            # windows per SVI step
-    phase1_steps: int = 250
+    phase1_steps: int = 200
     phase2_steps: int = 150
     lr_phase1: float = 2e-3
     lr_phase2: float = 1e-3

@@ -28,13 +28,15 @@ def oracle_goals(win: SceneWindows, num_samples: int) -> torch.Tensor:
 @torch.no_grad()
 def forecast(bnsp: BNSP, windows: SceneWindows, grid: ObstacleGrid, num_samples: int, residual: bool,
              goals: Callable | str = "oracle", chunk: int = 32, device="cpu", progress: bool = False,
-             desc: str = "forecast", record: bool = False, generator: torch.Generator | None = None):
+             desc: str = "forecast", record: bool = False, replay_model: bool = False):
     """K joint samples of every rolled-out agent's future.
 
     Args:
         windows: the split (its future is read only by ``goals="oracle"``).
         goals: ``"oracle"`` or ``goals(win_chunk, K) -> [K, w, a, 2]`` px (e.g. a goal sampler).
         record: also return per-step coefficients and forces of the scored agents (``posterior.nc``).
+        replay_model: replay the model on the guide's draws; the default takes the guide's identical
+            rollout (half the cost; ``tests/test_model.py`` checks the two agree).
 
     Returns:
         pred float32 [K, W, A, F, 2] world units (CPU); with ``record``, ``(pred, rec)`` where ``rec`` has
@@ -52,7 +54,8 @@ def forecast(bnsp: BNSP, windows: SceneWindows, grid: ObstacleGrid, num_samples:
         win = windows.index(torch.arange(s, min(s + chunk, len(windows)))).to(device)
         rb = rollout_batch(win, grid, goal=goal_fn(win, num_samples).to(device), observe_future=False)
         rec = {} if record else None
-        px = sample_posterior_predictive(bnsp, rb, residual=residual, record=rec, condition=cond)  # [K, w, a, F, 2]
+        px = sample_posterior_predictive(bnsp, rb, residual=residual, record=rec, condition=cond,
+                                         replay_model=replay_model)  # [K, w, a, F, 2]
         world = model_to_world(win, px, window_dim=1)
         pad = windows.num_agents - world.shape[2]
         out.append(torch.nn.functional.pad(world, (0, 0, 0, 0, 0, pad)))

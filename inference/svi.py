@@ -206,6 +206,11 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
         perm = torch.randperm(n2, generator=torch.Generator().manual_seed(cfg.seed * 7919 + epoch))
         return r_train.index(perm[k * cfg.batch_size:(k + 1) * cfg.batch_size])
 
+    if ckpt.phase_state("phase2") is None:
+        # Start the CVAE's likelihood scale at the training residuals' RMS (data-driven initialisation;
+        # its log is then learned with the rest of the CVAE).
+        with torch.no_grad():
+            model.log_sigma_residual.fill_(float(np.log(residual_rms(r_train) / cfg.model.cvae.residual_scale)))
     p2 = PhaseSpec("phase2", r_model, r_guide, [("cvae",)], cfg.lr_phase2, batches2, val_phase2,
                    cfg.phase2_steps, **fit_kw)
     st2 = fit(model, p2, ckpt, model.train_only, log=log, progress=progress)

@@ -240,9 +240,14 @@ class BNSP(nn.Module):
         return self._rollout(batch, role="model", residual=residual, latent_scale=latent_scale, record=record)
 
     def guide(self, batch: RolloutBatch, residual: bool = False, latent_scale: float = 1.0, record: dict | None = None):
-        """Amortised guide of ``k_env``, ``k_goal_t``, ``k_col_t`` (never reads ``batch.future``)."""
+        """Amortised guide of ``k_env``, ``k_goal_t``, ``k_col_t`` (never reads ``batch.future``).
+
+        It rolls out the same states as the model (the model replays its draws), so ``record`` may be
+        taken here too (forecasting without replaying the model: see :func:`sample_posterior_predictive`).
+        """
         pyro.module("bnsp", self)
-        return self._rollout(batch.without_future(), role="guide", residual=residual, latent_scale=latent_scale)
+        return self._rollout(batch.without_future(), role="guide", residual=residual, latent_scale=latent_scale,
+                             record=record)
 
     def _rollout(self, batch: RolloutBatch, role: str, residual: bool, latent_scale: float,
                  record: dict | None = None):
@@ -300,7 +305,7 @@ class BNSP(nn.Module):
                 f_col = (k_col[..., None] * cdir * nmask[..., None]).sum(-2)
                 f_env = _k_env_b(k_env) * edir
                 force = physics.clamp_force(f_goal + f_col + f_env, pc.max_force)
-                if record is not None and not is_guide:
+                if record is not None:
                     for key, val in (("k_goal", k_goal[..., 0]), ("k_col", k_col), ("k_env", k_env),
                                      ("F_goal", f_goal), ("F_col", f_col), ("F_env", f_env),
                                      ("neighbour_idx", idx), ("neighbour_mask", nmask & agent_mask)):
@@ -334,7 +339,8 @@ class BNSP(nn.Module):
 @torch.no_grad()
 def sample_posterior_predictive(bnsp: BNSP, batch: RolloutBatch, residual: bool = True,
                                 latent_scale: float | None = None, return_trace: bool = False,
-                                record: dict | None = None, condition: dict | None = None):
+                                record: dict | None = None, condition: dict | None = None,
+                                replay_model: bool = True):
     """Joint posterior-predictive draws, vectorised over the leading sample dim of ``batch.goal``.
 
     One draw per goal: ``k ~ q`` (the guide, run on the draw's own rolled-out states), ``z`` from the
@@ -347,6 +353,9 @@ def sample_posterior_predictive(bnsp: BNSP, batch: RolloutBatch, residual: bool 
         latent_scale: z prior scale (default ``cfg.sigma_latent`` = 1.3).
         record: forwarded to :meth:`BNSP.model` (per-step coefficients and forces).
         condition: fixed guide values, e.g. ``{"k_env": [K, 1, 1, 1]}`` shared across chunks of windows.
+        replay_model: replay the model on the guide's draws (Predictive's semantics). The guide rolls out
+            the identical states (tested), so ``False`` returns the guide's rollout at half the cost;
+            ``return_trace`` then returns the guide trace.
 
     Returns:
         float32 [K, W, A, F, 2] positions (model units), and the model trace if ``return_trace``.
@@ -356,6 +365,10 @@ def sample_posterior_predictive(bnsp: BNSP, batch: RolloutBatch, residual: bool 
     scale = bnsp.cfg.sigma_latent if latent_scale is None else latent_scale
     batch = batch.without_future()
     guide = poutine.condition(bnsp.guide, data=condition) if condition else bnsp.guide
+    if not replay_model:
+        guide_tr = poutine.trace(guide).get_trace(batch, residual=residual, latent_scale=scale, record=record)
+        traj = guide_tr.nodes["_RETURN"]["value"]
+        return (traj, guide_tr) if return_trace else traj
     guide_tr = poutine.trace(guide).get_trace(batch, residual=residual, latent_scale=scale)
     model = poutine.condition(bnsp.model, data=condition) if condition else bnsp.model
     model_tr = poutine.trace(poutine.replay(model, trace=guide_tr)).get_trace(

@@ -368,3 +368,19 @@ def test_recovery_of_k_env_and_k_goal_on_the_synthetic_crowd(tmp_path, monkeypat
     true_mean = float(simulate_record(split_config("train")).k_goal.mean())
     print(f"q(k_env) = Normal({mu:.3f}, {sd:.3f}); k_goal guide mean {learned:.4f}, simulated {true_mean:.4f}")
     assert abs(learned - true_mean) <= 0.15 * true_mean, (learned, true_mean)
+
+
+def test_guide_rollout_equals_the_replayed_model(windows):
+    """Forecasting may take the guide's rollout instead of replaying the model: they must agree."""
+    from models.bnsp import sample_posterior_predictive
+
+    m = BNSP()
+    rb = _batch(windows)
+    rb = rb.with_goal(rb.goal.expand(3, *rb.goal.shape)).without_future()
+    for residual in (False, True):
+        pyro.set_rng_seed(3)
+        a, ta = sample_posterior_predictive(m, rb, residual=residual, return_trace=True)
+        # replay the same guide draws into the guide-only path
+        pyro.set_rng_seed(3)
+        b = sample_posterior_predictive(m, rb, residual=residual, replay_model=False)
+        torch.testing.assert_close(a, b)
