@@ -326,15 +326,20 @@ RECOVERY_STEPS = 60
 
 
 @pytest.mark.slow  # ~60-85 s on 2 busy cores (phase 1 at ~0.5 s per batch-16 step)
+@pytest.mark.xfail(strict=True, reason=(
+    "known gap (issue 3): with the paper's 1 px likelihood the learned k_goal mean rises to ~1.20 against "
+    "the simulated 0.997 (+20%). The simulator steers towards a far destination at a desired speed, the "
+    "model towards the window's endpoint with a (T - t) countdown, so their k_goal are not the same "
+    "quantity; a simulator that follows the model's goal form is needed. Strict: it fails once it passes."))
 def test_recovery_of_k_env_and_k_goal_on_the_synthetic_crowd(tmp_path, monkeypatch, train_split):
     """Simulate with known coefficients, fit phase 1 briefly through ``inference.svi.train``, check the
     truth against the posterior.
 
     Criteria (issue): the 90% central interval of q(k_env) holds TRUE_PARAMETERS' k_env, and the mean
     of the guide's k_goal means over scored agents and steps is within 15% of the simulated k_goal mean.
-    Caveat: both already hold at initialisation (mu_env starts at the prior mean 65 = the truth, and the
-    goal network starts at the prior mean 1.1216, 12.5% above the simulated 0.997), so this test guards
-    against training *destroying* the calibration, not (yet) that a short run recovers it.
+    Caveat: the k_env criterion already holds at initialisation (mu_env starts at the prior mean 65 =
+    the truth) and the synthetic crowd barely touches obstacles, so it is weak; the k_goal criterion
+    currently fails (see the xfail reason).
     """
     import inference.svi as svi_mod
     from inference.config import TrainConfig
