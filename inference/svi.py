@@ -159,7 +159,10 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
     fit_kw = dict(eval_every=cfg.eval_every, checkpoint_every=cfg.checkpoint_every, patience=cfg.patience)
 
     # ---------------- phase 1: aleatoric, alternating GN <-> CN + env
-    val_goals = model_goals(sampler, num_candidates=200, seed=cfg.seed) if sampler is not None else "oracle"
+    # Phase 1 learns trajectories *given* the endpoint, so its model selection scores exactly that: the
+    # validation split with its true endpoints as goals (validation data only; the goal sampler is
+    # selected separately in phase 0). With sampled goals the score is dominated by goal noise.
+    val_goals = "oracle"
 
     def val_phase1():
         pred = forecast(model, val_sub, grids["val"], cfg.val_samples, residual=False, chunk=cfg.eval_chunk,
@@ -171,7 +174,8 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
     p1 = PhaseSpec("phase1", model.model, model.guide, [("goal",), ("collision_env",)], cfg.lr_phase1,
                    _batcher(train_w, grids["train"], cfg, device, build1), val_phase1, cfg.phase1_steps,
                    alternate_every=cfg.alternate_every, **fit_kw)
-    log(f"phase 1 ({goals_label} for validation): {cfg.phase1_steps} SVI steps, batch {cfg.batch_size} windows")
+    log(f"phase 1: {cfg.phase1_steps} SVI steps, batch {cfg.batch_size} windows; model selection on validation "
+        f"ADE given the true endpoints ({ORACLE}, validation split only)")
     st1 = fit(model, p1, ckpt, model.train_only, log=log, progress=progress)
 
     # ---------------- phase 2: residual CVAE, phase-1 frozen
