@@ -30,7 +30,7 @@ from bnsp_pyro.errors import DataError, cli_errors
 from bnsp_pyro.metrics import ade_fde
 from bnsp_pyro.predictions import from_windows, save_predictions
 
-MODELS = ("cv", "cv-sampled")
+MODELS = ("cv", "cv-sampled", "goal-line")
 
 
 @dataclass(frozen=True)
@@ -42,6 +42,7 @@ class BaselineConfig:
     num_samples: int = 20        # K for cv-sampled (cv always has K = 1)
     angle_std_deg: float = 25.0  # Schoeller et al. 2020, sigma of the velocity rotation (degrees)
     seed: int = 0
+    run: str | None = None       # goal-line: the svi run whose goal sampler draws the goals ({experiment} expands)
 
 
 def constant_velocity(world: torch.Tensor, num_samples: int = 1, angle_std: float = 0.0,
@@ -68,8 +69,21 @@ def constant_velocity(world: torch.Tensor, num_samples: int = 1, angle_std: floa
     return (last.unsqueeze(-2).unsqueeze(-2) + t * step.unsqueeze(-2)).float()  # [..., K, F, 2]
 
 
-def predict(windows: SceneWindows, cfg: BaselineConfig, generator: torch.Generator) -> torch.Tensor:
+def predict(windows: SceneWindows, cfg: BaselineConfig, generator: torch.Generator,
+            spec: str = "") -> torch.Tensor:
     """[W, A, K, F, 2] baseline futures for every agent of ``windows``, world units."""
+    if cfg.model == "goal-line":
+        from inference.forecast import straight_lines_to_goals
+        from inference.goals import goal_source
+
+        if not cfg.run:
+            raise DataError("--model goal-line needs --run DIR (an inference.svi run with a goal sampler; "
+                            "{experiment} in DIR expands per experiment)")
+        run = Path(cfg.run.format(experiment=experiment_name(spec)))
+        if not (run / "config.json").exists():
+            raise DataError(f"{run}: not a run directory of python -m inference.svi (no config.json)")
+        lines = straight_lines_to_goals(windows, goal_source(run, seed=cfg.seed), cfg.num_samples)
+        return lines.permute(1, 2, 0, 3, 4)  # [W, A, K, F, 2]
     k = 1 if cfg.model == "cv" else cfg.num_samples
     std = 0.0 if cfg.model == "cv" else math.radians(cfg.angle_std_deg)
     return constant_velocity(windows.world, k, std, generator)
@@ -91,10 +105,11 @@ def run_experiment(spec: str, cfg: BaselineConfig, out_path: Path) -> dict:
     if windows.num_scored == 0:
         raise DataError(f"{spec}: the {cfg.split} split has no scored agents")
     gen = torch.Generator().manual_seed(cfg.seed)
-    arrays = from_windows(windows, predict(windows, cfg, gen))  # pred [N, K, F, 2]
+    arrays = from_windows(windows, predict(windows, cfg, gen, spec), layout="WAK")  # pred [N, K, F, 2]
     unit, radius = _units(windows)
     meta = {
-        "units": unit, "goals": "none", "neighbours": "none", "selection": "best-of-k",
+        "units": unit, "goals": "model" if cfg.model == "goal-line" else "none", "neighbours": "none",
+        "selection": "best-of-k",
         "run_id": f"baseline-{cfg.model}-seed{cfg.seed}", "model": cfg.model, "data": spec,
         "experiment": experiment_name(spec), "split": cfg.split, "seed": cfg.seed,
         "collision_radius": radius, "dt": DT,
@@ -120,11 +135,13 @@ def parse_args(argv=None) -> BaselineConfig:
     p.add_argument("--angle-std-deg", type=float, default=d.angle_std_deg,
                    help="rotation std for cv-sampled, degrees (default %(default)s)")
     p.add_argument("--seed", type=int, default=d.seed, help="default %(default)s")
+    p.add_argument("--run", default=None, help="goal-line: svi run directory whose goal sampler gives the goals "
+                   "({experiment} expands to eth, hotel, ... for eth_ucy:all)")
     a = p.parse_args(argv)
     if a.num_samples < 1:
         p.error("--num-samples must be at least 1")
     return BaselineConfig(model=a.model, data=a.data, out=a.out, split=a.split, num_samples=a.num_samples,
-                          angle_std_deg=a.angle_std_deg, seed=a.seed)
+                          angle_std_deg=a.angle_std_deg, seed=a.seed, run=a.run)
 
 
 @cli_errors

@@ -103,3 +103,21 @@ def straight_line_to_goal(windows: SceneWindows) -> dict:
     frac = torch.arange(1, F + 1, dtype=w.dtype)[:, None] / F
     line = last + frac * (end - last)  # [W, A, F, 2]
     return score(windows, line[None])
+
+
+@torch.no_grad()
+def straight_lines_to_goals(windows: SceneWindows, goals: Callable, num_samples: int) -> torch.Tensor:
+    """Baseline futures: each of K goals joined to the last observed position by a straight line at
+    constant speed (the same goals and K as BNSP, so that the physics has to earn its place).
+
+    Args:
+        goals: ``goals(windows, K) -> [K, W, A, 2]`` px (e.g. :func:`inference.goals.model_goals`).
+
+    Returns:
+        float32 [K, W, A, F, 2] world units.
+    """
+    gw = model_to_world(windows, goals(windows, num_samples), window_dim=1)  # [K, W, A, 2] world
+    last = windows.world[:, :, 7]  # [W, A, 2]
+    F = windows.world.shape[2] - 8
+    frac = torch.arange(1, F + 1, dtype=torch.float32)[:, None]  / F  # [F, 1]
+    return last[None, :, :, None] + frac * (gw - last[None])[:, :, :, None]  # [K, W, A, F, 2]

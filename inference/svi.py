@@ -33,7 +33,7 @@ from bnsp_pyro.obstacles import grid_for_scenes
 from bnsp_pyro.predictions import from_windows, save_predictions
 from inference.config import TrainConfig, from_dict, load_config, to_dict
 from inference.fit import Checkpoint, PhaseSpec, fit
-from inference.forecast import forecast, score, straight_line_to_goal
+from inference.forecast import forecast, score, straight_line_to_goal, straight_lines_to_goals
 from inference.goals import GOAL_SAMPLER_FILE, model_goals
 from models.goal_sampler import GoalSampler, train_goal_sampler
 from models.bnsp import BNSP, rollout_batch
@@ -239,7 +239,7 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
         pred_o = forecast(model, test_w, grids["test"], cfg.test_samples, residual=True, goals="oracle",
                           desc="test oracle goals", **ev)
         rows["oracle"] = score(test_w, pred_o)
-        gl = _straight_line_with_goals(test_w, goal_fn, cfg.test_samples)
+        gl = score(test_w, straight_lines_to_goals(test_w, goal_fn, cfg.test_samples))
         rows["goal_line"] = gl
     unit = test_w.scenes[0].unit
     goals_meta = "model" if sampler is not None else "oracle"
@@ -285,20 +285,6 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
         f"{out / 'predictions.npz'} ({goals_label}), {out / 'predictions_phase1.npz'}"
         + (f", {out / GOAL_SAMPLER_FILE}" if sampler is not None else ""))
     return result
-
-
-def _straight_line_with_goals(windows, goal_fn, K: int) -> dict:
-    """Baseline: the goal sampler's K goals, each joined to the last observed position by a straight line
-    at constant speed (same goals and K as BNSP; world units)."""
-    goal_px = goal_fn(windows, K)  # [K, W, A, 2]
-    from bnsp_pyro.predictions import model_to_world
-
-    gw = model_to_world(windows, goal_px, window_dim=1)  # [K, W, A, 2] world
-    last = windows.world[:, :, 7]  # [W, A, 2]
-    F = windows.world.shape[2] - 8
-    frac = torch.arange(1, F + 1, dtype=torch.float32)[:, None] / F  # [F, 1]
-    line = last[None, :, :, None] + frac * (gw - last[None])[:, :, :, None]  # [K, W, A, F, 2]
-    return score(windows, line)
 
 
 @cli_errors

@@ -215,3 +215,25 @@ def test_predict_bad_run_dir_one_line(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "inference.predict", "--run", str(tmp_path / "nope")],
                           capture_output=True, text=True, env=ENV)
     assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1 and "config.json" in proc.stderr
+
+
+def test_goal_line_baseline_uses_the_runs_goal_sampler(cli_run, crowd, tmp_path):
+    from inference.baselines import main as baselines_main
+
+    _, run = cli_run
+    data, _ = crowd
+    res = baselines_main(["--model", "goal-line", "--run", str(run), "--data", str(data), "--num-samples", "3",
+                          "--out", str(tmp_path)])
+    p = load_predictions(tmp_path / "predictions.npz")
+    assert p.meta["goals"] == "model" and p.pred.shape[1:] == (3, 12, 2)
+    # straight lines at constant speed from the last observed position
+    steps = np.diff(np.concatenate([p.obs[:, None, -1:].repeat(3, 1), p.pred], 2), axis=2)  # [N, K, 12, 2]
+    np.testing.assert_allclose(steps, steps[:, :, :1].repeat(12, 2), atol=1e-3)
+    assert np.isfinite(res["experiments"][0]["ade"])
+
+
+def test_goal_line_baseline_without_run_is_one_line(crowd, tmp_path):
+    data, _ = crowd
+    proc = subprocess.run([sys.executable, "-m", "inference.baselines", "--model", "goal-line", "--data", str(data),
+                           "--out", str(tmp_path)], capture_output=True, text=True, env=ENV)
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1 and "--run" in proc.stderr
