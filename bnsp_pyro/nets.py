@@ -158,7 +158,34 @@ class CollisionNetConfig:
     init_mean: float | None = None
 
 
-class GoalNetwork(nn.Module):
+class _RecurrentHead(nn.Module):
+    """The part GN and CN share (paper Sec. 3.4): state -> Linear -> LSTMCell -> Linear feature, a
+    decoder MLP to ``(mu, log sigma)`` whose last layer starts at zero (the prior), and the LSTM state."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        self.cfg = cfg
+        self.embed = nn.Linear(cfg.state_dim, cfg.embed_dim)
+        self.cell = nn.LSTMCell(cfg.embed_dim, cfg.rnn_dim)
+        self.state_out = nn.Linear(cfg.rnn_dim, cfg.feat_dim)
+        self._build_second_input(cfg)  # before the decoder: keeps the parameter (and init RNG) order
+        self.dec = mlp((2 * cfg.feat_dim, *cfg.dec_hidden, 2))
+        _zero_last(self.dec)
+
+    def _build_second_input(self, cfg) -> None:
+        """The encoder of the second input (the goal for GN, the neighbour for CN)."""
+        raise NotImplementedError
+
+    def init_hidden(self, batch_shape, device=None) -> tuple[Tensor, Tensor]:
+        """Zero LSTM state ``(h, c)``, each float32 [*batch_shape, rnn_dim]."""
+        z = torch.zeros(*batch_shape, self.cfg.rnn_dim, device=device)
+        return z, z.clone()
+
+    def _advance(self, state: Tensor, hidden: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor]:
+        return _lstm_step(self.cell, torch.relu(self.embed(state)), hidden)
+
+
+class GoalNetwork(_RecurrentHead):
     """Amortised ``q(k_goal^t) = Normal(mu, sigma)`` (eq. attractionNet).
 
     Args:
@@ -166,19 +193,10 @@ class GoalNetwork(nn.Module):
     """
 
     def __init__(self, cfg: GoalNetConfig = GoalNetConfig()):
-        super().__init__()
-        self.cfg = cfg
-        self.embed = nn.Linear(cfg.state_dim, cfg.embed_dim)
-        self.cell = nn.LSTMCell(cfg.embed_dim, cfg.rnn_dim)
-        self.state_out = nn.Linear(cfg.rnn_dim, cfg.feat_dim)
-        self.goal_enc = mlp((cfg.goal_input_dim, *cfg.goal_hidden, cfg.feat_dim))
-        self.dec = mlp((2 * cfg.feat_dim, *cfg.dec_hidden, 2))
-        _zero_last(self.dec)
+        super().__init__(cfg)
 
-    def init_hidden(self, batch_shape, device=None) -> tuple[Tensor, Tensor]:
-        """Zero LSTM state ``(h, c)``, each float32 [*batch_shape, rnn_dim]."""
-        z = torch.zeros(*batch_shape, self.cfg.rnn_dim, device=device)
-        return z, z.clone()
+    def _build_second_input(self, cfg) -> None:
+        self.goal_enc = mlp((cfg.goal_input_dim, *cfg.goal_hidden, cfg.feat_dim))
 
     def forward(self, pos: Tensor, vel: Tensor, goal: Tensor,
                 hidden: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor, tuple[Tensor, Tensor]]:
@@ -196,7 +214,7 @@ class GoalNetwork(nn.Module):
         c = self.cfg
         to_goal = (goal - pos) / c.length_scale  # [..., 2]
         state = torch.cat([-to_goal, vel / c.speed_scale], -1)  # [..., 4]
-        hidden = _lstm_step(self.cell, torch.relu(self.embed(state)), hidden)
+        hidden = self._advance(state, hidden)
         f_t = self.state_out(hidden[0])  # [..., 16]
         f_T = self.goal_enc(to_goal)  # [..., 16]
         out = self.dec(torch.cat([f_t, f_T], -1))  # [..., 2]
@@ -204,7 +222,7 @@ class GoalNetwork(nn.Module):
         return mu, sigma, hidden
 
 
-class CollisionNetwork(nn.Module):
+class CollisionNetwork(_RecurrentHead):
     """Amortised ``q(k_col^t_ij) = Normal(mu_ij, sigma_ij)`` per neighbour pair (eq. repulsionNet).
 
     Args:
@@ -212,26 +230,17 @@ class CollisionNetwork(nn.Module):
     """
 
     def __init__(self, cfg: CollisionNetConfig = CollisionNetConfig()):
-        super().__init__()
-        self.cfg = cfg
-        self.embed = nn.Linear(cfg.state_dim, cfg.embed_dim)
-        self.cell = nn.LSTMCell(cfg.embed_dim, cfg.rnn_dim)
-        self.state_out = nn.Linear(cfg.rnn_dim, cfg.feat_dim)
-        self.neighbour_enc = mlp((cfg.neighbour_input_dim, *cfg.neighbour_hidden, cfg.feat_dim))
-        self.dec = mlp((2 * cfg.feat_dim, *cfg.dec_hidden, 2))
-        _zero_last(self.dec)
+        super().__init__(cfg)
         if cfg.init_mean is not None:
             with torch.no_grad():
                 self.dec[-1].bias[0] = (cfg.init_mean - cfg.prior_mean) / cfg.prior_sd
 
-    def init_hidden(self, batch_shape, device=None) -> tuple[Tensor, Tensor]:
-        """Zero LSTM state ``(h, c)``, each float32 [*batch_shape, rnn_dim] (batch_shape ends in A)."""
-        z = torch.zeros(*batch_shape, self.cfg.rnn_dim, device=device)
-        return z, z.clone()
+    def _build_second_input(self, cfg) -> None:
+        self.neighbour_enc = mlp((cfg.neighbour_input_dim, *cfg.neighbour_hidden, cfg.feat_dim))
 
     def advance(self, vel: Tensor, hidden: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor]:
         """Advance the agent's LSTM by one state without evaluating any pair (history warm-up)."""
-        return _lstm_step(self.cell, torch.relu(self.embed(vel / self.cfg.speed_scale)), hidden)
+        return self._advance(vel / self.cfg.speed_scale, hidden)
 
     def forward(self, pos: Tensor, vel: Tensor, idx: Tensor, mask: Tensor,
                 hidden: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor, tuple[Tensor, Tensor]]:

@@ -4,6 +4,7 @@ from __future__ import annotations
 import os
 
 import pytest
+import torch
 
 from bnsp_pyro.data.paths import data_root
 
@@ -18,3 +19,13 @@ def real_data():
             pytest.fail(msg)
         pytest.skip(msg)
     return root
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _one_thread():
+    """One torch thread for the suite: on a busy 2-core machine two threads made small LSTM steps
+    50-100x slower (the same reason ``TrainConfig.threads`` defaults to 1)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)

@@ -31,14 +31,6 @@ PLATES = {S.WINDOWS_PLATE, S.AGENTS_PLATE, S.NEIGHBOURS_PLATE}
 pytestmark = pytest.mark.filterwarnings("ignore:.*requires_grad=False")
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 @pytest.fixture(scope="module")
 def train_split():
     win = synthetic_split("train")

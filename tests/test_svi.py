@@ -28,14 +28,6 @@ TINY = {"phase0_steps": 12, "phase0_batch_size": 64, "batch_size": 4, "val_windo
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}  # threads thrash on a busy 2-core box
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 @pytest.fixture(scope="module")
 def crowd(tmp_path_factory):
     """A ``train/ val/ test/`` folder of simulated tracks (metres, frame step 10) and a tiny config."""
