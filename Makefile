@@ -4,7 +4,7 @@ VENV := .venv
 VPY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test bench-speed bench-accuracy bench-train clean
+.PHONY: install demo test bench-speed bench-accuracy bench-train bench-recovery clean
 
 $(STAMP): pyproject.toml
 	test -x $(VPY) || $(PY) -m venv $(VENV)
@@ -24,6 +24,9 @@ test: $(STAMP)
 
 bench-train: $(STAMP)
 	$(VPY) -m benchmarks.train_throughput
+
+bench-recovery: $(STAMP)
+	$(VPY) -m benchmarks.recovery
 
 bench-speed: $(STAMP)
 	$(VPY) -m benchmarks.speed

@@ -242,8 +242,8 @@ class CollisionNetwork(_RecurrentHead):
         """Advance the agent's LSTM by one state without evaluating any pair (history warm-up)."""
         return self._advance(vel / self.cfg.speed_scale, hidden)
 
-    def forward(self, pos: Tensor, vel: Tensor, idx: Tensor, mask: Tensor,
-                hidden: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor, tuple[Tensor, Tensor]]:
+    def forward(self, pos: Tensor, vel: Tensor, idx: Tensor, mask: Tensor, hidden: tuple[Tensor, Tensor],
+                others: tuple[Tensor, Tensor] | None = None) -> tuple[Tensor, Tensor, tuple[Tensor, Tensor]]:
         """One step.
 
         Args:
@@ -251,6 +251,8 @@ class CollisionNetwork(_RecurrentHead):
             vel: float [..., A, 2] velocities, px/s.
             idx: long [..., A, N] neighbour indices; mask: bool [..., A, N] (from ``physics.neighbours``).
             hidden: ``(h, c)`` [..., A, rnn_dim].
+            others: optional ``(positions, velocities)`` [..., A, 2] at which the other agents are seen
+                (default ``(pos, vel)``; the ground-truth-neighbours oracle passes their true states).
 
         Returns:
             ``(mu [..., A, N], sigma [..., A, N] > 0, hidden)``: Normal over ``k_col`` (px/s^2) per pair;
@@ -259,8 +261,9 @@ class CollisionNetwork(_RecurrentHead):
         c = self.cfg
         hidden = self.advance(vel, hidden)
         f_i = self.state_out(hidden[0])  # [..., A, 16]
-        rel_p = (gather_neighbours(pos, idx) - pos.unsqueeze(-2)) / c.length_scale  # [..., A, N, 2]
-        rel_v = (gather_neighbours(vel, idx) - vel.unsqueeze(-2)) / c.speed_scale  # [..., A, N, 2]
+        o_pos, o_vel = (pos, vel) if others is None else others
+        rel_p = (gather_neighbours(o_pos, idx) - pos.unsqueeze(-2)) / c.length_scale  # [..., A, N, 2]
+        rel_v = (gather_neighbours(o_vel, idx) - vel.unsqueeze(-2)) / c.speed_scale  # [..., A, N, 2]
         shape = mask.shape  # [..., A, N]
         f_i = f_i.unsqueeze(-2).expand(*shape, f_i.shape[-1])  # [..., A, N, 16]
         # The encoder and decoder run on the real pairs only (typically a few per agent, out of N

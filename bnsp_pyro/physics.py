@@ -97,7 +97,8 @@ def num_neighbour_slots(num_agents: int, cfg: PhysicsConfig) -> int:
     return min(cfg.max_neighbours, max(num_agents - 1, 1))
 
 
-def neighbours(pos: Tensor, vel: Tensor, valid: Tensor, cfg: PhysicsConfig) -> tuple[Tensor, Tensor]:
+def neighbours(pos: Tensor, vel: Tensor, valid: Tensor, cfg: PhysicsConfig,
+               others: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """Neighbourhood ``Omega_i(t)`` of every agent, nearest first.
 
     ``j`` is a neighbour of ``i`` if ``valid[i]``, ``valid[j]``, ``j != i``,
@@ -109,6 +110,8 @@ def neighbours(pos: Tensor, vel: Tensor, valid: Tensor, cfg: PhysicsConfig) -> t
         vel: float [..., A, 2] velocities, px/s.
         valid: bool [..., A] real (not padding) agents.
         cfg: physics hyperparameters.
+        others: optional float [..., A, 2] positions at which the *other* agents are seen (default
+            ``pos``); the ground-truth-neighbours oracle passes their true positions here.
 
     Returns:
         ``(idx, mask)``: long [..., A, N] neighbour indices into the agent dim and bool [..., A, N]
@@ -118,7 +121,8 @@ def neighbours(pos: Tensor, vel: Tensor, valid: Tensor, cfg: PhysicsConfig) -> t
     A = pos.shape[-2]
     n = num_neighbour_slots(A, cfg)
     with torch.no_grad():
-        d = pos.unsqueeze(-3) - pos.unsqueeze(-2)  # [..., A(i), A(j), 2] = p_j - p_i
+        o = pos if others is None else others
+        d = o.unsqueeze(-3) - pos.unsqueeze(-2)  # [..., A(i), A(j), 2] = p_j - p_i
         dist = _safe_norm(d, cfg.eps)  # [..., A, A]
         speed = _safe_norm(vel, cfg.eps)  # [..., A]
         cos = (d * vel.unsqueeze(-2)).sum(-1) / (dist * speed.unsqueeze(-1))  # [..., A, A]
@@ -173,7 +177,7 @@ def goal_direction(pos: Tensor, vel: Tensor, goal: Tensor, steps_left, dt: float
 
 
 def collision_directions(pos: Tensor, idx: Tensor, mask: Tensor, r_col: float,
-                         eps: float = PhysicsConfig.eps) -> Tensor:
+                         eps: float = PhysicsConfig.eps, others: Tensor | None = None) -> Tensor:
     """Repulsion of each neighbour per unit ``k_col`` (eq. repulsion).
 
     Args:
@@ -182,13 +186,14 @@ def collision_directions(pos: Tensor, idx: Tensor, mask: Tensor, r_col: float,
         mask: bool [..., A, N] slot in use.
         r_col: potential radius, px.
         eps: norm clamp, px.
+        others: optional [..., A, 2] positions of the other agents (default ``pos``; see :func:`neighbours`).
 
     Returns:
         float [..., A, N, 2] ``-grad_r [r_col exp(-|r| / r_col)] = exp(-|r| / r_col) r / |r|`` with
         ``r = p_i - p_j`` (unitless direction times a decay), zero where ``~mask``.
         ``F_col = (k_col[..., None] * out).sum(-2)`` in px/s^2 with ``k_col`` in px/s^2.
     """
-    r = pos.unsqueeze(-2) - gather_neighbours(pos, idx)  # [..., A, N, 2]
+    r = pos.unsqueeze(-2) - gather_neighbours(pos if others is None else others, idx)  # [..., A, N, 2]
     dist = _safe_norm(r, eps).unsqueeze(-1)  # [..., A, N, 1]
     out = torch.exp(-dist / r_col) * r / dist
     return torch.where(mask.unsqueeze(-1), out, torch.zeros_like(out))

@@ -67,13 +67,15 @@ class Predictions:
         return int(self.pred.shape[1])
 
     def is_oracle(self) -> bool:
-        """True when the numbers use the future: oracle goals or per-step oracle selection."""
+        """True when the numbers use the future (oracle goals, per-step oracle selection, ground-truth neighbours)."""
         return is_oracle(self.meta)
 
 
 def is_oracle(meta: dict) -> bool:
-    """Whether ``meta`` describes an oracle result (true goals, or ultra-sampling's per-step selection)."""
-    return meta.get("goals") == "oracle" or "oracle" in str(meta.get("selection", ""))
+    """Whether ``meta`` describes an oracle result: true goals, ultra-sampling's per-step selection, or
+    ground-truth neighbour futures."""
+    return (meta.get("goals") == "oracle" or "oracle" in str(meta.get("selection", ""))
+            or meta.get("neighbours") == "ground-truth")
 
 
 def _np(x, dtype) -> np.ndarray:

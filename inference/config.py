@@ -32,6 +32,8 @@ class TrainConfig:
     phase2_steps: int = 150
     lr_phase1: float = 2e-3
     lr_phase2: float = 1e-3
+    lr_env: float = 0.05            # q(k_env)'s two scalars (mu_env in prior sds, log sigma_env): at lr_phase1 they
+                                    # could move 0.2 prior sd in 200 steps, i.e. never leave the prior
     alternate_every: int = 1        # Algorithm 1: alternate goal net <-> collision net + env every N steps
     eval_every: int = 25
     checkpoint_every: int = 25
@@ -40,6 +42,8 @@ class TrainConfig:
     val_samples: int = 5            # K for validation best-of-K ADE (model goals, or oracle goals without phase 0)
     test_samples: int = 20          # K for the final test evaluation (best-of-20)
     eval_chunk: int = 32            # windows per forward pass when evaluating
+    test_extras: bool = True        # also forecast the test split with phase 1 only and with ORACLE goals (two
+                                    # more passes; benchmarks/accuracy.py turns them off on large scenes)
     model: BNSPConfig = field(default_factory=BNSPConfig)
     goal: GoalSamplerConfig = field(default_factory=GoalSamplerConfig)
 

@@ -15,6 +15,13 @@ rebuilt from the file; the rate is over the *scored* agents of a window (the onl
 averaged over the K joint samples, and over windows with at least two agents. ``col(gt)`` is the same
 measure on the true futures, for reference. Files without frame ids (``frame < 0``) get no rate.
 
+Calibration (K >= 3): ``cov50``/``cov80``/``cov95`` are the fractions of true (agent, step) positions
+inside the central 50/80/95% region of the predictive distribution at that step (a Gaussian fitted to
+the K samples, Hotelling predictive region; :func:`inference.diagnostics.central_region_coverage`), and
+``nll_kde`` is the mean negative log-likelihood of the truth under a Gaussian KDE of the K samples per
+step (Trajectron++'s sample-based NLL, nats, density per unit^2 of the file's units). A calibrated
+forecaster has ``covXX`` = XX%; lower NLL is better.
+
 Results that use the future (oracle goals, per-step oracle selection) are flagged ``ORACLE``.
 """
 from __future__ import annotations
@@ -32,7 +39,8 @@ from bnsp_pyro.errors import DataError, cli_errors
 from bnsp_pyro.metrics import ade_fde, collision_rate, default_collision_radius
 from bnsp_pyro.predictions import Predictions, load_predictions
 
-METRICS = ("ade", "fde", "ade_mean", "fde_mean", "collision", "collision_gt")
+METRICS = ("ade", "fde", "ade_mean", "fde_mean", "collision", "collision_gt", "cov50", "cov80", "cov95", "nll_kde")
+COVERAGE_LEVELS = (0.5, 0.8, 0.95)
 PROGRESS_ROWS = 50_000  # print a progress line before evaluating a file this large (rows)
 
 
@@ -111,7 +119,8 @@ def evaluate_predictions(p: Predictions) -> dict:
         dict with ``path``, ``experiment``, ``meta``, ``units``, ``K``, ``collision_radius``, ``oracle``,
         ``labels``, ``scenes`` (list of rows) and ``all`` (the pooled row). A row holds ``scene``,
         ``agents``, ``K``, ``windows`` (with >= 2 agents), ``ade``, ``fde``, ``ade_mean``, ``fde_mean``,
-        ``collision``, ``collision_gt`` (fractions; NaN where not available).
+        ``collision``, ``collision_gt`` (fractions; NaN where not available), ``cov50``, ``cov80``,
+        ``cov95`` (coverage fractions) and ``nll_kde`` (nats), NaN for K < 3.
     """
     units = str(p.meta.get("units", "m"))
     radius = float(p.meta.get("collision_radius", default_collision_radius(units)))
@@ -132,8 +141,23 @@ def evaluate_predictions(p: Predictions) -> dict:
         r["collision_gt"] = _nanmean(col_gt[wins]) if has_frames else math.nan
         return r
 
-    scenes = [row(str(s), p.scene == s, gscene == s) for s in np.unique(p.scene)]
-    pooled = row("all", np.ones(len(p), bool), np.ones(gscene.shape[0], bool))
+    def calib(r: dict, agents: np.ndarray) -> dict:
+        from inference.diagnostics import central_region_coverage, kde_nll
+
+        if p.num_samples < 3 or not agents.any():
+            r.update({f"cov{int(100 * q)}": math.nan for q in COVERAGE_LEVELS}, nll_kde=math.nan)
+            return r
+        cov = central_region_coverage(p.pred[agents], p.gt[agents], COVERAGE_LEVELS, "gaussian")
+        r.update({f"cov{int(100 * q)}": float(c) for q, c in zip(COVERAGE_LEVELS, cov)})
+        r["nll_kde"] = kde_nll(p.pred[agents], p.gt[agents])["nll"]
+        return r
+
+    scenes = [calib(row(str(s), p.scene == s, gscene == s), p.scene == s) for s in np.unique(p.scene)]
+    if len(scenes) == 1:
+        pooled = dict(scenes[0], scene="all")
+        pooled["windows"] = row("all", np.ones(len(p), bool), np.ones(gscene.shape[0], bool))["windows"]
+    else:
+        pooled = calib(row("all", np.ones(len(p), bool), np.ones(gscene.shape[0], bool)), np.ones(len(p), bool))
     return {"path": p.path, "experiment": experiment_label(p), "meta": p.meta, "units": units, "K": p.num_samples,
             "collision_radius": radius, "oracle": p.is_oracle(), "labels": labels(p.meta),
             "scenes": scenes, "all": pooled}
@@ -159,13 +183,14 @@ def _fmt(v, pct=False) -> str:
 
 def format_table(rows: list[dict], first: str = "scene") -> str:
     head = (f"{first:<16} {'agents':>7} {'K':>4} {'ADE':>7} {'FDE':>7} {'ADEmean':>8} {'FDEmean':>8} "
-            f"{'col%':>6} {'col%gt':>7}")
+            f"{'col%':>6} {'col%gt':>7} {'cov50':>6} {'cov80':>6} {'cov95':>6} {'NLLkde':>7}")
     lines = [head, "-" * len(head)]
     for r in rows:
         k = r["K"] if not isinstance(r["K"], list) else "/".join(map(str, r["K"]))
         lines.append(f"{str(r['scene'])[:16]:<16} {r['agents']:>7} {k:>4} {_fmt(r['ade']):>7} {_fmt(r['fde']):>7} "
                      f"{_fmt(r['ade_mean']):>8} {_fmt(r['fde_mean']):>8} {_fmt(r['collision'], True):>6} "
-                     f"{_fmt(r['collision_gt'], True):>7}")
+                     f"{_fmt(r['collision_gt'], True):>7} {_fmt(r['cov50']):>6} {_fmt(r['cov80']):>6} "
+                     f"{_fmt(r['cov95']):>6} {_fmt(r['nll_kde']):>7}")
     return "\n".join(lines)
 
 

@@ -48,6 +48,9 @@ class PhaseSpec:
         groups: parameter groups trained, cycled every ``alternate_every`` steps, e.g.
             ``[("goal",), ("collision_env",)]`` for Algorithm 1's alternation.
         lr: Adam learning rate.
+        lr_overrides: ``{parameter name: lr}`` for parameters that need their own rate (names as in
+            ``module.named_parameters()``, e.g. ``env_loc``: one global scalar whose gradient is as
+            consistent as a network's but which must travel several prior standard deviations).
         batches: ``batches(step) -> batch`` (deterministic in ``step`` so that resuming replays the order).
         validate: ``validate() -> dict`` with a ``score`` (lower is better) and printable metrics.
     """
@@ -65,6 +68,8 @@ class PhaseSpec:
     checkpoint_every: int = 25
     patience: int = 5
     clip_norm: float = 10.0
+    lr_overrides: dict = field(default_factory=dict)
+    select_best: bool = True  # keep the best validation state (False: the last, e.g. for parameter recovery)
     history: list = field(default_factory=list)
 
 
@@ -99,7 +104,10 @@ def fit(module, spec: PhaseSpec, ckpt: Checkpoint, set_groups: Callable, log: Ca
         set_groups: ``set_groups(*groups)`` freezes everything else.
     """
     pyro.clear_param_store()
-    optim = pyro.optim.ClippedAdam({"lr": spec.lr, "clip_norm": spec.clip_norm})
+    def optim_args(module_name: str, param_name: str) -> dict:
+        return {"lr": spec.lr_overrides.get(param_name, spec.lr), "clip_norm": spec.clip_norm}
+
+    optim = pyro.optim.ClippedAdam(optim_args)
     svi = SVI(spec.model, spec.guide, optim, loss=Trace_ELBO())
     st = ckpt.phase_state(spec.name)
     if st is not None and st.get("done"):
@@ -137,7 +145,7 @@ def fit(module, spec: PhaseSpec, ckpt: Checkpoint, set_groups: Callable, log: Ca
             val = {"step": step, "loss": float(loss), **val}
             st["history"].append(val)
             last_val = val
-            if val["score"] < st["best_score"]:
+            if val["score"] < st["best_score"] or not spec.select_best:
                 st.update(best_score=val["score"], best_step=step, best_model=copy.deepcopy(module.state_dict()),
                           bad_evals=0)
             else:

@@ -28,7 +28,8 @@ def oracle_goals(win: SceneWindows, num_samples: int) -> torch.Tensor:
 @torch.no_grad()
 def forecast(bnsp: BNSP, windows: SceneWindows, grid: ObstacleGrid, num_samples: int, residual: bool,
              goals: Callable | str = "oracle", chunk: int = 32, device="cpu", progress: bool = False,
-             desc: str = "forecast", record: bool = False, replay_model: bool = False):
+             desc: str = "forecast", record: bool = False, replay_model: bool = False,
+             ground_truth_neighbours: bool = False):
     """K joint samples of every rolled-out agent's future.
 
     Args:
@@ -37,6 +38,8 @@ def forecast(bnsp: BNSP, windows: SceneWindows, grid: ObstacleGrid, num_samples:
         record: also return per-step coefficients and forces of the scored agents (``posterior.nc``).
         replay_model: replay the model on the guide's draws; the default takes the guide's identical
             rollout (half the cost; ``tests/test_model.py`` checks the two agree).
+        ground_truth_neighbours: the paper's ORACLE setting: each agent sees the others at their true
+            future positions (default False: everyone's prediction, from the history alone).
 
     Returns:
         pred float32 [K, W, A, F, 2] world units (CPU); with ``record``, ``(pred, rec)`` where ``rec`` has
@@ -52,7 +55,8 @@ def forecast(bnsp: BNSP, windows: SceneWindows, grid: ObstacleGrid, num_samples:
     nn_max = min(bnsp.cfg.physics.max_neighbours, max(windows.num_agents - 1, 1))
     for s in tqdm(range(0, len(windows), chunk), desc=desc, disable=not progress, leave=False):
         win = windows.index(torch.arange(s, min(s + chunk, len(windows)))).to(device)
-        rb = rollout_batch(win, grid, goal=goal_fn(win, num_samples).to(device), observe_future=False)
+        rb = rollout_batch(win, grid, goal=goal_fn(win, num_samples).to(device), observe_future=False,
+                           ground_truth_neighbours=ground_truth_neighbours)
         rec = {} if record else None
         px = sample_posterior_predictive(bnsp, rb, residual=residual, record=rec, condition=cond,
                                          replay_model=replay_model)  # [K, w, a, F, 2]

@@ -2,7 +2,9 @@
 
 Writes ``DIR/predictions.npz`` (DESIGN section 6, world units, ``meta`` saying goals, neighbours and
 selection) and ``DIR/posterior.nc`` (ArviZ DataTree of the coefficient and force draws; see
-:mod:`inference.posterior`). Neighbours are always the model's own predictions of the other agents.
+:mod:`inference.posterior`). Neighbours: ``predicted`` (default: every visible agent is rolled out and
+the others see its prediction) or ``ground-truth`` (the authors' setting: each agent sees the others at
+their true future positions; an ORACLE, labelled as such).
 
 Goal sources: ``model`` (the run's goal sampler, when the run has one), ``ynet`` (the precomputed Y-net
 goals of the SDD NSP test set, ``--data sdd:nsp``: K = 20), ``oracle`` (the true endpoint; an ORACLE,
@@ -62,6 +64,8 @@ def parse_args(argv=None):
     ap.add_argument("--num-samples", type=int, default=20, help="K samples per agent (default 20)")
     ap.add_argument("--goals", default="model", choices=["model", "ynet", "oracle"])
     ap.add_argument("--selection", default="best-of-k", choices=["best-of-k", "per-step-oracle"])
+    ap.add_argument("--neighbours", default="predicted", choices=["predicted", "ground-truth"],
+                    help="ground-truth: others follow their true future (the paper's setup; an ORACLE)")
     ap.add_argument("--no-residual", action="store_true", help="phase-1 physics only (aleatoric)")
     ap.add_argument("--no-posterior", action="store_true", help="skip posterior.nc")
     ap.add_argument("--out", help="output folder (default: the run directory)")
@@ -106,18 +110,19 @@ def main(argv=None) -> dict:
             return _g[:, rows]
     else:
         goals = "oracle"
-    oracle = args.goals == "oracle" or args.selection == "per-step-oracle"
+    oracle = args.goals == "oracle" or args.selection == "per-step-oracle" or args.neighbours == "ground-truth"
     label = "ORACLE " if oracle else ""
     print(f"{label}forecasting {spec} {args.split}: {windows.summary()}, K={args.num_samples}, goals={args.goals}, "
-          f"neighbours=predicted, selection={args.selection}")
+          f"neighbours={args.neighbours}, selection={args.selection}")
     pred, rec = forecast(model, windows, grid, args.num_samples, residual=not args.no_residual, goals=goals,
-                         chunk=args.chunk, device=args.device, progress=not args.no_progress, record=True)
+                         chunk=args.chunk, device=args.device, progress=not args.no_progress, record=True,
+                         ground_truth_neighbours=args.neighbours == "ground-truth")
     arrays = from_windows(windows, pred, layout="KWA")
     pred_np = arrays["pred"].numpy()
     if args.selection == "per-step-oracle":
         pred_np = per_step_oracle(pred_np, arrays["gt"].numpy())
     meta = {"units": windows.scenes[0].unit, "K": int(pred_np.shape[1]), "goals": args.goals,
-            "neighbours": "predicted", "selection": args.selection, "run_id": run.name, "data": spec,
+            "neighbours": args.neighbours, "selection": args.selection, "run_id": run.name, "data": spec,
             "split": args.split, "residual": not args.no_residual, "samples_drawn": args.num_samples,
             "collision_radius": float(windows.scenes[0].collision_radius), "seed": args.seed}
     arrays["pred"] = pred_np

@@ -173,7 +173,8 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
     build1 = lambda w: rollout_batch(w, grids["train"], num_windows=len(train_w))  # noqa: E731
     p1 = PhaseSpec("phase1", model.model, model.guide, [("goal",), ("collision_env",)], cfg.lr_phase1,
                    _batcher(train_w, grids["train"], cfg, device, build1), val_phase1, cfg.phase1_steps,
-                   alternate_every=cfg.alternate_every, **fit_kw)
+                   alternate_every=cfg.alternate_every,
+                   lr_overrides={"env_loc": cfg.lr_env, "log_sigma_env": cfg.lr_env}, **fit_kw)
     log(f"phase 1: {cfg.phase1_steps} SVI steps, batch {cfg.batch_size} windows; model selection on validation "
         f"ADE given the true endpoints ({ORACLE}, validation split only)")
     st1 = fit(model, p1, ckpt, model.train_only, log=log, progress=progress)
@@ -229,16 +230,18 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
     res_elbo = float(np.mean([elbo.loss(r_model, r_guide, r_test) for _ in range(4)])) / max(int(r_test.mask.sum()), 1)
     res_none = no_residual_nll(r_test, residual_rms(r_train))
     ev = dict(chunk=cfg.eval_chunk, device=device, progress=progress)
-    pred1 = forecast(model, test_w, grids["test"], cfg.test_samples, residual=False, goals=goal_fn,
-                     desc="test phase 1", **ev)
     pred2 = forecast(model, test_w, grids["test"], cfg.test_samples, residual=True, goals=goal_fn,
                      desc="test phase 1+2", **ev)
-    m1, m2, line = score(test_w, pred1), score(test_w, pred2), straight_line_to_goal(test_w)
+    pred1 = (forecast(model, test_w, grids["test"], cfg.test_samples, residual=False, goals=goal_fn,
+                      desc="test phase 1", **ev) if cfg.test_extras else None)
+    m2, line = score(test_w, pred2), straight_line_to_goal(test_w)
+    m1 = score(test_w, pred1) if pred1 is not None else None
     rows = {}
     if sampler is not None:
-        pred_o = forecast(model, test_w, grids["test"], cfg.test_samples, residual=True, goals="oracle",
-                          desc="test oracle goals", **ev)
-        rows["oracle"] = score(test_w, pred_o)
+        if cfg.test_extras:
+            pred_o = forecast(model, test_w, grids["test"], cfg.test_samples, residual=True, goals="oracle",
+                              desc="test oracle goals", **ev)
+            rows["oracle"] = score(test_w, pred_o)
         gl = score(test_w, straight_lines_to_goals(test_w, goal_fn, cfg.test_samples))
         rows["goal_line"] = gl
     unit = test_w.scenes[0].unit
@@ -248,13 +251,15 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
             "selection": "best-of-k", "run_id": out.name, "model": "bnsp (phase 1+2)", "data": cfg.data,
             "split": "test", "dt": 0.4, "collision_radius": float(test_w.scenes[0].collision_radius)}
     save_predictions(out / "predictions.npz", **arrays, meta=meta)
-    arrays1 = from_windows(test_w, pred1, layout="KWA")
-    save_predictions(out / "predictions_phase1.npz", **arrays1, meta={**meta, "model": "bnsp (phase 1 only)"})
+    if pred1 is not None:
+        arrays1 = from_windows(test_w, pred1, layout="KWA")
+        save_predictions(out / "predictions_phase1.npz", **arrays1, meta={**meta, "model": "bnsp (phase 1 only)"})
     result = {
         "run_dir": str(out), "data": cfg.data, "units": unit, "goals": goals_meta, "K": cfg.test_samples,
-        "test": {"phase1": m1, "phase1+2": m2, "straight_line_to_true_goal (oracle)": line,
-                 **({"phase1+2 with oracle goals (oracle)": rows["oracle"],
-                     "goal sampler + straight line": rows["goal_line"]} if rows else {})},
+        "test": {**({"phase1": m1} if m1 is not None else {}), "phase1+2": m2,
+                 "straight_line_to_true_goal (oracle)": line,
+                 **({"phase1+2 with oracle goals (oracle)": rows["oracle"]} if "oracle" in rows else {}),
+                 **({"goal sampler + straight line": rows["goal_line"]} if "goal_line" in rows else {})},
         "test_residual": {**res_err, "neg_elbo_per_residual_cvae": res_elbo, "nll_per_residual_no_residual": res_none},
         "phase1": {k: st1[k] for k in ("step", "best_step", "best_score", "history", "elapsed_s")},
         "phase2": {k: st2[k] for k in ("step", "best_step", "best_score", "history", "elapsed_s")},
@@ -267,10 +272,12 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
     log(f"test results, {cfg.data}, {test_w.num_scored} agents, {unit}, best-of-{cfg.test_samples}, {goals_label}")
     log(f"  {'model':44s} {'ADE':>7s} {'FDE':>7s} {'ADEmean':>8s} {'FDEmean':>8s}")
     table = []
-    if rows:
+    if "goal_line" in rows:
         table.append(("goal sampler + straight line", rows["goal_line"]))
-    table += [(f"BNSP phase 1 ({goals_label})", m1), (f"BNSP phase 1+2 ({goals_label})", m2)]
-    if rows:
+    if m1 is not None:
+        table.append((f"BNSP phase 1 ({goals_label})", m1))
+    table.append((f"BNSP phase 1+2 ({goals_label})", m2))
+    if "oracle" in rows:
         table.append(("BNSP phase 1+2, ORACLE goals", rows["oracle"]))
     table.append(("straight line to the true goal, ORACLE", line))
     for name, m in table:
@@ -282,7 +289,8 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
         f"no residual N(0, s^2) {res_none:.3f} nats")
     log(f"  q(k_env) = Normal({float(model.mu_env.detach()):.2f}, {float(model.sigma_env.detach()):.2f})")
     log(f"wrote {out / 'config.json'}, {out / 'checkpoint.pt'}, {out / 'metrics.json'}, "
-        f"{out / 'predictions.npz'} ({goals_label}), {out / 'predictions_phase1.npz'}"
+        f"{out / 'predictions.npz'} ({goals_label})"
+        + (f", {out / 'predictions_phase1.npz'}" if pred1 is not None else "")
         + (f", {out / GOAL_SAMPLER_FILE}" if sampler is not None else ""))
     return result
 

@@ -38,6 +38,7 @@ data term (``learn_sigma_obs``, off by default: see ``BNSPConfig.sigma_obs_init`
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -103,6 +104,10 @@ class RolloutBatch:
         future: float32 [W, A, F, 2] true future or None (forecasting).
         future_mask: bool [W, A, F] where the future is annotated.
         num_windows: total windows in the dataset (subsampling scale N/B for the global ``k_env``).
+        neighbour_future: float32 [W, A, F, 2] or None. Only for the paper's ground-truth-neighbours
+            setting (an ORACLE: it reads the future): each agent then sees the others at their *true*
+            positions where annotated (its own position stays predicted).
+        neighbour_future_mask: bool [W, A, F] where ``neighbour_future`` is annotated.
     """
 
     hist: torch.Tensor
@@ -114,18 +119,32 @@ class RolloutBatch:
     future: torch.Tensor | None = None
     future_mask: torch.Tensor | None = None
     num_windows: int | None = None
+    neighbour_future: torch.Tensor | None = None
+    neighbour_future_mask: torch.Tensor | None = None
 
     @property
     def sample_shape(self) -> torch.Size:
         return self.goal.shape[:-3]
 
     def with_goal(self, goal: torch.Tensor, goal_steps: torch.Tensor | None = None) -> "RolloutBatch":
-        return RolloutBatch(self.hist, self.valid, goal, self.goal_steps if goal_steps is None else goal_steps,
-                            self.scene_idx, self.grid, self.future, self.future_mask, self.num_windows)
+        return dataclasses.replace(self, goal=goal, goal_steps=self.goal_steps if goal_steps is None else goal_steps)
 
     def without_future(self) -> "RolloutBatch":
-        return RolloutBatch(self.hist, self.valid, self.goal, self.goal_steps, self.scene_idx, self.grid,
-                            None, None, self.num_windows)
+        """The batch without the observed future (``neighbour_future``, an explicit oracle input, is kept)."""
+        return dataclasses.replace(self, future=None, future_mask=None)
+
+    def others_at(self, t: int, p: torch.Tensor, v: torch.Tensor, dt: float):
+        """``(positions, velocities)`` at which agents see each other before future step ``t`` (1..F):
+        ``None`` (their rolled-out states) unless ``neighbour_future`` is set."""
+        if self.neighbour_future is None or t == 1:  # at t = 1 everyone is at the last observed state
+            return None
+        nf, nm = self.neighbour_future, self.neighbour_future_mask
+        cur, cm = nf[..., t - 2, :], nm[..., t - 2]
+        prev = nf[..., t - 3, :] if t >= 3 else self.hist[..., -1, :]
+        pm = nm[..., t - 3] if t >= 3 else torch.ones_like(cm)
+        o_p = torch.where(cm[..., None], cur, p)
+        o_v = torch.where((cm & pm)[..., None], (cur - prev) / dt, v)
+        return o_p, o_v
 
 
 def fill_history(pos: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -165,8 +184,11 @@ def true_goals(win: SceneWindows, F: int = F_FUT, H: int = H_OBS):
 
 
 def rollout_batch(win: SceneWindows, grid: ObstacleGrid, goal=None, observe_future: bool = True,
-                  num_windows: int | None = None) -> RolloutBatch:
-    """Build a :class:`RolloutBatch` from windows (true goals unless ``goal`` [..., W, A, 2] is given)."""
+                  num_windows: int | None = None, ground_truth_neighbours: bool = False) -> RolloutBatch:
+    """Build a :class:`RolloutBatch` from windows (true goals unless ``goal`` [..., W, A, 2] is given).
+
+    ``ground_truth_neighbours=True`` is the paper's ORACLE setting: agents see each other at their true
+    future positions (see :attr:`RolloutBatch.neighbour_future`)."""
     H = H_OBS
     filled = fill_history(win.pos[:, :, :H], win.mask[:, :, :H])
     goal_steps = torch.full(win.rolled.shape, float(win.pos.shape[2] - H), device=win.device)
@@ -174,8 +196,12 @@ def rollout_batch(win: SceneWindows, grid: ObstacleGrid, goal=None, observe_futu
         goal, goal_steps = true_goals(win)
     fut = win.pos[:, :, H:] if observe_future else None
     fmask = (win.mask[:, :, H:] & win.rolled[..., None]) if observe_future else None
+    nf = nfm = None
+    if ground_truth_neighbours:
+        nf, nfm = win.pos[:, :, H:], win.mask[:, :, H:]
     return RolloutBatch(hist=filled, valid=win.rolled, goal=goal, goal_steps=goal_steps, scene_idx=win.scene_idx,
-                        grid=grid, future=fut, future_mask=fmask, num_windows=num_windows or len(win))
+                        grid=grid, future=fut, future_mask=fmask, num_windows=num_windows or len(win),
+                        neighbour_future=nf, neighbour_future_mask=nfm)
 
 
 class BNSP(nn.Module):
@@ -283,15 +309,17 @@ class BNSP(nn.Module):
                         dim=S.WINDOWS_DIM), pyro.plate(S.AGENTS_PLATE, A, dim=S.AGENTS_DIM):
             agent_mask = valid[..., None]  # [..., W, A, 1]
             for t in range(1, cfg.future_steps + 1):
-                idx, nmask = physics.neighbours(p, v, valid, pc)  # [..., W, A, N]
+                others = batch.others_at(t, p, v, pc.dt)  # None unless the ground-truth-neighbours oracle
+                o_p = None if others is None else others[0]
+                idx, nmask = physics.neighbours(p, v, valid, pc, others=o_p)  # [..., W, A, N]
                 steps_left = (batch.goal_steps - (t - 1)).clamp(min=1.0)
                 gdir = physics.goal_direction(p, v, goal, steps_left, pc.dt)
-                cdir = physics.collision_directions(p, idx, nmask, pc.r_col)  # [..., W, A, N, 2]
+                cdir = physics.collision_directions(p, idx, nmask, pc.r_col, others=o_p)  # [..., W, A, N, 2]
                 pts, pmask = lookup(batch.grid, batch.scene_idx, p)
                 edir = physics.environment_direction(p, v, pts, pmask, pc)
                 if is_guide:
                     mg, sg, hg = self.goal_net(p, v, goal, hg)
-                    mc, sc, hc = self.col_net(p, v, idx, nmask, hc)
+                    mc, sc, hc = self.col_net(p, v, idx, nmask, hc, others=others)
                     d_goal, d_col = dist.Normal(mg[..., None], sg[..., None]), dist.Normal(mc, sc)
                 else:
                     d_goal = dist.Normal(torch.tensor(pr.k_goal_mean, device=dev),

@@ -221,6 +221,35 @@ def test_posterior_predictive_shape_finite_and_zero_padding(windows, residual):
         assert float(z.base_dist.base_dist.scale.max()) == pytest.approx(1.3)
 
 
+def test_ground_truth_neighbours_read_the_others_future_only(windows):
+    """The paper's oracle setting: agents see the others at their true future positions. The default
+    (predicted neighbours) never reads the future; with ground truth, moving the *others'* futures moves
+    an agent's forecast, while its *own* true future never reaches its own forecast."""
+    win, grid, n = windows
+    m = BNSP()
+    goal, _ = true_goals(win)
+    K = 2
+
+    def run(w, gt):
+        rb = rollout_batch(w, grid, goal=goal.expand(K, *goal.shape), observe_future=False, num_windows=n,
+                           ground_truth_neighbours=gt)
+        pyro.set_rng_seed(5)
+        return sample_posterior_predictive(m, rb, residual=True, replay_model=True)  # [K, W, A, F, 2]
+
+    others = win.pos.clone()
+    others[0, 1:, 8:] += 25.0  # every other agent of window 0, future only
+    w_others = dataclasses.replace(win, pos=others)
+    own = win.pos.clone()
+    own[0, 0, 8:] += 25.0  # agent 0's own future only
+    w_own = dataclasses.replace(win, pos=own)
+    base, base_gt = run(win, False), run(win, True)
+    torch.testing.assert_close(run(w_others, False), base)
+    torch.testing.assert_close(run(w_own, False), base)
+    assert not torch.allclose(run(w_others, True)[:, 0, 0], base_gt[:, 0, 0])
+    torch.testing.assert_close(run(w_own, True)[:, 0, 0], base_gt[:, 0, 0])
+    assert not torch.allclose(base_gt[:, 0], base[:, 0])
+
+
 def _pad_agent(rb: RolloutBatch, offset: float = 30.0) -> RolloutBatch:
     """Append a padding agent (valid False) right next to agent 0 of every window."""
     def cat(x, extra):

@@ -158,3 +158,30 @@ def test_model_to_world_inverts_the_scene_transform():
     torch.testing.assert_close(world[:, :, 0], w.world[:, :, 8:], atol=1e-5, rtol=0)
     kwa = model_to_world(w, fut_px.permute(2, 0, 1, 3, 4), window_dim=1)
     torch.testing.assert_close(kwa.permute(1, 2, 0, 3, 4), world)
+
+
+def test_evaluate_reports_calibration_of_a_known_gaussian_predictive(tmp_path):
+    """The truth and the K samples come from the same Gaussian: coverage equals the nominal level within
+    sampling error, the KDE NLL is near the Gaussian's entropy, and K = 1 gives NaN (not a number)."""
+    from inference.evaluate import evaluate_predictions
+
+    g = np.random.default_rng(3)
+    n, k = 400, 200
+    centre = g.normal(size=(n, 1, 12, 2)) * 5
+    a = {"pred": centre + g.normal(size=(n, k, 12, 2)), "obs": g.normal(size=(n, 8, 2)),
+         "gt": centre[:, 0] + g.normal(size=(n, 12, 2)), "scene": ["a"] * (n // 2) + ["b"] * (n // 2),
+         "frame": np.arange(n) * 10, "agent_id": np.arange(n)}
+    r = evaluate_predictions(load_predictions(save_predictions(tmp_path / "p.npz", **a, meta=META)))
+    se = np.sqrt(0.05 * 0.95 / (n * 12)) * 3  # ~3 sd of the 95% coverage estimate (steps correlate little here)
+    for row in [*r["scenes"], r["all"]]:
+        for q in (50, 80, 95):
+            assert abs(row[f"cov{q}"] - q / 100) < max(se, 0.02) * (2 if row["scene"] != "all" else 1), (row, q)
+    entropy = np.log(2 * np.pi * np.e)  # 2-D standard normal, nats
+    assert abs(r["all"]["nll_kde"] - entropy) < 0.15
+    # an overconfident predictive (samples 3x too narrow) under-covers
+    b = dict(a, pred=centre + g.normal(size=(n, k, 12, 2)) / 3)
+    r = evaluate_predictions(load_predictions(save_predictions(tmp_path / "q.npz", **b, meta=META)))
+    assert r["all"]["cov95"] < 0.5
+    one = dict(a, pred=a["pred"][:, :1])
+    r = evaluate_predictions(load_predictions(save_predictions(tmp_path / "k1.npz", **one, meta=META)))
+    assert np.isnan(r["all"]["cov95"]) and np.isnan(r["all"]["nll_kde"])

@@ -229,3 +229,51 @@ def test_goal_line_baseline_without_run_is_one_line(crowd, tmp_path):
     proc = subprocess.run([sys.executable, "-m", "inference.baselines", "--model", "goal-line", "--data", str(data),
                            "--out", str(tmp_path)], capture_output=True, text=True, env=ENV)
     assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1 and "--run" in proc.stderr
+
+
+def test_real_data_slice_train_predict_evaluate_and_recompute(real_data, tmp_path):
+    """End to end on real files: slices of the zara1 experiment (train: crowds_zara02, val and test:
+    crowds_zara01, by frame range) in the user format; train tiny, predict with the default protocol and
+    with the ground-truth-neighbours oracle, evaluate, and recompute ADE/FDE from the raw test file."""
+    from bnsp_pyro.metrics import ade_fde
+    from inference.evaluate import main as evaluate_main
+    from inference.predict import main as predict_main
+
+    src = {"train": (real_data / "eth_ucy/zara1/train/crowds_zara02_train.txt", 0, 1200),
+           "val": (real_data / "eth_ucy/zara1/val/crowds_zara02_val.txt", None, None),
+           "test": (real_data / "eth_ucy/zara1/test/crowds_zara01.txt", 0, 1500)}
+    data = tmp_path / "zslice"
+    for split, (path, lo, hi) in src.items():
+        rows = np.loadtxt(path)
+        if lo is not None:
+            rows = rows[(rows[:, 0] >= lo) & (rows[:, 0] < hi)]
+        (data / split).mkdir(parents=True)
+        np.savetxt(data / split / "zara.txt", rows, fmt=["%d", "%d", "%.6f", "%.6f"], delimiter="\t")
+    cfg = tmp_path / "tiny.json"
+    cfg.write_text(json.dumps(TINY))
+    run = tmp_path / "run"
+    proc = _cli("--data", data, "--config", cfg, "--phase1-steps", 2, "--phase2-steps", 2, "--out", run,
+                "--no-progress", timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    out, gt_out = tmp_path / "pred", tmp_path / "pred_gt"
+    predict_main(["--run", str(run), "--num-samples", "4", "--out", str(out), "--no-progress", "--no-posterior"])
+    predict_main(["--run", str(run), "--num-samples", "4", "--out", str(gt_out), "--no-progress", "--no-posterior",
+                  "--neighbours", "ground-truth"])
+    p, q = load_predictions(out / "predictions.npz"), load_predictions(gt_out / "predictions.npz")
+    assert p.meta["neighbours"] == "predicted" and not p.is_oracle()
+    assert q.meta["neighbours"] == "ground-truth" and q.is_oracle()
+    assert np.array_equal(p.gt, q.gt) and not np.allclose(p.pred, q.pred)
+    # outside check: the ground truth and observations are the raw file's rows at those frames and ids
+    raw = np.loadtxt(src["test"][0])
+    raw = raw[raw[:, 0] < src["test"][2]]
+    lookup = {(int(f), int(a)): (x, y) for f, a, x, y in raw}
+    for i in range(0, len(p), max(len(p) // 25, 1)):
+        for t in range(12):
+            frame = int(p.frame[i]) + 10 * (8 + t)
+            np.testing.assert_allclose(p.gt[i, t], lookup[(frame, int(p.agent_id[i]))], atol=1e-5)
+        np.testing.assert_allclose(p.obs[i, 0], lookup[(int(p.frame[i]), int(p.agent_id[i]))], atol=1e-5)
+    res = evaluate_main([str(out / "predictions.npz"), "--json", str(tmp_path / "m.json")])
+    mine = ade_fde(torch.from_numpy(p.pred), torch.from_numpy(p.gt))
+    row = res["files"][0]["all"]
+    assert row["ade"] == pytest.approx(float(mine["ade"])) and row["fde"] == pytest.approx(float(mine["fde"]))
+    assert 0 <= row["cov95"] <= 1 and np.isfinite(row["nll_kde"])

@@ -9,14 +9,19 @@ plaza). Every ``dt`` = 0.4 s, for every agent ``i`` alive (model units, :mod:`bn
     k_goal_i,t   ~ N(TRUE_K_GOAL_MEAN, TRUE_K_GOAL_SD)        per agent and step, 1/s
     k_col_ij,t   ~ N(TRUE_K_COL_MEAN, TRUE_K_COL_SD)          per neighbour pair (same Omega_i rule), px/s^2
     k_env        = TRUE_K_ENV                                fixed, px^2/s^2
-    F_goal = k_goal (u_px * (d - p)/|d - p| - v)    (= goal_direction with T - t = |d - p| / (u_px dt))
+    F_goal = k_goal (u_px * (d - p)/|d - p| - v)    (goal_form "speed": goal_direction, T - t = |d - p| / (u_px dt))
+    F_goal = k_goal ((d - p)/((T_i - t) dt) - v)     (goal_form "countdown": T_i = spawn + |d - s| / (u_px dt))
     F_col  = sum_j k_col_ij exp(-|r_ij| / r_col) r_ij / |r_ij|                       (eq. repulsion)
     F_env  = k_env (p - c) / |p - c|^2, c = centroid of obstacle points in the box ahead (eq. f_env)
-    v' = v + F dt ;  p' = p + v' dt + eps,  eps ~ N(0, noise_sd_px^2 I)              (eq. bnsde)
+    v' = v + (F + xi) dt ;  p' = p + v' dt + eps,  xi ~ N(0, accel_noise_sd^2 I), eps ~ N(0, noise_sd_px^2 I)
 
-The goal force uses the agent's *desired velocity* towards its destination (the classic social-force
-form); the model instead sees the window's last position ``p_T`` and ``T - t``, so ``k_goal`` is
-recovered only approximately. Positions are recorded every step (frame step 10, as ETH/UCY).
+The default crowd (``goal_form="speed"``) steers with the classic social-force *desired velocity*
+towards a far destination; the model instead sees the window's last position ``p_T`` and ``T - t``, so
+its ``k_goal`` is not the same quantity. :data:`RECOVERY` is the crowd for parameter recovery: the goal
+force has the model's own countdown form towards a destination reached at a scheduled step ``T_i``
+(recorded per agent, see :func:`destination_goals`), the coefficients' truths differ from the priors,
+there is no position noise (the observed velocity is the true one) and the unexplained part is an
+acceleration noise ``xi``. Positions are recorded every step (frame step 10, as ETH/UCY).
 Agents live in a fixed pool of ``max_agents`` slots with an alive mask, so every step is vectorised
 over agents; the only Python loop is over time steps.
 """
@@ -66,6 +71,9 @@ class SyntheticConfig:
         k_col_mean, k_col_sd: truth of k_col, px/s^2.
         k_env: truth of k_env, px^2/s^2.
         noise_sd_px: position noise sd per step, px.
+        accel_noise_sd: acceleration noise sd per step and axis, px/s^2 (0 = none).
+        goal_form: ``"speed"`` (desired velocity ``u`` towards the destination) or ``"countdown"``
+            (the model's form, towards the destination at the agent's scheduled arrival step).
         max_agents: size of the agent pool (spawns are skipped while it is full).
         spawn_inset_m: spawn/destination points lie this far inside the plaza edge, m.
         arrival_m: an agent leaves within this distance of its destination, m.
@@ -91,6 +99,8 @@ class SyntheticConfig:
     k_col_sd: float = TRUE_K_COL_SD
     k_env: float = TRUE_K_ENV
     noise_sd_px: float = TRUE_NOISE_SD_PX
+    accel_noise_sd: float = 0.0
+    goal_form: str = "speed"
     max_agents: int = 48
     spawn_inset_m: float = 0.3
     arrival_m: float = 0.5
@@ -98,6 +108,15 @@ class SyntheticConfig:
     spawn_tries: int = 8
     sight_samples: int = 32
     physics: PhysicsConfig = field(default_factory=PhysicsConfig)
+
+
+# The crowd for parameter recovery (benchmarks/recovery.py, tests/test_model.py): the model's goal form,
+# truths away from the priors (k_goal prior N(1.1216, 0.1255), k_env prior N(65, 10)), no position noise.
+# Nine pillars instead of the default obstacles, so that ~10% of agent-steps feel the environment force.
+PILLARS = ((6.0, 6.0, 0.6), (10.0, 10.0, 0.8), (14.0, 14.0, 0.6), (6.0, 14.0, 0.6), (14.0, 6.0, 0.6),
+           (10.0, 4.5, 0.5), (10.0, 15.5, 0.5), (4.5, 10.0, 0.5), (15.5, 10.0, 0.5))
+RECOVERY = SyntheticConfig(goal_form="countdown", k_goal_mean=0.85, k_goal_sd=0.15, k_env=110.0, noise_sd_px=0.0,
+                           accel_noise_sd=4.0, rects=(), circles=PILLARS)
 
 
 TRUE_PARAMETERS = {
@@ -126,6 +145,8 @@ class SimulationRecord:
         k_goal: float32 [n] every sampled k_goal (alive agents), 1/s.
         k_col: float32 [m] every sampled k_col of an active neighbour pair, px/s^2.
         walkable: uint8 [rows, cols] mask, 1 = walkable.
+        dest_px: float32 [n_agents, 2] destination of each agent id, px.
+        arrive_step: float32 [n_agents] scheduled arrival step ``T_i`` (simulation steps, frame / 10).
     """
 
     frame: np.ndarray
@@ -135,6 +156,8 @@ class SimulationRecord:
     k_goal: np.ndarray
     k_col: np.ndarray
     walkable: np.ndarray
+    dest_px: np.ndarray
+    arrive_step: np.ndarray
 
 
 def plaza_mask(cfg: SyntheticConfig) -> np.ndarray:
@@ -206,7 +229,10 @@ def _simulate(cfg: SyntheticConfig) -> SimulationRecord:
     alive = torch.zeros(P, dtype=torch.bool)
     ident = torch.full((P,), -1, dtype=torch.long)
     next_id = 0
-    rows_f, rows_a, rows_xy, rows_v, kg, kc = [], [], [], [], [], []
+    if cfg.goal_form not in ("speed", "countdown"):
+        raise ValueError(f"goal_form must be 'speed' or 'countdown', not {cfg.goal_form!r}")
+    arrive = torch.zeros(P)  # scheduled arrival step of each slot
+    rows_f, rows_a, rows_xy, rows_v, kg, kc, dests, arrivals = [], [], [], [], [], [], [], []
     n_steps = int(round(cfg.duration_s / pc.dt))
     plaza_px = cfg.plaza_m * ppm
     for t in range(n_steps):  # loop over time steps only
@@ -220,6 +246,9 @@ def _simulate(cfg: SyntheticConfig) -> SimulationRecord:
             s_t, d_t = torch.as_tensor(s, dtype=torch.float32), torch.as_tensor(d, dtype=torch.float32)
             pos[slots], dest[slots], speed[slots] = s_t, d_t, u
             vel[slots] = u[:, None] * (d_t - s_t) / (d_t - s_t).norm(dim=-1, keepdim=True)
+            arrive[slots] = t + (d_t - s_t).norm(dim=-1) / (u * pc.dt)
+            dests.append(d_t.numpy().copy())
+            arrivals.append(arrive[slots].numpy().copy())
             alive[slots] = True
             ident[slots] = torch.arange(next_id, next_id + slots.numel())
             next_id += slots.numel()
@@ -227,12 +256,17 @@ def _simulate(cfg: SyntheticConfig) -> SimulationRecord:
         idx, nmask = neighbours(pos, vel, alive, pc)  # [P, N]
         k_col = cfg.k_col_mean + cfg.k_col_sd * torch.randn(idx.shape, generator=gen)  # [P, N]
         k_goal = cfg.k_goal_mean + cfg.k_goal_sd * torch.randn(P, generator=gen)  # [P]
-        steps_left = ((dest - pos).norm(dim=-1) / (speed * pc.dt)).clamp_min(1.0)  # [P]
+        if cfg.goal_form == "speed":
+            steps_left = ((dest - pos).norm(dim=-1) / (speed * pc.dt)).clamp_min(1.0)  # [P]
+        else:
+            steps_left = (arrive - t).clamp_min(1.0)
         g_dir = goal_direction(pos, vel, dest, steps_left, pc.dt)
         c_dir = collision_directions(pos, idx, nmask, pc.r_col, pc.eps)
         o_pts, o_mask = lookup(grid, scene0, pos[None])  # [1, P, K, 2]
         e_dir = environment_direction(pos, vel, o_pts[0], o_mask[0], pc)
         force = total_force(k_goal, g_dir, k_col, c_dir, cfg.k_env, e_dir)
+        if cfg.accel_noise_sd > 0:
+            force = force + cfg.accel_noise_sd * torch.randn(P, 2, generator=gen)
         noise = cfg.noise_sd_px * torch.randn(P, 2, generator=gen)
         rec = alive.clone()
         rows_f.append(np.full(int(rec.sum()), t * FRAME_STEP, np.int64))
@@ -250,7 +284,9 @@ def _simulate(cfg: SyntheticConfig) -> SimulationRecord:
     cat = np.concatenate
     return SimulationRecord(frame=cat(rows_f), agent_id=cat(rows_a), xy_px=cat(rows_xy).reshape(-1, 2),
                             speed_px=cat(rows_v), k_goal=cat(kg).astype(np.float32),
-                            k_col=cat(kc).astype(np.float32), walkable=walk)
+                            k_col=cat(kc).astype(np.float32), walkable=walk,
+                            dest_px=cat(dests).reshape(-1, 2).astype(np.float32) if dests else np.zeros((0, 2), np.float32),
+                            arrive_step=cat(arrivals).astype(np.float32) if arrivals else np.zeros(0, np.float32))
 
 
 def scene_info(cfg: SyntheticConfig, split: str = "train", walkable: np.ndarray | None = None) -> SceneInfo:
@@ -295,3 +331,22 @@ def synthetic_split(split: str, cfg: SyntheticConfig | None = None) -> SceneWind
     """
     tracks, info = simulate(split_config(split, cfg), split)
     return make_windows(tracks, info)
+
+
+def destination_goals(win: SceneWindows, rec: SimulationRecord) -> tuple[torch.Tensor, torch.Tensor]:
+    """The simulator's own goal of every agent of ``win`` (a window set cut from ``rec``'s tracks).
+
+    Returns:
+        ``(goal float32 [W, A, 2] px, goal_steps float32 [W, A])``: the agent's destination and the
+        steps from the window's last observed frame to its scheduled arrival (>= 1), the inputs for which
+        the model's goal force equals the ``"countdown"`` simulator's (padding gets 0 and 1).
+    """
+    from bnsp_pyro.data.batch import H_OBS
+    ids = win.agent_id.clamp(min=0).cpu().numpy()
+    real = (win.agent_id >= 0).cpu().numpy()
+    if real.any() and ids[real].max() >= rec.dest_px.shape[0]:
+        raise ValueError("destination_goals: the windows hold agent ids the simulation record does not have")
+    dest = np.where(real[..., None], rec.dest_px[ids], 0.0).astype(np.float32)
+    t_obs = (win.frames[:, H_OBS - 1].cpu().numpy() / FRAME_STEP)[:, None]
+    steps = np.where(real, np.maximum(rec.arrive_step[ids] - t_obs, 1.0), 1.0).astype(np.float32)
+    return torch.as_tensor(dest, device=win.device), torch.as_tensor(steps, device=win.device)

@@ -1,0 +1,305 @@
+"""The accuracy benchmark: ETH/UCY leave-one-out and SDD, best-of-20, our default protocol.
+
+``python -m benchmarks.accuracy [--scenes eth,hotel,univ,zara1,zara2,sdd] [--budget default|quick|smoke]
+[--jobs N] [--runs DIR] [--out DIR] [--reuse]`` (``make bench-accuracy``).
+
+Per experiment it trains ``python -m inference.svi`` (phase 0 goal sampler, phases 1-2, selection on the
+validation split only) into ``--runs/<scene>`` and scores the test split under the **default protocol**:
+goals from our own goal sampler (history only), neighbours predicted (every visible agent rolled out
+jointly, never their true future), all K = 20 samples kept (best-of-20). Beside it: the same goals
+joined by straight lines ("goal line", the baseline the physics must beat), constant velocity, sampled
+constant velocity, and the paper's Table 3 (ETH/UCY, m) and Table 2 (SDD, px) numbers. SDD:
+
+* (a) ``sdd``: trained on the TrajNet train files in pixels, tested on the full 2829-sample Y-net
+  TrajNet test set (neighbours from its frame and track ids), with our own goals;
+* (b) ``sdd:nsp``: the same model on the NSP test set (2123 samples) with the precomputed Y-net goals;
+  those files carry no frame or track ids, so (b) has **no neighbour data** (each sample alone).
+
+Every number is recomputed from the written ``predictions.npz`` by :mod:`inference.evaluate` (the file an
+outside check reads). Collision rate: the fraction of scored agent pairs of a window whose discs
+(0.2 m / 7.5 px) overlap, averaged over samples (paper Table 6 setting). Budgets: ``default`` is
+:class:`inference.config.TrainConfig` as shipped; ``quick`` and ``smoke`` shorten training (and are
+labelled). Each experiment runs in its own process (``OMP_NUM_THREADS=1``); ``--jobs 2`` runs two at
+once on a 2-core machine. Writes ``--out/accuracy.json`` and ``--out/accuracy.md``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from bnsp_pyro.data.paths import REPO_ROOT
+from bnsp_pyro.errors import DataError, cli_errors
+
+SPECS = {"eth": "eth_ucy:eth", "hotel": "eth_ucy:hotel", "univ": "eth_ucy:univ", "zara1": "eth_ucy:zara1",
+         "zara2": "eth_ucy:zara2", "sdd": "sdd"}
+ETH_UCY = ("eth", "hotel", "univ", "zara1", "zara2")
+# Paper Table 3 (ETH/UCY standard sampling, m) and Table 2 (SDD, px): BNSP-SFM and NSP-SFM, ADE/FDE.
+PAPER = {"eth": (0.25, 0.25), "hotel": (0.09, 0.11), "univ": (0.20, 0.38), "zara1": (0.16, 0.27),
+         "zara2": (0.12, 0.19), "avg": (0.16, 0.24), "sdd": (6.46, 10.49), "sdd_nsp": (6.46, 10.49)}
+PAPER_NSP = {"eth": (0.25, 0.24), "hotel": (0.09, 0.13), "univ": (0.21, 0.38), "zara1": (0.16, 0.27),
+             "zara2": (0.12, 0.20), "avg": (0.17, 0.24), "sdd": (6.52, 10.61), "sdd_nsp": (6.52, 10.61)}
+YNET_SDD = (7.85, 11.85)
+PAPER_COLLISION = {"eth": 0.0, "hotel": 0.0, "univ": 0.0148, "zara1": 0.0, "zara2": 0.0066, "sdd": 0.0040}
+BUDGETS = {
+    "default": {},
+    "quick": {"phase0_steps": 1000, "phase1_steps": 100, "phase2_steps": 100},
+    "smoke": {"phase0_steps": 20, "phase0_batch_size": 64, "phase1_steps": 2, "phase2_steps": 2, "eval_every": 1,
+              "checkpoint_every": 1, "val_windows": 4, "val_samples": 2},
+}
+
+
+def parse_args(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.accuracy", description=__doc__.split("\n")[0])
+    ap.add_argument("--scenes", default=",".join(SPECS), help="comma list of " + ", ".join(SPECS))
+    ap.add_argument("--budget", default="default", choices=list(BUDGETS), help="training budget (default %(default)s)")
+    ap.add_argument("--jobs", type=int, default=1, help="experiments trained at once (one torch thread each)")
+    ap.add_argument("--runs", default=str(REPO_ROOT / "runs" / "accuracy"), help="run directories (default %(default)s)")
+    ap.add_argument("--out", default=str(REPO_ROOT / "benchmarks" / "results"), help="where accuracy.{json,md} go")
+    ap.add_argument("--reuse", action="store_true", help="score existing finished runs instead of retraining them")
+    ap.add_argument("--test-extras", action="store_true",
+                    help="also forecast with phase 1 only and with ORACLE goals (two more test passes)")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    scenes = [s.strip() for s in args.scenes.split(",") if s.strip()]
+    bad = [s for s in scenes if s not in SPECS]
+    if bad:
+        raise DataError(f"--scenes: unknown {bad} (choose from {', '.join(SPECS)})")
+    if args.jobs < 1:
+        raise DataError("--jobs must be >= 1")
+    args.scenes = scenes
+    return args
+
+
+def _config_file(runs: Path, scene: str, args) -> Path:
+    cfg = {"data": SPECS[scene], "seed": args.seed, "test_extras": bool(args.test_extras), **BUDGETS[args.budget]}
+    path = runs / f"{scene}.config.json"
+    path.write_text(json.dumps(cfg, indent=2))
+    return path
+
+
+def _finished(run: Path) -> bool:
+    return (run / "metrics.json").exists() and (run / "predictions.npz").exists()
+
+
+def _launch(cmd: list[str], log: Path) -> subprocess.Popen:
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+    fh = open(log, "w")
+    return subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, env=env, cwd=str(REPO_ROOT))
+
+
+def train_all(args, runs: Path) -> dict[str, float]:
+    """Train every requested scene (``--jobs`` at a time); returns wall seconds per scene."""
+    todo = []
+    for scene in args.scenes:
+        run = runs / scene
+        if args.reuse and _finished(run):
+            print(f"[{scene}] reusing the finished run {run}")
+            continue
+        if (run / "checkpoint.pt").exists() and not _finished(run):
+            cmd_extra = ["--resume"]  # an interrupted run continues from its last checkpoint
+        elif run.exists() and _finished(run):
+            raise DataError(f"{run}: already holds a finished run; pass --reuse, or remove it to retrain")
+        else:
+            cmd_extra = []
+        cmd = [sys.executable, "-m", "inference.svi", "--config", str(_config_file(runs, scene, args)),
+               "--out", str(run), "--no-progress", *cmd_extra]
+        todo.append((scene, cmd))
+    walls, running = {}, {}
+    while todo or running:
+        while todo and len(running) < args.jobs:
+            scene, cmd = todo.pop(0)
+            log = runs / f"{scene}.log"
+            print(f"[{scene}] training: {' '.join(cmd[1:])}  (log: {log})", flush=True)
+            running[scene] = (_launch(cmd, log), time.time(), log)
+        time.sleep(5)
+        for scene, (proc, t0, log) in list(running.items()):
+            if proc.poll() is None:
+                continue
+            del running[scene]
+            walls[scene] = time.time() - t0
+            if proc.returncode != 0:
+                tail = log.read_text().strip().splitlines()[-3:]
+                raise DataError(f"[{scene}] inference.svi failed (exit {proc.returncode}); see {log}: {' | '.join(tail)}")
+            print(f"[{scene}] done in {walls[scene] / 60:.1f} min", flush=True)
+    return walls
+
+
+def predict_nsp(runs: Path) -> Path:
+    """SDD (b): the ``sdd`` run on the NSP test set with the Y-net goals (no neighbour data)."""
+    out = runs / "sdd" / "nsp"
+    if (out / "predictions.npz").exists():
+        return out / "predictions.npz"
+    cmd = [sys.executable, "-m", "inference.predict", "--run", str(runs / "sdd"), "--data", "sdd:nsp",
+           "--goals", "ynet", "--num-samples", "20", "--out", str(out), "--no-posterior", "--no-progress"]
+    print(f"[sdd_nsp] forecasting: {' '.join(cmd[1:])}", flush=True)
+    log = runs / "sdd_nsp.log"
+    proc = _launch(cmd, log)
+    if proc.wait() != 0:
+        raise DataError(f"[sdd_nsp] inference.predict failed; see {log}")
+    return out / "predictions.npz"
+
+
+def baselines(spec: str, seed: int) -> dict:
+    """Constant velocity (K = 1) and sampled constant velocity (K = 20) on the test split."""
+    from bnsp_pyro.data import load_split
+    from bnsp_pyro.metrics import ade_fde
+    from bnsp_pyro.predictions import from_windows
+    from inference.baselines import BaselineConfig, predict
+
+    win = load_split(spec, "test")
+    out = {}
+    for name in ("cv", "cv-sampled"):
+        cfg = BaselineConfig(model=name, data=spec, seed=seed)
+        arr = from_windows(win, predict(win, cfg, torch.Generator().manual_seed(seed), spec), layout="WAK")
+        m = ade_fde(arr["pred"], arr["gt"])
+        out[name] = {"ade": float(m["ade"]), "fde": float(m["fde"])}
+    return out
+
+
+def score_file(path: Path) -> dict:
+    from bnsp_pyro.predictions import load_predictions
+    from inference.evaluate import evaluate_predictions
+
+    r = evaluate_predictions(load_predictions(path))
+    keys = ("agents", "ade", "fde", "ade_mean", "fde_mean", "collision", "collision_gt", "cov50", "cov80", "cov95", "nll_kde")
+    return {**{k: r["all"][k] for k in keys},
+            "K": r["K"], "units": r["units"], "labels": r["labels"], "file": str(path)}
+
+
+def collect(args, runs: Path, walls: dict) -> dict:
+    rows = {}
+    for scene in args.scenes:
+        run = runs / scene
+        metrics = json.loads((run / "metrics.json").read_text())
+        bnsp = score_file(run / "predictions.npz")
+        test = metrics["test"]
+        row = {"scene": scene, "data": SPECS[scene], "units": bnsp["units"], "bnsp": bnsp,
+               "bnsp_phase1": test.get("phase1"), "goal_line": test.get("goal sampler + straight line"),
+               "oracle_goals (ORACLE)": test.get("phase1+2 with oracle goals (oracle)"),
+               "baselines": baselines(SPECS[scene], args.seed), "paper": PAPER.get(scene), "paper_nsp_sfm": PAPER_NSP.get(scene),
+               "paper_collision": PAPER_COLLISION.get(scene), "train_wall_s": walls.get(scene, metrics.get("wall_time_s")),
+               "test_residual": metrics.get("test_residual"), "k_env_posterior": metrics.get("k_env_posterior"),
+               "run": str(run)}
+        rows[scene] = row
+        print(f"[{scene}] BNSP {bnsp['ade']:.3f}/{bnsp['fde']:.3f} {bnsp['units']}; goal line "
+              f"{row['goal_line']['ade']:.3f}/{row['goal_line']['fde']:.3f}", flush=True)
+        if scene == "sdd":
+            nsp = score_file(predict_nsp(runs))
+            rows["sdd_nsp"] = {"scene": "sdd_nsp", "data": "sdd:nsp", "units": nsp["units"], "bnsp": nsp,
+                               "goals": "ynet (precomputed Y-net goals)", "neighbours": "none (the NSP files carry no ids)",
+                               "paper": PAPER["sdd_nsp"], "paper_nsp_sfm": PAPER_NSP["sdd_nsp"], "run": str(run)}
+            print(f"[sdd_nsp] BNSP with Y-net goals, no neighbours {nsp['ade']:.2f}/{nsp['fde']:.2f} px", flush=True)
+    done = [s for s in ETH_UCY if s in rows]
+    avg = None
+    if len(done) == len(ETH_UCY):
+        avg = {k: float(np.mean([_get(rows[s], k) for s in done])) for k in
+               ("bnsp.ade", "bnsp.fde", "goal_line.ade", "goal_line.fde", "cv.ade", "cv.fde", "cvs.ade", "cvs.fde")}
+    return {"rows": rows, "eth_ucy_average": avg}
+
+
+def _get(row: dict, key: str) -> float:
+    part, m = key.split(".")
+    if part == "cv":
+        return row["baselines"]["cv"][m]
+    if part == "cvs":
+        return row["baselines"]["cv-sampled"][m]
+    return row[part][m]
+
+
+def _pair(d, digits=3) -> str:
+    if d is None:
+        return "n/a"
+    a, f = (d["ade"], d["fde"]) if isinstance(d, dict) else d
+    return f"{a:.{digits}f}/{f:.{digits}f}"
+
+
+def _pct(x) -> str:
+    return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:.2f}%"
+
+
+def markdown(res: dict) -> str:
+    rows, avg = res["rows"], res["eth_ucy_average"]
+    lines = ["# Accuracy benchmark (best-of-20 ADE/FDE)", "",
+             f"- commit `{res['commit']}`, budget `{res['budget']}`, command `{res['command']}`",
+             f"- machine: {res['machine']}; wall time {res['wall_time_s'] / 60:.1f} min "
+             f"(per-experiment training + test wall times below)",
+             "- protocol (default): goals from our goal sampler (history only), neighbours predicted (all visible "
+             "agents rolled out jointly), checkpoints selected on the validation split only, K = 20, all samples "
+             "kept (best-of-20). Numbers recomputed from each run's `predictions.npz` by `inference.evaluate`.",
+             "- cov95: fraction of true positions inside the central 95% region of a Gaussian fitted to the K "
+             "samples per step (calibrated = 0.95); NLL: KDE negative log-likelihood per position (nats, per unit^2).",
+             "- paper: BNSP-SFM (NSP-SFM) from Tables 3 and 2; the authors score with ground-truth neighbour futures "
+             "and select checkpoints on the test set, so the protocols differ.", "",
+             "| scene | units | BNSP (ours) | goal sampler + straight line | CV | CV sampled | paper BNSP-SFM | paper NSP-SFM "
+             "| collision ours | collision GT | collision paper | cov95 | NLL (KDE) | train+test min |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for s in [*ETH_UCY, "sdd"]:
+        if s not in rows:
+            continue
+        r = rows[s]
+        dig = 2 if r["units"] == "px" else 3
+        lines.append(f"| {s} | {r['units']} | **{_pair(r['bnsp'], dig)}** | {_pair(r['goal_line'], dig)} | "
+                     f"{_pair(r['baselines']['cv'], dig)} | {_pair(r['baselines']['cv-sampled'], dig)} | "
+                     f"{_pair(r['paper'], 2)} | {_pair(r['paper_nsp_sfm'], 2)} | {_pct(r['bnsp']['collision'])} | "
+                     f"{_pct(r['bnsp']['collision_gt'])} | {_pct(r['paper_collision'])} | {r['bnsp']['cov95']:.3f} | "
+                     f"{r['bnsp']['nll_kde']:.2f} | {(r['train_wall_s'] or float('nan')) / 60:.1f} |")
+    if avg:
+        lines.append(f"| **ETH/UCY avg** | m | **{avg['bnsp.ade']:.3f}/{avg['bnsp.fde']:.3f}** | "
+                     f"{avg['goal_line.ade']:.3f}/{avg['goal_line.fde']:.3f} | {avg['cv.ade']:.3f}/{avg['cv.fde']:.3f} | "
+                     f"{avg['cvs.ade']:.3f}/{avg['cvs.fde']:.3f} | 0.16/0.24 | 0.17/0.24 | | | | | | |")
+    else:
+        missing = [s for s in ETH_UCY if s not in rows]
+        lines.append(f"| ETH/UCY avg | m | not computed: {', '.join(missing)} not run | | | | 0.16/0.24 | 0.17/0.24 | | | | | | |")
+    if "sdd_nsp" in rows:
+        r = rows["sdd_nsp"]
+        lines += ["", "SDD (b): the same SDD model on the NSP test set (2123 samples) with the **precomputed Y-net goals** "
+                  "and **no neighbour data** (the NSP files carry no frame or track ids):", "",
+                  "| experiment | BNSP (ours) | paper BNSP-SFM | paper NSP-SFM | Y-net |", "|---|---|---|---|---|",
+                  f"| sdd:nsp, Y-net goals, no neighbours | **{_pair(r['bnsp'], 2)}** | 6.46/10.49 | 6.52/10.61 | 7.85/11.85 |"]
+    if "sdd" in rows:
+        lines += ["", f"SDD (a) with our own goals against Y-net's 7.85/11.85 px: {_pair(rows['sdd']['bnsp'], 2)} px."]
+    extra = [(s, r) for s, r in rows.items() if r.get("oracle_goals (ORACLE)")]
+    if extra:
+        lines += ["", "For analysis only, the same models given the TRUE endpoint as their goal (ORACLE goals):", "",
+                  "| scene | BNSP, ORACLE goals |", "|---|---|"]
+        lines += [f"| {s} | {_pair(r['oracle_goals (ORACLE)'])} |" for s, r in extra]
+    return "\n".join(lines) + "\n"
+
+
+@cli_errors
+def main(argv=None) -> dict:
+    args = parse_args(argv)
+    t0 = time.time()
+    runs = Path(args.runs)
+    runs.mkdir(parents=True, exist_ok=True)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    print(f"accuracy benchmark: {', '.join(args.scenes)}; budget {args.budget}; runs in {runs}", flush=True)
+    walls = train_all(args, runs)
+    res = collect(args, runs, walls)
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                            cwd=str(REPO_ROOT)).stdout.strip()
+    res.update(commit=commit, budget=args.budget, budget_overrides=BUDGETS[args.budget],
+               command="python -m benchmarks.accuracy " + " ".join(argv if argv is not None else sys.argv[1:]),
+               machine=f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}, torch {torch.__version__}",
+               wall_time_s=time.time() - t0)
+    (out / "accuracy.json").write_text(json.dumps(res, indent=2, default=float))
+    (out / "accuracy.md").write_text(markdown(res))
+    print(markdown(res))
+    print(f"wrote {out / 'accuracy.json'}, {out / 'accuracy.md'}")
+    return res
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,229 @@
+"""Parameter recovery: fit phase 1 on a crowd simulated with known coefficient distributions.
+
+``python -m benchmarks.recovery [--steps N] [--out DIR]`` (``make bench-recovery``) simulates
+:data:`bnsp_pyro.data.synthetic.RECOVERY` (the model's own goal form, truths away from the priors:
+``k_goal ~ N(0.85, 0.15)`` against the prior ``N(1.12, 0.13)``, ``k_env = 110`` against ``N(65, 10)``),
+trains phase 1 (Algorithm 1's alternation, :func:`inference.fit.fit`; the last parameters are kept, no
+model selection: recovery asks where training converges) with the simulator's destinations and arrival
+steps as goals, and checks the issue's criteria:
+
+* the central 90% interval of the learned ``q(k_env)`` holds the true ``k_env``;
+* the mean of the guide's ``k_goal`` means, over scored agents and all 12 future steps, is within 15% of
+  the simulated mean (the mean over steps 1-9, each followed by at least 4 observed positions, is
+  reported beside it: the last steps' coefficients are seen by few positions, where the prior weighs most).
+
+Writes ``recovery.json`` and ``recovery.png`` (``q(k_env)`` against prior and truth; learned ``k_goal``
+against the truth, per step) to ``--out`` (default ``benchmarks/results/recovery``).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import subprocess
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pyro
+import torch
+from pyro import poutine
+
+from bnsp_pyro.data.batch import H_OBS
+from bnsp_pyro.data.synthetic import RECOVERY, destination_goals, simulate, simulate_record, split_config
+from bnsp_pyro.data.windows import make_windows
+from bnsp_pyro.obstacles import grid_for_scenes
+from inference.config import TrainConfig
+from inference.fit import Checkpoint, PhaseSpec, fit
+from models import sites as S
+from models.bnsp import BNSP, RolloutBatch, fill_history, sample_posterior_predictive
+
+Z90 = 1.6448536269514722
+INFORMED_STEPS = 9  # future steps 1..9 of 12 are followed by at least 4 observed positions
+
+
+def recovery_split(split: str, sim=RECOVERY):
+    """(windows, simulation record, obstacle grid) of one split of the recovery crowd."""
+    cfg = split_config(split, sim)
+    tracks, info = simulate(cfg, split)
+    win = make_windows(tracks, info)
+    return win, simulate_record(cfg), grid_for_scenes(win.scenes, TrainConfig().model.physics)
+
+
+def destination_batch(win, rec, grid, observe_future=True, num_windows=None, goal_samples: int | None = None):
+    """A :class:`RolloutBatch` whose goals are the simulator's destinations and arrival steps."""
+    goal, steps = destination_goals(win, rec)
+    if goal_samples is not None:
+        goal = goal.expand(goal_samples, *goal.shape)
+    hist = fill_history(win.pos[:, :, :H_OBS], win.mask[:, :, :H_OBS])
+    return RolloutBatch(hist=hist, valid=win.rolled, goal=goal, goal_steps=steps, scene_idx=win.scene_idx,
+                        grid=grid, future=win.pos[:, :, H_OBS:] if observe_future else None,
+                        future_mask=(win.mask[:, :, H_OBS:] & win.rolled[..., None]) if observe_future else None,
+                        num_windows=num_windows or len(win))
+
+
+def fit_recovery(steps: int = 400, batch_size: int = 16, seed: int = 0, out: Path | None = None,
+                 val_windows: int = 32, eval_every: int | None = None, progress: bool = True, log=print,
+                 sim=RECOVERY, tc: TrainConfig = TrainConfig()) -> dict:
+    """Train phase 1 on the recovery crowd and return the criteria and the learned quantities."""
+    t0 = time.time()
+    pyro.set_rng_seed(seed)
+    train, rec_tr, grid_tr = recovery_split("train", sim)
+    val, rec_va, grid_va = recovery_split("val", sim)
+    val = val.index(torch.randperm(len(val), generator=torch.Generator().manual_seed(seed))[:val_windows].sort().values)
+    log(f"recovery crowd: train {train.summary()}; validation subset {val.summary()}")
+    model = BNSP(tc.model)
+
+    def batches(step):
+        per_epoch = max(len(train) // batch_size, 1)
+        epoch, k = divmod(step, per_epoch)
+        perm = torch.randperm(len(train), generator=torch.Generator().manual_seed(seed * 100003 + epoch))
+        return destination_batch(train.index(perm[k * batch_size:(k + 1) * batch_size]), rec_tr, grid_tr,
+                                 num_windows=len(train))
+
+    def validate():
+        rb = destination_batch(val, rec_va, grid_va, observe_future=False, goal_samples=4)
+        px = sample_posterior_predictive(model, rb, residual=False, replay_model=False)  # [K, W, A, F, 2]
+        err = (px - val.pos[None, :, :, H_OBS:]).norm(dim=-1).mean(-1)  # [K, W, A]
+        ade = float(err.min(0).values[val.scored].mean())
+        tr = poutine.trace(model.guide).get_trace(destination_batch(val, rec_va, grid_va, num_windows=len(val)))
+        kg = torch.stack([tr.nodes[S.step_site(S.K_GOAL, t)]["fn"].base_dist.loc[..., 0]
+                          for t in range(1, model.cfg.future_steps + 1)], -1)[val.scored].mean()
+        return {"score": ade, "val_ade_px": ade, "mu_env": float(model.mu_env), "sigma_env": float(model.sigma_env),
+                "k_goal_mean_val": float(kg)}
+
+    ckpt = Checkpoint(Path(out) / "recovery_checkpoint.pt", model) if out is not None else _NoCkpt(model)
+    spec = PhaseSpec("phase1", model.model, model.guide, [("goal",), ("collision_env",)], tc.lr_phase1, batches,
+                     validate, steps, alternate_every=tc.alternate_every, eval_every=eval_every or max(steps // 8, 1),
+                     checkpoint_every=max(steps // 4, 1), patience=10 ** 6, select_best=False,
+                     lr_overrides={"env_loc": tc.lr_env, "log_sigma_env": tc.lr_env})
+    st = fit(model, spec, ckpt, model.train_only, log=log, progress=progress)
+    model.train_only()
+    return {**summarise(model, train, rec_tr, grid_tr, sim.k_env), "steps": st["step"], "best_step": st["best_step"],
+            "history": st["history"], "train_windows": len(train), "wall_time_s": time.time() - t0, "_model": model}
+
+
+class _NoCkpt(Checkpoint):
+    """A checkpoint that is never written (tests)."""
+
+    def __init__(self, module):
+        self.module, self.state, self.path = module, {"phases": {}, "extra": {}}, None
+
+    def save(self, name, phase_state):
+        self.state["phases"][name] = phase_state
+
+
+@torch.no_grad()
+def summarise(model: BNSP, win, rec, grid, k_env_true: float, num_windows: int = 128, seed: int = 8) -> dict:
+    """Learned ``q(k_env)`` and the guide's ``k_goal`` / ``k_col`` means against the simulation's truth."""
+    mu, sd = float(model.mu_env), float(model.sigma_env)
+    sub = win.index(torch.arange(min(num_windows, len(win))))
+    pyro.set_rng_seed(seed)
+    tr = poutine.trace(model.guide).get_trace(destination_batch(sub, rec, grid, num_windows=len(win)))
+    F = model.cfg.future_steps
+    locs = torch.stack([tr.nodes[S.step_site(S.K_GOAL, t)]["fn"].base_dist.loc[..., 0] for t in range(1, F + 1)], -1)
+    scored = locs[sub.scored]  # [n, F]
+    col = [tr.nodes[S.step_site(S.K_COL, t)] for t in range(1, F + 1)]
+    col_means = torch.cat([n["fn"].base_dist.loc[n["fn"]._mask] for n in col]) if col else torch.zeros(0)
+    true_kg = float(rec.k_goal.mean())
+    learned_informed = float(scored[:, :INFORMED_STEPS].mean())
+    learned_all = float(scored.mean())
+    k_env = float(k_env_true)
+    lo, hi = mu - Z90 * sd, mu + Z90 * sd
+    return {
+        "truth": {"k_goal_mean": true_kg, "k_goal_sd": float(rec.k_goal.std()), "k_env": k_env,
+                  "k_col_mean": float(rec.k_col.mean()) if rec.k_col.size else math.nan},
+        "prior": {"k_goal": [model.cfg.priors.k_goal_mean, model.cfg.priors.k_goal_sd],
+                  "k_env": [model.cfg.priors.k_env_mean, model.cfg.priors.k_env_sd]},
+        "q_k_env": {"mean": mu, "sd": sd, "interval90": [lo, hi]},
+        "k_env_in_interval90": bool(lo <= k_env <= hi),
+        "k_goal_learned_mean_steps_1_to_9": learned_informed,
+        "k_goal_learned_mean_all_steps": learned_all,
+        "k_goal_learned_mean_per_step": scored.mean(0).tolist(),
+        "k_goal_relative_error": abs(learned_all - true_kg) / true_kg,
+        "k_goal_within_15pct": bool(abs(learned_all - true_kg) <= 0.15 * true_kg),
+        "k_col_learned_mean": float(col_means.mean()) if col_means.numel() else math.nan,
+        "_k_goal_locs": scored.flatten().numpy(),
+    }
+
+
+def figure(res: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 3, figsize=(15, 4.2), constrained_layout=True)
+    q, pr, tru = res["q_k_env"], res["prior"], res["truth"]
+    lo_x = min(pr["k_env"][0] - 4 * pr["k_env"][1], q["mean"] - 5 * q["sd"], tru["k_env"] - 10)
+    hi_x = max(pr["k_env"][0] + 4 * pr["k_env"][1], q["mean"] + 5 * q["sd"], tru["k_env"] + 10)
+    x = np.linspace(lo_x, hi_x, 600)
+    gauss = lambda x, m, s: np.exp(-0.5 * ((x - m) / s) ** 2) / (s * math.sqrt(2 * math.pi))  # noqa: E731
+    ax[0].plot(x, gauss(x, *pr["k_env"]), color="grey", ls="--", label=f"prior N({pr['k_env'][0]:.0f}, {pr['k_env'][1]:.0f})")
+    ax[0].plot(x, gauss(x, q["mean"], q["sd"]), color="C0", label=f"q(k_env) N({q['mean']:.1f}, {q['sd']:.2f})")
+    ax[0].axvspan(*q["interval90"], color="C0", alpha=0.15, label="q central 90%")
+    ax[0].axvline(tru["k_env"], color="k", label=f"truth {tru['k_env']:.0f}")
+    ax[0].set(xlabel="k_env (px$^2$/s$^2$)", ylabel="density", title="Environment coefficient")
+    ax[0].legend(fontsize=8)
+    locs = res["_k_goal_locs"]
+    xs = np.linspace(0.2, 1.8, 400)
+    ax[1].hist(locs, bins=60, range=(0.2, 1.8), density=True, color="C0", alpha=0.5, label="guide means (agent-steps)")
+    ax[1].plot(xs, gauss(xs, tru["k_goal_mean"], tru["k_goal_sd"]), color="k",
+               label=f"simulated N({tru['k_goal_mean']:.2f}, {tru['k_goal_sd']:.2f})")
+    ax[1].plot(xs, gauss(xs, *pr["k_goal"]), color="grey", ls="--",
+               label=f"prior N({pr['k_goal'][0]:.2f}, {pr['k_goal'][1]:.2f})")
+    ax[1].set(xlabel="k_goal (1/s)", ylabel="density", title="Goal coefficient: learned vs simulated")
+    ax[1].legend(fontsize=8)
+    per = res["k_goal_learned_mean_per_step"]
+    steps = np.arange(1, len(per) + 1)
+    ax[2].plot(steps, per, "o-", label="mean guide k_goal")
+    ax[2].axhline(tru["k_goal_mean"], color="k", label="simulated mean")
+    ax[2].axhspan(0.85 * tru["k_goal_mean"], 1.15 * tru["k_goal_mean"], color="k", alpha=0.08, label="within 15%")
+    ax[2].axhline(pr["k_goal"][0], color="grey", ls="--", label="prior mean")
+    ax[2].set(xlabel="future step t", ylabel="k_goal (1/s)", title="Learned k_goal per future step")
+    ax[2].legend(fontsize=8)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.recovery", description=__doc__.split("\n")[0])
+    ap.add_argument("--steps", type=int, default=400, help="phase-1 SVI steps (default 400)")
+    ap.add_argument("--batch-size", type=int, default=16)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default="benchmarks/results/recovery")
+    ap.add_argument("--no-progress", action="store_true")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "recovery_checkpoint.pt").unlink(missing_ok=True)
+    res = fit_recovery(args.steps, args.batch_size, args.seed, out=out, progress=not args.no_progress)
+    figure(res, out / "recovery.png")
+    (out / "recovery_checkpoint.pt").unlink(missing_ok=True)
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    public = {k: v for k, v in res.items() if not k.startswith("_")}
+    public.update(command=f"python -m benchmarks.recovery --steps {args.steps} --batch-size {args.batch_size} "
+                          f"--seed {args.seed}", commit=commit, simulator=_sim_dict())
+    (out / "recovery.json").write_text(json.dumps(public, indent=2))
+    q = res["q_k_env"]
+    print(f"q(k_env) = N({q['mean']:.2f}, {q['sd']:.3f}), 90% [{q['interval90'][0]:.2f}, {q['interval90'][1]:.2f}], "
+          f"truth {res['truth']['k_env']:.1f}: {'inside' if res['k_env_in_interval90'] else 'OUTSIDE'}")
+    print(f"k_goal: learned mean (all steps) {res['k_goal_learned_mean_all_steps']:.3f}, steps 1-{INFORMED_STEPS} "
+          f"{res['k_goal_learned_mean_steps_1_to_9']:.3f}, simulated {res['truth']['k_goal_mean']:.3f} "
+          f"({100 * res['k_goal_relative_error']:.1f}% off)")
+    print(f"wrote {out / 'recovery.json'}, {out / 'recovery.png'}")
+    return public
+
+
+def _sim_dict() -> dict:
+    import dataclasses
+
+    d = dataclasses.asdict(RECOVERY)
+    d.pop("physics")
+    return d
+
+
+if __name__ == "__main__":
+    main()
