@@ -292,6 +292,10 @@ class CVAEConfig:
         residual_scale: px dividing residuals in and multiplying them out (ours).
         sigma_latent: prior sd of z at prediction time (Table 1: 1.3).
         log_scale_min, log_scale_max: clamp of log sigma_z (ours).
+        zero_init: start D6's and E5's last layers at zero (ours), so that the untrained CVAE *is* the
+            no-residual model (residual 0, q(z) = N(0, I) = prior, KL 0) and phase 2 only moves away from
+            it where the data pay for it. With the default init the decoder starts by adding ~px-sized
+            noise that the ELBO must first unlearn (it did not, in 150 or 800 steps on zara1).
     """
 
     history_len: int = 8
@@ -306,6 +310,7 @@ class CVAEConfig:
     sigma_latent: float = 1.3
     log_scale_min: float = -7.0
     log_scale_max: float = 3.0
+    zero_init: bool = True
 
 
 class ResidualCVAE(nn.Module):
@@ -323,6 +328,10 @@ class ResidualCVAE(nn.Module):
         self.e4 = mlp((cond_dim, *cfg.cond_hidden, cfg.feat_dim))
         self.e5 = mlp((2 * cfg.feat_dim, *cfg.latent_hidden, 2 * cfg.z_dim))
         self.d6 = mlp((cfg.z_dim + cfg.feat_dim, *cfg.dec_hidden, 2))
+        if cfg.zero_init:
+            for last in (self.d6[-1], self.e5[-1]):
+                nn.init.zeros_(last.weight)
+                nn.init.zeros_(last.bias)
 
     def encode_condition(self, history: Tensor, p_bar: Tensor) -> Tensor:
         """E4 of the condition ``(p^{t-M:t}, p_bar^{t+1})``.

@@ -29,7 +29,7 @@ class TrainConfig:
     lr_phase0: float = 1e-3
     batch_size: int = 16            # windows per SVI step
     phase1_steps: int = 200
-    phase2_steps: int = 150
+    phase2_steps: int = 600        # cheap (one-step residuals); the zero-initialised CVAE needs a few hundred
     lr_phase1: float = 2e-3
     lr_phase2: float = 1e-3
     lr_env: float = 0.05            # q(k_env)'s two scalars (mu_env in prior sds, log sigma_env): at lr_phase1 they
