@@ -15,7 +15,7 @@ from pyro import poutine
 from pyro.infer import SVI, Trace_ELBO
 
 from bnsp_pyro import physics
-from bnsp_pyro.data.synthetic import TRUE_PARAMETERS, simulate_record, split_config, synthetic_split
+from bnsp_pyro.data.synthetic import synthetic_split
 from bnsp_pyro.obstacles import grid_for_scenes
 from inference.fit import Checkpoint, save_atomic
 from models import sites as S
@@ -250,6 +250,35 @@ def test_ground_truth_neighbours_read_the_others_future_only(windows):
     assert not torch.allclose(base_gt[:, 0], base[:, 0])
 
 
+def test_recorded_force_draws_are_coefficient_times_direction(windows):
+    """What posterior.nc stores: each force draw is its coefficient draw times the direction computed
+    independently from the state (step 1: the last observed position and velocity)."""
+    from bnsp_pyro.obstacles import lookup
+
+    win, grid, n = windows
+    m = BNSP()
+    goal, steps = true_goals(win)
+    K = 3
+    rb = rollout_batch(win, grid, goal=goal.expand(K, *goal.shape), observe_future=False, num_windows=n)
+    rec = {}
+    pyro.set_rng_seed(11)
+    sample_posterior_predictive(m, rb, residual=False, record=rec)
+    pc = m.cfg.physics
+    p, v = rb.hist[..., -1, :], (rb.hist[..., -1, :] - rb.hist[..., -2, :]) / pc.dt
+    gdir = physics.goal_direction(p, v, goal, steps, pc.dt)  # [W, A, 2]
+    idx, nmask = physics.neighbours(p, v, rb.valid, pc)
+    cdir = physics.collision_directions(p, idx, nmask, pc.r_col)
+    pts, pm = lookup(grid, win.scene_idx, p)
+    edir = physics.environment_direction(p, v, pts, pm, pc)
+    kg, kc, ke = rec["k_goal"][0], rec["k_col"][0], rec["k_env"][0]  # [K, W, A], [K, W, A, N], [K, 1, 1, 1]
+    real = rb.valid
+    torch.testing.assert_close(rec["F_goal"][0][:, real], (kg[..., None] * gdir)[:, real])
+    torch.testing.assert_close(rec["F_col"][0][:, real], (kc[..., None] * cdir * nmask[..., None]).sum(-2)[:, real])
+    ke = ke if ke.dim() == 0 else ke.reshape(-1, 1, 1, 1)  # one global draw (shared here) or one per sample
+    torch.testing.assert_close(rec["F_env"][0][:, real], (ke * edir).expand(K, *edir.shape)[:, real])
+    assert (rec["F_col"][0][:, real].norm(dim=-1) > 0).any()  # the case has active neighbours
+
+
 def _pad_agent(rb: RolloutBatch, offset: float = 30.0) -> RolloutBatch:
     """Append a padding agent (valid False) right next to agent 0 of every window."""
     def cat(x, extra):
@@ -343,57 +372,38 @@ def test_checkpoint_round_trip_and_interrupted_save(tmp_path, monkeypatch):
 
 
 # ---------------------------------------------------------------------------------------- recovery
-RECOVERY_STEPS = 60
+RECOVERY_STEPS = 150
 
 
-@pytest.mark.slow  # ~60-85 s on 2 busy cores (phase 1 at ~0.5 s per batch-16 step)
+@pytest.fixture(scope="module")
+def recovery():
+    """Phase 1 fitted briefly on the recovery crowd (model's goal form; truths k_goal ~ N(0.85, 0.15),
+    k_env = 110 against the priors N(1.12, 0.13) and N(65, 10)); see benchmarks/recovery.py."""
+    from benchmarks.recovery import fit_recovery
+
+    return fit_recovery(steps=RECOVERY_STEPS, batch_size=16, seed=0, progress=False, log=lambda *a: None)
+
+
+@pytest.mark.slow  # ~90 s on one busy core
+def test_recovery_moves_the_coefficients_from_the_priors_towards_the_truth(recovery):
+    res = recovery
+    assert res["steps"] == RECOVERY_STEPS
+    mu, prior, truth = res["q_k_env"]["mean"], res["prior"]["k_env"][0], res["truth"]["k_env"]
+    assert mu > prior + 0.2 * (truth - prior), res["q_k_env"]  # q(k_env) left the prior, towards 110
+    assert res["truth"]["k_col_mean"] == pytest.approx(50.0, abs=1.0)
+    assert res["k_col_learned_mean"] == pytest.approx(res["truth"]["k_col_mean"], rel=0.2)
+
+
+@pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason=(
-    "known gap (issue 3): with the paper's 1 px likelihood the learned k_goal mean rises to ~1.20 against "
-    "the simulated 0.997 (+20%). The simulator steers towards a far destination at a desired speed, the "
-    "model towards the window's endpoint with a (T - t) countdown, so their k_goal are not the same "
-    "quantity; a simulator that follows the model's goal form is needed. Strict: it fails once it passes."))
-def test_recovery_of_k_env_and_k_goal_on_the_synthetic_crowd(tmp_path, monkeypatch, train_split):
-    """Simulate with known coefficients, fit phase 1 briefly through ``inference.svi.train``, check the
-    truth against the posterior.
-
-    Criteria (issue): the 90% central interval of q(k_env) holds TRUE_PARAMETERS' k_env, and the mean
-    of the guide's k_goal means over scored agents and steps is within 15% of the simulated k_goal mean.
-    Caveat: the k_env criterion already holds at initialisation (mu_env starts at the prior mean 65 =
-    the truth) and the synthetic crowd barely touches obstacles, so it is weak; the k_goal criterion
-    currently fails (see the xfail reason).
-    """
-    import inference.svi as svi_mod
-    from inference.config import TrainConfig
-
-    full = svi_mod.load_split
-
-    def small_eval(spec, split):  # the final test evaluation plays no part in recovery: keep it tiny
-        w = full(spec, split)
-        return w if split == "train" else w.index(torch.arange(8))
-
-    monkeypatch.setattr(svi_mod, "load_split", small_eval)
-    cfg = TrainConfig(phase0_steps=0, phase1_steps=RECOVERY_STEPS, phase2_steps=1, batch_size=16, val_windows=8, val_samples=2,
-                      test_samples=2, eval_every=RECOVERY_STEPS, checkpoint_every=RECOVERY_STEPS, patience=100)
-    res = svi_mod.train(cfg, tmp_path / "run", resume=False, progress=False, log=lambda *a: None)
-    assert res["phase1"]["step"] == RECOVERY_STEPS
-
-    model = BNSP(cfg.model)
-    model.load_state_dict(torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)["model"])
-    mu, sd = float(model.mu_env.detach()), float(model.sigma_env.detach())
-    z90 = 1.6448536269514722
-    k_env = TRUE_PARAMETERS["k_env"]["value"]
-    assert mu - z90 * sd <= k_env <= mu + z90 * sd, (mu, sd)
-
-    win, grid = train_split
-    sub = win.index(torch.arange(64))
-    pyro.set_rng_seed(8)
-    with torch.no_grad():
-        tr = poutine.trace(model.guide).get_trace(rollout_batch(sub, grid, num_windows=len(win)))
-    locs = torch.stack([tr.nodes[S.step_site(S.K_GOAL, t)]["fn"].base_dist.loc[..., 0] for t in STEPS], -1)
-    learned = float(locs[sub.scored].mean())  # [W, A, F] -> scored agents and steps
-    true_mean = float(simulate_record(split_config("train")).k_goal.mean())
-    print(f"q(k_env) = Normal({mu:.3f}, {sd:.3f}); k_goal guide mean {learned:.4f}, simulated {true_mean:.4f}")
-    assert abs(learned - true_mean) <= 0.15 * true_mean, (learned, true_mean)
+    "known gap (issue 3): on the recovery crowd the learned k_goal stays near its prior (1.0-1.15 against "
+    "the simulated 0.85: the per-agent-step N(1.12, 0.13) prior outweighs the few positions that inform "
+    "each step) and q(k_env) passes the truth 110 and keeps rising (~127 after 400 steps). Strict: it "
+    "fails once both criteria hold."))
+def test_recovery_criteria_of_the_issue(recovery):
+    """The issue's criteria: 90% interval of q(k_env) holds the truth; mean learned k_goal within 15%."""
+    assert recovery["k_env_in_interval90"], recovery["q_k_env"]
+    assert recovery["k_goal_within_15pct"], (recovery["k_goal_learned_mean_all_steps"], recovery["truth"])
 
 
 def test_guide_rollout_equals_the_replayed_model(windows):

@@ -5,6 +5,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+import torch
 
 from bnsp_pyro.data.batch import H_OBS
 from bnsp_pyro.data.synthetic import (TRUE_PARAMETERS, SyntheticConfig, plaza_mask, simulate,
@@ -62,3 +63,34 @@ def test_split_windows():
     assert split_config("train").seed != split_config("test").seed
     with pytest.raises(ValueError):
         split_config("dev")
+
+
+def test_recovery_crowd_follows_the_models_goal_form_exactly():
+    """On the recovery crowd (countdown goal form, no position noise), with the simulator's destinations
+    and arrival steps as goals, the model's goal force reproduces the simulated step: with the true
+    k_goal and no other force or noise the one-step prediction equals the simulation."""
+    from dataclasses import replace
+
+    from bnsp_pyro import physics
+    from bnsp_pyro.data.batch import DT, H_OBS
+    from bnsp_pyro.data.synthetic import RECOVERY, destination_goals, simulate, simulate_record, split_config
+    from bnsp_pyro.data.windows import make_windows
+
+    # goal force only, constant k_goal: k_col = k_env = 0, no noise
+    cfg = replace(split_config("train", RECOVERY), k_goal_sd=0.0, k_col_mean=0.0, k_col_sd=0.0, k_env=0.0,
+                  accel_noise_sd=0.0, duration_s=40.0)
+    rec = simulate_record(cfg)
+    tracks, info = simulate(cfg)
+    win = make_windows(tracks, info)
+    goal, steps = destination_goals(win, rec)
+    assert goal.shape == win.pos.shape[:2] + (2,) and (steps >= 1).all()
+    p, v = win.pos[:, :, H_OBS - 1], (win.pos[:, :, H_OBS - 1] - win.pos[:, :, H_OBS - 2]) / DT
+    force = cfg.k_goal_mean * physics.goal_direction(p, v, goal, steps, DT)
+    p1, _, _ = physics.step(p, v, force, DT)
+    ok = win.scored
+    torch.testing.assert_close(p1[ok], win.pos[:, :, H_OBS][ok], atol=2e-3, rtol=0)
+    # destinations are the simulated ones, and every agent walks towards its own
+    assert np.isfinite(rec.dest_px).all() and rec.arrive_step.shape[0] == rec.dest_px.shape[0]
+    d_before = (goal - win.pos[:, :, 0]).norm(dim=-1)[ok]
+    d_after = (goal - win.pos[:, :, -1]).norm(dim=-1)[ok]
+    assert (d_after < d_before).float().mean() > 0.95
