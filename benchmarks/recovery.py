@@ -154,7 +154,7 @@ def figure(res: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(1, 3, figsize=(15, 4.2), constrained_layout=True)
+    fig, ax = plt.subplots(1, 4, figsize=(20, 4.2), constrained_layout=True)
     q, pr, tru = res["q_k_env"], res["prior"], res["truth"]
     lo_x = min(pr["k_env"][0] - 4 * pr["k_env"][1], q["mean"] - 5 * q["sd"], tru["k_env"] - 10)
     hi_x = max(pr["k_env"][0] + 4 * pr["k_env"][1], q["mean"] + 5 * q["sd"], tru["k_env"] + 10)
@@ -183,6 +183,25 @@ def figure(res: dict, path: Path) -> None:
     ax[2].axhline(pr["k_goal"][0], color="grey", ls="--", label="prior mean")
     ax[2].set(xlabel="future step t", ylabel="k_goal (1/s)", title="Learned k_goal per future step")
     ax[2].legend(fontsize=8)
+    hist = [h for h in res.get("history", []) if "mu_env" in h]
+    if hist:
+        st = np.array([h["step"] for h in hist])
+        mu = np.array([h["mu_env"] for h in hist])
+        sd = np.array([h["sigma_env"] for h in hist])
+        ax[3].plot(st, mu, "o-", color="C0", label="q(k_env) mean, 90% band")
+        ax[3].fill_between(st, mu - Z90 * sd, mu + Z90 * sd, color="C0", alpha=0.15)
+        ax[3].axhline(tru["k_env"], color="C0", ls=":", label="k_env truth")
+        ax[3].set(xlabel="phase-1 SVI step", ylabel="k_env (px$^2$/s$^2$)", title="Training trajectory")
+        tw = ax[3].twinx()
+        tw.plot(st, [h["k_goal_mean_val"] for h in hist], "s-", color="C3", label="mean k_goal (validation)")
+        tw.axhline(tru["k_goal_mean"], color="C3", ls=":", label="k_goal simulated mean")
+        kv = [h["k_goal_mean_val"] for h in hist] + [tru["k_goal_mean"], pr["k_goal"][0]]
+        tw.axhline(pr["k_goal"][0], color="C3", ls="--", alpha=0.5, label="k_goal prior mean")
+        tw.set_ylim(min(kv) - 0.1, max(kv) + 0.25)
+        tw.set_ylabel("k_goal (1/s)", color="C3")
+        h1, l1 = ax[3].get_legend_handles_labels()
+        h2, l2 = tw.get_legend_handles_labels()
+        ax[3].legend(h1 + h2, l1 + l2, fontsize=7, loc="upper left", ncol=2)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
