@@ -65,7 +65,7 @@ def destination_batch(win, rec, grid, observe_future=True, num_windows=None, goa
 
 def fit_recovery(steps: int = 400, batch_size: int = 16, seed: int = 0, out: Path | None = None,
                  val_windows: int = 32, eval_every: int | None = None, progress: bool = True, log=print,
-                 sim=RECOVERY, tc: TrainConfig = TrainConfig()) -> dict:
+                 sim=RECOVERY, tc: TrainConfig = TrainConfig(), final_lr_ratio: float = 1.0) -> dict:
     """Train phase 1 on the recovery crowd and return the criteria and the learned quantities."""
     t0 = time.time()
     pyro.set_rng_seed(seed)
@@ -97,6 +97,7 @@ def fit_recovery(steps: int = 400, batch_size: int = 16, seed: int = 0, out: Pat
     spec = PhaseSpec("phase1", model.model, model.guide, [("goal",), ("collision_env",)], tc.lr_phase1, batches,
                      validate, steps, alternate_every=tc.alternate_every, eval_every=eval_every or max(steps // 8, 1),
                      checkpoint_every=max(steps // 4, 1), patience=10 ** 6, select_best=False,
+                     final_lr_ratio=final_lr_ratio,
                      lr_overrides={"env_loc": tc.lr_env, "log_sigma_env": tc.lr_env})
     st = fit(model, spec, ckpt, model.train_only, log=log, progress=progress)
     model.train_only()

@@ -70,6 +70,8 @@ class PhaseSpec:
     clip_norm: float = 10.0
     lr_overrides: dict = field(default_factory=dict)
     select_best: bool = True  # keep the best validation state (False: the last, e.g. for parameter recovery)
+    final_lr_ratio: float = 1.0  # lr decays by final_lr_ratio^(1/num_steps) per update of a parameter (alternating
+                                 # groups update each parameter on every other step, so they end at sqrt of it)
     history: list = field(default_factory=list)
 
 
@@ -105,7 +107,8 @@ def fit(module, spec: PhaseSpec, ckpt: Checkpoint, set_groups: Callable, log: Ca
     """
     pyro.clear_param_store()
     def optim_args(module_name: str, param_name: str) -> dict:
-        return {"lr": spec.lr_overrides.get(param_name, spec.lr), "clip_norm": spec.clip_norm}
+        lrd = spec.final_lr_ratio ** (1.0 / max(spec.num_steps, 1))  # ClippedAdam: lr * lrd^step
+        return {"lr": spec.lr_overrides.get(param_name, spec.lr), "clip_norm": spec.clip_norm, "lrd": lrd}
 
     optim = pyro.optim.ClippedAdam(optim_args)
     svi = SVI(spec.model, spec.guide, optim, loss=Trace_ELBO())
