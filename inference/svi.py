@@ -37,8 +37,8 @@ from inference.forecast import forecast, score, straight_line_to_goal, straight_
 from inference.goals import GOAL_SAMPLER_FILE, model_goals
 from models.goal_sampler import GoalSampler, train_goal_sampler
 from models.bnsp import BNSP, rollout_batch
-from models.residual import (no_residual_nll, residual_errors, residual_guide, residual_model, residual_rms,
-                             teacher_forced)
+from models.residual import (no_residual_nll, residual_errors, residual_guide, residual_model, residual_neg_elbo,
+                             residual_rms, teacher_forced)
 
 ORACLE = "oracle goals"
 
@@ -227,7 +227,7 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
     res_err = residual_errors(model, r_test)
     # Negative ELBO per residual (an upper bound on the CVAE's NLL, nats; the whole split is one batch,
     # scale 1) against the no-residual model r ~ N(0, s^2) with s fitted on the training residuals.
-    res_elbo = float(np.mean([elbo.loss(r_model, r_guide, r_test) for _ in range(4)])) / max(int(r_test.mask.sum()), 1)
+    res_elbo = residual_neg_elbo(model, r_test, num_particles=4)
     res_none = no_residual_nll(r_test, residual_rms(r_train))
     ev = dict(chunk=cfg.eval_chunk, device=device, progress=progress)
     pred2 = forecast(model, test_w, grids["test"], cfg.test_samples, residual=True, goals=goal_fn,

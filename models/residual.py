@@ -147,17 +147,40 @@ def residual_rms(data: ResidualBatch) -> float:
 
 
 @torch.no_grad()
-def residual_errors(bnsp: BNSP, data: ResidualBatch, num_samples: int = 20, latent_scale: float = 1.0) -> dict:
+def residual_errors(bnsp: BNSP, data: ResidualBatch, num_samples: int = 20, latent_scale: float = 1.0,
+                    chunk_rows: int = 50_000) -> dict:
     """Held-out one-step residual error: RMSE of the residual with no CVAE (predict 0), with the CVAE's
     decoded mean at z = 0, and the best-of-``num_samples`` error with z from the prior (px)."""
     m = data.mask
-    cond = bnsp.cvae.encode_condition(data.recent[m], data.p_bar[m])  # [R, 16] real residuals only
-    r = data.residual[m]  # [R, 2]
-    z0 = torch.zeros(r.shape[0], bnsp.cfg.cvae.z_dim, device=cond.device)
-    none = (r.norm(dim=-1) ** 2).mean().sqrt()
-    mean = ((r - bnsp.cvae.decode(z0, cond)).norm(dim=-1) ** 2).mean().sqrt()
-    z = torch.randn(num_samples, *z0.shape, device=cond.device) * latent_scale
-    dec = bnsp.cvae.decode(z, cond.expand(num_samples, *cond.shape))
-    best = (r - dec).norm(dim=-1).min(0).values.mean()
-    return {"rmse_no_residual_px": float(none), "rmse_cvae_mean_px": float(mean),
-            "mean_best_of_k_error_px": float(best), "mean_error_no_residual_px": float(r.norm(dim=-1).mean())}
+    recent, p_bar, res = data.recent[m], data.p_bar[m], data.residual[m]  # [R, ...] real residuals only
+    sq_none = sq_mean = best_sum = abs_none = 0.0
+    rows = max(1, chunk_rows // num_samples)  # the K decodes of a chunk are [K, rows, 1024] activations
+    for s in range(0, res.shape[0], rows):
+        r = res[s:s + rows]
+        cond = bnsp.cvae.encode_condition(recent[s:s + rows], p_bar[s:s + rows])  # [r, 16]
+        z0 = torch.zeros(r.shape[0], bnsp.cfg.cvae.z_dim, device=cond.device)
+        sq_none += float((r.norm(dim=-1) ** 2).sum())
+        abs_none += float(r.norm(dim=-1).sum())
+        sq_mean += float(((r - bnsp.cvae.decode(z0, cond)).norm(dim=-1) ** 2).sum())
+        z = torch.randn(num_samples, *z0.shape, device=cond.device) * latent_scale
+        dec = bnsp.cvae.decode(z, cond.expand(num_samples, *cond.shape))
+        best_sum += float((r - dec).norm(dim=-1).min(0).values.sum())
+    n = max(res.shape[0], 1)
+    return {"rmse_no_residual_px": (sq_none / n) ** 0.5, "rmse_cvae_mean_px": (sq_mean / n) ** 0.5,
+            "mean_best_of_k_error_px": best_sum / n, "mean_error_no_residual_px": abs_none / n}
+
+
+def residual_neg_elbo(bnsp: BNSP, data: ResidualBatch, num_particles: int = 4, chunk_windows: int = 256) -> float:
+    """Negative ELBO per residual of a whole split (nats), in chunks of windows (bounded memory), each
+    chunk at scale 1, averaged over ``num_particles`` draws."""
+    elbo = pyro.infer.Trace_ELBO()
+    W = data.mask.shape[0]
+    total = 0.0
+    with torch.no_grad():
+        for s in range(0, W, chunk_windows):
+            idx = torch.arange(s, min(s + chunk_windows, W), device=data.mask.device)
+            part = data.index(idx)
+            part = ResidualBatch(part.recent, part.p_bar, part.residual, part.mask, len(idx))
+            total += sum(elbo.loss(lambda d: residual_model(bnsp, d), lambda d: residual_guide(bnsp, d), part)
+                         for _ in range(num_particles)) / num_particles
+    return total / max(int(data.mask.sum()), 1)
