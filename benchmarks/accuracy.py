@@ -232,8 +232,11 @@ def markdown(res: dict) -> str:
     rows, avg = res["rows"], res["eth_ucy_average"]
     lines = ["# Accuracy benchmark (best-of-20 ADE/FDE)", "",
              f"- commit `{res['commit']}`, budget `{res['budget']}`, command `{res['command']}`",
-             f"- machine: {res['machine']}; wall time {res['wall_time_s'] / 60:.1f} min "
-             f"(per-experiment training + test wall times below)",
+             f"- machine: {res['machine']}; this invocation {res['wall_time_s'] / 60:.1f} min; training + test of the "
+             f"experiments {sum((r.get('train_wall_s') or 0) for r in rows.values()) / 60:.0f} min in all (last column; "
+             "one torch thread each, up to three experiments sharing the 2 cores, so they are not clean timings; "
+             "with `--reuse` the column is the run's own `metrics.json` wall time, which after a `--resume` "
+             "counts only the resumed part)",
              "- protocol (default): goals from our goal sampler (history only), neighbours predicted (all visible "
              "agents rolled out jointly), checkpoints selected on the validation split only, K = 20, all samples "
              "kept (best-of-20). Numbers recomputed from each run's `predictions.npz` by `inference.evaluate`.",
