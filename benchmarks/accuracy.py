@@ -7,7 +7,8 @@ Per experiment it trains ``python -m inference.svi`` (phase 0 goal sampler, phas
 validation split only) into ``--runs/<scene>`` and scores the test split under the **default protocol**:
 goals from our own goal sampler (history only), neighbours predicted (every visible agent rolled out
 jointly, never their true future), all K = 20 samples kept (best-of-20). Beside it: the same goals
-joined by straight lines ("goal line", the baseline the physics must beat), constant velocity, sampled
+joined by straight lines ("goal line", the baseline the physics must beat: the identical 20 goals of
+every agent, redrawn with the run's seed and chunking), constant velocity, sampled
 constant velocity, and the paper's Table 3 (ETH/UCY, m) and Table 2 (SDD, px) numbers. SDD:
 
 * (a) ``sdd``: trained on the TrajNet train files in pixels, tested on the full 2829-sample Y-net
@@ -150,8 +151,10 @@ def predict_nsp(runs: Path) -> Path:
     return out / "predictions.npz"
 
 
-def baselines(spec: str, seed: int) -> dict:
-    """Constant velocity (K = 1) and sampled constant velocity (K = 20) on the test split."""
+def baselines(spec: str, seed: int, run: Path | None = None) -> dict:
+    """Constant velocity (K = 1), sampled constant velocity (K = 20) and, given the run, its goal sampler's
+    goals joined by straight lines: the identical 20 goals of every agent that the run's BNSP forecast
+    used (``inference.baselines --model goal-line --run``)."""
     from bnsp_pyro.data import load_split
     from bnsp_pyro.metrics import ade_fde
     from bnsp_pyro.predictions import from_windows
@@ -159,8 +162,10 @@ def baselines(spec: str, seed: int) -> dict:
 
     win = load_split(spec, "test")
     out = {}
-    for name in ("cv", "cv-sampled"):
-        cfg = BaselineConfig(model=name, data=spec, seed=seed)
+    for name in ("cv", "cv-sampled", "goal-line"):
+        if name == "goal-line" and run is None:
+            continue
+        cfg = BaselineConfig(model=name, data=spec, seed=seed, run=str(run) if run else None)
         arr = from_windows(win, predict(win, cfg, torch.Generator().manual_seed(seed), spec), layout="WAK")
         m = ade_fde(arr["pred"], arr["gt"])
         out[name] = {"ade": float(m["ade"]), "fde": float(m["fde"])}
@@ -185,12 +190,14 @@ def collect(args, runs: Path, walls: dict) -> dict:
         bnsp = score_file(run / "predictions.npz")
         test = metrics["test"]
         row = {"scene": scene, "data": SPECS[scene], "units": bnsp["units"], "bnsp": bnsp,
-               "bnsp_phase1": test.get("phase1"), "goal_line": test.get("goal sampler + straight line"),
+               "bnsp_phase1": test.get("phase1"),
                "oracle_goals (ORACLE)": test.get("phase1+2 with oracle goals (oracle)"),
-               "baselines": baselines(SPECS[scene], args.seed), "paper": PAPER.get(scene), "paper_nsp_sfm": PAPER_NSP.get(scene),
+               "baselines": baselines(SPECS[scene], args.seed, run), "paper": PAPER.get(scene), "paper_nsp_sfm": PAPER_NSP.get(scene),
                "paper_collision": PAPER_COLLISION.get(scene), "train_wall_s": walls.get(scene, metrics.get("wall_time_s")),
                "test_residual": metrics.get("test_residual"), "k_env_posterior": metrics.get("k_env_posterior"),
                "run": str(run)}
+        row["goal_line"] = row["baselines"]["goal-line"]
+        row["goal_line_independent_draws"] = test.get("goal sampler + straight line")
         rows[scene] = row
         print(f"[{scene}] BNSP {bnsp['ade']:.3f}/{bnsp['fde']:.3f} {bnsp['units']}; goal line "
               f"{row['goal_line']['ade']:.3f}/{row['goal_line']['fde']:.3f}", flush=True)

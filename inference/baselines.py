@@ -17,6 +17,7 @@ writes ``OUT/<experiment>/predictions.npz`` for each.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import time
 from dataclasses import dataclass
@@ -73,7 +74,7 @@ def predict(windows: SceneWindows, cfg: BaselineConfig, generator: torch.Generat
             spec: str = "") -> torch.Tensor:
     """[W, A, K, F, 2] baseline futures for every agent of ``windows``, world units."""
     if cfg.model == "goal-line":
-        from inference.forecast import straight_lines_to_goals
+        from inference.forecast import draw_goals, straight_lines_to_goals
         from inference.goals import goal_source
 
         if not cfg.run:
@@ -82,7 +83,11 @@ def predict(windows: SceneWindows, cfg: BaselineConfig, generator: torch.Generat
         run = Path(cfg.run.format(experiment=experiment_name(spec)))
         if not (run / "config.json").exists():
             raise DataError(f"{run}: not a run directory of python -m inference.svi (no config.json)")
-        lines = straight_lines_to_goals(windows, goal_source(run, seed=cfg.seed), cfg.num_samples)
+        # Drawn chunk by chunk exactly as the run's test forecast drew them (same seed, same chunks), so
+        # the lines end at the very goals BNSP used in that run's predictions.npz.
+        chunk = int(json.loads((run / "config.json").read_text()).get("eval_chunk", 32))
+        goals = draw_goals(windows, goal_source(run, seed=cfg.seed), cfg.num_samples, chunk=chunk)
+        lines = straight_lines_to_goals(windows, goals, cfg.num_samples)
         return lines.permute(1, 2, 0, 3, 4)  # [W, A, K, F, 2]
     k = 1 if cfg.model == "cv" else cfg.num_samples
     std = 0.0 if cfg.model == "cv" else math.radians(cfg.angle_std_deg)

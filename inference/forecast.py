@@ -34,7 +34,9 @@ def forecast(bnsp: BNSP, windows: SceneWindows, grid: ObstacleGrid, num_samples:
 
     Args:
         windows: the split (its future is read only by ``goals="oracle"``).
-        goals: ``"oracle"`` or ``goals(win_chunk, K) -> [K, w, a, 2]`` px (e.g. a goal sampler).
+        goals: ``"oracle"`` or ``goals(win_chunk, K) -> [K, w, a, 2]`` px (e.g. a goal sampler), or the
+            goals of the whole split drawn once, [K, W, A, 2] px (:func:`draw_goals`; the same goals can
+            then serve several forecasts and baselines).
         record: also return per-step coefficients and forces of the scored agents (``posterior.nc``).
         replay_model: replay the model on the guide's draws; the default takes the guide's identical
             rollout (half the cost; ``tests/test_model.py`` checks the two agree).
@@ -47,7 +49,7 @@ def forecast(bnsp: BNSP, windows: SceneWindows, grid: ObstacleGrid, num_samples:
         ``F_goal``/``F_col``/``F_env`` [K, N, F, 2] px/s^2 and ``k_env`` [K], N = scored agents in
         window-major order (the order of ``predictions.npz``).
     """
-    goal_fn = oracle_goals if goals == "oracle" else goals
+    goal_fn = oracle_goals if isinstance(goals, str) and goals == "oracle" else goals
     grid = grid.to(device)
     k_env = torch.distributions.Normal(bnsp.mu_env.detach(), bnsp.sigma_env.detach()).sample((num_samples,))
     cond = {S.K_ENV: k_env.reshape(num_samples, 1, 1, 1).to(device)}
@@ -55,7 +57,11 @@ def forecast(bnsp: BNSP, windows: SceneWindows, grid: ObstacleGrid, num_samples:
     nn_max = min(bnsp.cfg.physics.max_neighbours, max(windows.num_agents - 1, 1))
     for s in tqdm(range(0, len(windows), chunk), desc=desc, disable=not progress, leave=False):
         win = windows.index(torch.arange(s, min(s + chunk, len(windows)))).to(device)
-        rb = rollout_batch(win, grid, goal=goal_fn(win, num_samples).to(device), observe_future=False,
+        if isinstance(goal_fn, torch.Tensor):
+            g = goal_fn[:, s:s + len(win), :win.num_agents]
+        else:
+            g = goal_fn(win, num_samples)
+        rb = rollout_batch(win, grid, goal=g.to(device), observe_future=False,
                            ground_truth_neighbours=ground_truth_neighbours)
         rec = {} if record else None
         px = sample_posterior_predictive(bnsp, rb, residual=residual, record=rec, condition=cond,
@@ -71,6 +77,17 @@ def forecast(bnsp: BNSP, windows: SceneWindows, grid: ObstacleGrid, num_samples:
     merged = {k: torch.cat([r[k] for r in recs], 1) for k in recs[0]}
     merged["k_env"] = k_env.cpu()
     return pred, merged
+
+
+@torch.no_grad()
+def draw_goals(windows: SceneWindows, goals: Callable, num_samples: int, chunk: int = 32) -> torch.Tensor:
+    """Draw the goals of a whole split once: [K, W, A, 2] px (0 for padding agents), chunk by chunk."""
+    out = []
+    for s in range(0, len(windows), chunk):
+        win = windows.index(torch.arange(s, min(s + chunk, len(windows))))
+        g = goals(win, num_samples).cpu()
+        out.append(torch.nn.functional.pad(g, (0, 0, 0, windows.num_agents - g.shape[2])))
+    return torch.cat(out, 1)
 
 
 def _scored_record(win: SceneWindows, rec: dict, nn_max: int) -> dict:
@@ -115,12 +132,14 @@ def straight_lines_to_goals(windows: SceneWindows, goals: Callable, num_samples:
     constant speed (the same goals and K as BNSP, so that the physics has to earn its place).
 
     Args:
-        goals: ``goals(windows, K) -> [K, W, A, 2]`` px (e.g. :func:`inference.goals.model_goals`).
+        goals: ``goals(windows, K) -> [K, W, A, 2]`` px (e.g. :func:`inference.goals.model_goals`), or
+            those goals already drawn ([K, W, A, 2] px, :func:`draw_goals`).
 
     Returns:
         float32 [K, W, A, F, 2] world units.
     """
-    gw = model_to_world(windows, goals(windows, num_samples), window_dim=1)  # [K, W, A, 2] world
+    g = goals if isinstance(goals, torch.Tensor) else goals(windows, num_samples)  # [K, W, A, 2] px
+    gw = model_to_world(windows, g, window_dim=1)  # [K, W, A, 2] world
     last = windows.world[:, :, 7]  # [W, A, 2]
     F = windows.world.shape[2] - 8
     frac = torch.arange(1, F + 1, dtype=torch.float32)[:, None]  / F  # [F, 1]

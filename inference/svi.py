@@ -33,7 +33,7 @@ from bnsp_pyro.obstacles import grid_for_scenes
 from bnsp_pyro.predictions import from_windows, save_predictions
 from inference.config import TrainConfig, from_dict, load_config, to_dict
 from inference.fit import Checkpoint, PhaseSpec, fit
-from inference.forecast import forecast, score, straight_line_to_goal, straight_lines_to_goals
+from inference.forecast import draw_goals, forecast, score, straight_line_to_goal, straight_lines_to_goals
 from inference.goals import GOAL_SAMPLER_FILE, model_goals
 from models.goal_sampler import GoalSampler, train_goal_sampler
 from models.bnsp import BNSP, rollout_batch
@@ -230,6 +230,10 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
     res_elbo = residual_neg_elbo(model, r_test, num_particles=4)
     res_none = no_residual_nll(r_test, residual_rms(r_train))
     ev = dict(chunk=cfg.eval_chunk, device=device, progress=progress)
+    if sampler is not None:
+        # The test goals are drawn once, so that BNSP (both phases) and the goal-line baseline are compared
+        # on the identical K goals of every agent.
+        goal_fn = draw_goals(test_w, goal_fn, cfg.test_samples, chunk=cfg.eval_chunk)
     pred2 = forecast(model, test_w, grids["test"], cfg.test_samples, residual=True, goals=goal_fn,
                      desc="test phase 1+2", **ev)
     pred1 = (forecast(model, test_w, grids["test"], cfg.test_samples, residual=False, goals=goal_fn,

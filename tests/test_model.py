@@ -420,3 +420,28 @@ def test_guide_rollout_equals_the_replayed_model(windows):
         pyro.set_rng_seed(3)
         b = sample_posterior_predictive(m, rb, residual=residual, replay_model=False)
         torch.testing.assert_close(a, b)
+
+
+def test_goals_drawn_once_equal_the_goal_function_chunk_by_chunk(train_split):
+    """svi draws the test goals once (draw_goals) so that BNSP and the goal-line baseline share them; the
+    forecast from the drawn tensor equals the forecast that calls the same goal function per chunk."""
+    from inference.forecast import draw_goals, forecast, straight_lines_to_goals
+    from inference.goals import model_goals
+    from models.goal_sampler import GoalSampler
+
+    win, grid = train_split
+    sub = win.index(torch.arange(10))
+    gs = GoalSampler()
+    m = BNSP()
+    K, chunk = 3, 4
+    g = draw_goals(sub, model_goals(gs, num_candidates=K, seed=1), K, chunk=chunk)
+    assert g.shape == (K, len(sub), sub.num_agents, 2) and not g[:, ~sub.rolled].any()
+    torch.manual_seed(2)
+    a = forecast(m, sub, grid, K, residual=False, goals=g, chunk=chunk)
+    torch.manual_seed(2)
+    b = forecast(m, sub, grid, K, residual=False, goals=model_goals(gs, num_candidates=K, seed=1), chunk=chunk)
+    torch.testing.assert_close(a, b)
+    line = straight_lines_to_goals(sub, g, K)  # the baseline's endpoints are exactly those goals
+    end = line[:, :, :, -1][:, sub.scored]
+    from bnsp_pyro.predictions import model_to_world
+    torch.testing.assert_close(end, model_to_world(sub, g, window_dim=1)[:, sub.scored])
