@@ -37,7 +37,7 @@ from bnsp_pyro.obstacles import grid_for_scenes
 from inference.config import TrainConfig
 from inference.fit import Checkpoint, PhaseSpec, fit
 from models import sites as S
-from models.bnsp import BNSP, RolloutBatch, fill_history, sample_posterior_predictive
+from models.bnsp import BNSP, rollout_batch, sample_posterior_predictive
 
 Z90 = 1.6448536269514722
 INFORMED_STEPS = 9  # future steps 1..9 of 12 are followed by at least 4 observed positions
@@ -52,15 +52,18 @@ def recovery_split(split: str, sim=RECOVERY):
 
 
 def destination_batch(win, rec, grid, observe_future=True, num_windows=None, goal_samples: int | None = None):
-    """A :class:`RolloutBatch` whose goals are the simulator's destinations and arrival steps."""
+    """:func:`models.bnsp.rollout_batch` with the simulator's destinations and arrival steps as goals."""
     goal, steps = destination_goals(win, rec)
     if goal_samples is not None:
         goal = goal.expand(goal_samples, *goal.shape)
-    hist = fill_history(win.pos[:, :, :H_OBS], win.mask[:, :, :H_OBS])
-    return RolloutBatch(hist=hist, valid=win.rolled, goal=goal, goal_steps=steps, scene_idx=win.scene_idx,
-                        grid=grid, future=win.pos[:, :, H_OBS:] if observe_future else None,
-                        future_mask=(win.mask[:, :, H_OBS:] & win.rolled[..., None]) if observe_future else None,
-                        num_windows=num_windows or len(win))
+    return rollout_batch(win, grid, goal=goal, observe_future=observe_future,
+                         num_windows=num_windows).with_goal(goal, steps)
+
+
+def k_goal_means(tr, num_steps: int) -> torch.Tensor:
+    """The guide's ``k_goal`` means of every agent and future step in a guide trace, [W, A, F]."""
+    return torch.stack([tr.nodes[S.step_site(S.K_GOAL, t)]["fn"].base_dist.loc[..., 0]
+                        for t in range(1, num_steps + 1)], -1)
 
 
 def fit_recovery(steps: int = 400, batch_size: int = 16, seed: int = 0, out: Path | None = None,
@@ -88,8 +91,7 @@ def fit_recovery(steps: int = 400, batch_size: int = 16, seed: int = 0, out: Pat
         err = (px - val.pos[None, :, :, H_OBS:]).norm(dim=-1).mean(-1)  # [K, W, A]
         ade = float(err.min(0).values[val.scored].mean())
         tr = poutine.trace(model.guide).get_trace(destination_batch(val, rec_va, grid_va, num_windows=len(val)))
-        kg = torch.stack([tr.nodes[S.step_site(S.K_GOAL, t)]["fn"].base_dist.loc[..., 0]
-                          for t in range(1, model.cfg.future_steps + 1)], -1)[val.scored].mean()
+        kg = k_goal_means(tr, model.cfg.future_steps)[val.scored].mean()
         return {"score": ade, "val_ade_px": ade, "mu_env": float(model.mu_env), "sigma_env": float(model.sigma_env),
                 "k_goal_mean_val": float(kg)}
 
@@ -123,8 +125,7 @@ def summarise(model: BNSP, win, rec, grid, k_env_true: float, num_windows: int =
     pyro.set_rng_seed(seed)
     tr = poutine.trace(model.guide).get_trace(destination_batch(sub, rec, grid, num_windows=len(win)))
     F = model.cfg.future_steps
-    locs = torch.stack([tr.nodes[S.step_site(S.K_GOAL, t)]["fn"].base_dist.loc[..., 0] for t in range(1, F + 1)], -1)
-    scored = locs[sub.scored]  # [n, F]
+    scored = k_goal_means(tr, F)[sub.scored]  # [n, F]
     col = [tr.nodes[S.step_site(S.K_COL, t)] for t in range(1, F + 1)]
     col_means = torch.cat([n["fn"].base_dist.loc[n["fn"]._mask] for n in col]) if col else torch.zeros(0)
     true_kg = float(rec.k_goal.mean())

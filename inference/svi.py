@@ -225,8 +225,8 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
     log(f"evaluating on test ({test_w.num_scored} scored agents, K={cfg.test_samples}, {goals_label}) ...")
     r_test = residuals(test_w, grids["test"])
     res_err = residual_errors(model, r_test)
-    # Negative ELBO per residual (an upper bound on the CVAE's NLL, nats; the whole split is one batch,
-    # scale 1) against the no-residual model r ~ N(0, s^2) with s fitted on the training residuals.
+    # Negative ELBO per residual (an upper bound on the CVAE's NLL, nats; the whole split, in chunks of
+    # windows at scale 1) against the no-residual model r ~ N(0, s^2) with s fitted on the training residuals.
     res_elbo = residual_neg_elbo(model, r_test, num_particles=4)
     res_none = no_residual_nll(r_test, residual_rms(r_train))
     ev = dict(chunk=cfg.eval_chunk, device=device, progress=progress)
