@@ -36,3 +36,19 @@ bench-accuracy: $(STAMP)
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache
+
+# The paper's experiments (benchmarks/experiments/); BUDGET=smoke|quick|default (default quick).
+BUDGET ?= quick
+.PHONY: exp-cross-scene exp-simulation exp-data-efficiency exp-ablations
+
+exp-cross-scene: $(STAMP)
+	OMP_NUM_THREADS=1 $(VPY) -m benchmarks.experiments.cross_scene --budget $(BUDGET)
+
+exp-simulation: $(STAMP)
+	OMP_NUM_THREADS=1 $(VPY) -m benchmarks.experiments.simulation --budget $(BUDGET)
+
+exp-data-efficiency: $(STAMP)
+	OMP_NUM_THREADS=1 $(VPY) -m benchmarks.experiments.data_efficiency --budget $(BUDGET)
+
+exp-ablations: $(STAMP)
+	OMP_NUM_THREADS=1 $(VPY) -m benchmarks.experiments.ablations --budget $(BUDGET)

@@ -1,0 +1,190 @@
+"""Ablations (paper Sec. 4.7, Table 9): the collision and environment terms, the aleatoric and the epistemic part.
+
+``python -m benchmarks.experiments.ablations [--budget quick]`` (``make exp-ablations``).
+
+**Test-time switches on one trained model** (the budget's SDD model, shared with the other experiments),
+not retrained variants: the paper retrains each column; with our budget we switch parts off at prediction
+time, which measures what each part contributes to *this* model's forecasts. The switches wrap the
+forecast (``models/bnsp.py`` is untouched):
+
+* no collision term: every ``k_col_t`` site is set to 0 (F_col = 0);
+* no environment term: ``k_env`` = 0 (F_env = 0);
+* no aleatoric part: every ``k_goal_t``, ``k_col_t`` and ``k_env`` takes the mean of its guide distribution
+  instead of a draw (:class:`CoefficientSwitch`, a Pyro messenger), so the forces are deterministic given
+  the goal;
+* no epistemic part: no residual (``residual=False``, phase-1 physics only).
+
+Every variant uses the identical K = 20 goals per agent (drawn once from the model's goal sampler, from the
+history alone), predicted neighbours and the same seed, so differences are the switch's alone. Metrics:
+best-of-20 ADE/FDE (our protocol), and ultra-sampling (per step, the sample nearest the truth: an ORACLE)
+because the paper's Table 9 columns with uncertainty (2.32/2.66 and 1.52/1.37 px) are ultra-sampling numbers.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import torch
+from pyro.poutine.messenger import Messenger
+
+from bnsp_pyro.errors import cli_errors
+from bnsp_pyro.obstacles import grid_for_scenes
+from bnsp_pyro.predictions import from_windows
+from benchmarks.experiments import common
+from inference.forecast import draw_goals, forecast
+from models import sites as S
+
+COEFFICIENTS = (S.K_GOAL, S.K_COL, S.K_ENV)
+# Paper Table 9 (SDD, px): (F_att, F_eva, F_env, aleatoric, epistemic) -> BNSP-SFM ADE/FDE.
+PAPER = {"goal force only, no uncertainty": (6.52, 10.57), "all forces, no uncertainty": (6.46, 10.49),
+         "all forces + aleatoric": (2.32, 2.66), "full (all forces + aleatoric + epistemic)": (1.52, 1.37)}
+# name -> (zeroed coefficients, coefficients at their means, residual)
+VARIANTS = {
+    "full (all forces + aleatoric + epistemic)": ((), (), True),
+    "no collision term": ((S.K_COL,), (), True),
+    "no environment term": ((S.K_ENV,), (), True),
+    "no aleatoric part (coefficients at their means)": ((), COEFFICIENTS, True),
+    "no epistemic part (no residual)": ((), (), False),
+    "all forces + aleatoric": ((), (), False),
+    "all forces, no uncertainty": ((), COEFFICIENTS, False),
+    "goal force only, no uncertainty": ((S.K_COL, S.K_ENV), COEFFICIENTS, False),
+}
+PAPER_COLUMNS = ("goal force only, no uncertainty", "all forces, no uncertainty", "all forces + aleatoric",
+                 "full (all forces + aleatoric + epistemic)")
+
+
+def coefficient_of(site: str) -> str | None:
+    """``k_goal_3`` -> ``k_goal``, ``k_env`` -> ``k_env``, anything else -> None."""
+    if site == S.K_ENV:
+        return S.K_ENV
+    base, _, t = site.rpartition("_")
+    return base if base in (S.K_GOAL, S.K_COL) and t.isdigit() else None
+
+
+class CoefficientSwitch(Messenger):
+    """Replace the sampled value of coefficient sites: 0 for ``zero``, the distribution's mean for ``mean``.
+
+    Zeroing wins over the mean. Used around a forecast, it acts on the guide's draws (which drive the
+    rollout). It sits below the handlers the forecast enters itself, so Pyro processes it after them: a
+    ``k_env`` fixed by ``poutine.condition`` inside the forecast is overridden too.
+    """
+
+    def __init__(self, zero=(), mean=()):
+        super().__init__()
+        self.zero, self.mean = set(zero), set(mean)
+        unknown = (self.zero | self.mean) - set(COEFFICIENTS)
+        if unknown:
+            raise ValueError(f"CoefficientSwitch: unknown coefficients {sorted(unknown)} (choose from {COEFFICIENTS})")
+        self.hits = {c: 0 for c in COEFFICIENTS}
+
+    def _pyro_sample(self, msg):
+        c = coefficient_of(msg["name"])
+        if c is None or (c not in self.zero and c not in self.mean):
+            return
+        mean = msg["fn"].mean
+        msg["value"] = torch.zeros_like(mean) if c in self.zero else mean
+        self.hits[c] += 1
+
+
+def parse_args(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.experiments.ablations", description=__doc__.split("\n")[0])
+    common.parse_common(ap)
+    return ap.parse_args(argv)
+
+
+def run_variants(model, cfg, windows, goal_fn, seed: int, progress: bool, variants=VARIANTS) -> dict:
+    """Forecast every variant with the identical goals and seed; returns name -> scores."""
+    grid = grid_for_scenes(windows.scenes, cfg.model.physics)
+    torch.manual_seed(seed)
+    goals = draw_goals(windows, goal_fn, cfg.test_samples, chunk=cfg.eval_chunk)
+    out = {}
+    for i, (name, (zero, mean, residual)) in enumerate(variants.items()):
+        t0 = time.time()
+        torch.manual_seed(seed)
+        switch = CoefficientSwitch(zero, mean)
+        with switch:
+            pred = forecast(model, windows, grid, cfg.test_samples, residual=residual, goals=goals,
+                            chunk=cfg.eval_chunk, progress=progress, desc=name[:24])
+        arr = from_windows(windows, pred, layout="KWA")
+        out[name] = {**common.score_arrays(arr["pred"].numpy(), arr["gt"].numpy()),
+                     "switch": {"zero": sorted(zero), "mean": sorted(mean), "residual": residual},
+                     "sites_switched": switch.hits, "seconds": time.time() - t0}
+        print(f"[{i + 1}/{len(variants)}] {name}: {common.pair(out[name])} (ultra-sampling ORACLE "
+              f"{common.pair(out[name]['ultra_oracle'])}), {out[name]['seconds']:.0f} s", flush=True)
+    return out
+
+
+def claims(rows: dict) -> list[str]:
+    full = rows["full (all forces + aleatoric + epistemic)"]
+    g, a, al = (rows[k] for k in PAPER_COLUMNS[:3])
+    out = []
+    out.append("Paper: the collision and environment terms improve on the goal force alone (6.52 -> 6.46 px ADE, "
+               f"no uncertainty). Ours: {g['ade']:.2f} -> {a['ade']:.2f} px: "
+               + ("holds." if a["ade"] < g["ade"] else "does NOT hold."))
+    out.append("Paper: the aleatoric part gives a large gain (6.46 -> 2.32 px ADE, ultra-sampling). Ours (ultra-sampling "
+               f"ORACLE): {a['ultra_oracle']['ade']:.2f} -> {al['ultra_oracle']['ade']:.2f} px; best-of-20 "
+               f"{a['ade']:.2f} -> {al['ade']:.2f} px: "
+               + ("holds." if al["ultra_oracle"]["ade"] < a["ultra_oracle"]["ade"] else "does NOT hold."))
+    out.append("Paper: the epistemic part improves further (2.32 -> 1.52 px ADE, ultra-sampling). Ours (ultra-sampling "
+               f"ORACLE): {al['ultra_oracle']['ade']:.2f} -> {full['ultra_oracle']['ade']:.2f} px; best-of-20 "
+               f"{al['ade']:.2f} -> {full['ade']:.2f} px: "
+               + ("holds." if full["ultra_oracle"]["ade"] < al["ultra_oracle"]["ade"] else "does NOT hold."))
+    for k in ("no collision term", "no environment term"):
+        d = rows[k]["ade"] - full["ade"]
+        out.append(f"Single switch, {k}: best-of-20 ADE {full['ade']:.2f} -> {rows[k]['ade']:.2f} px ({d:+.2f}); "
+                   "the paper reports no single-term ablation with uncertainty on.")
+    return out
+
+
+def markdown(res: dict) -> str:
+    rows = res["rows"]
+    lines = ["# Ablations (paper Table 9, SDD)", "", *common.provenance_lines(res),
+             f"- model: {res['model_run']}; test-time switches on this one trained model (not retrained); "
+             f"{res['agents']} agents of a seeded subset of {res['test_windows']} SDD test windows, pixels",
+             "- identical K = 20 goals per agent for every row (the model's goal sampler, history only), predicted "
+             "neighbours; ultra-sampling = per-step nearest sample, an ORACLE (the paper's Table 9 uses it for its "
+             "uncertainty columns)", "",
+             "| variant | F_col | F_env | aleatoric | epistemic | best-of-20 ADE/FDE | ultra-sampling ORACLE | paper BNSP-SFM |",
+             "|---|---|---|---|---|---|---|---|"]
+    for name, r in rows.items():
+        sw = r["switch"]
+        mark = lambda on: "yes" if on else "no"  # noqa: E731
+        paper = PAPER.get(name)
+        lines.append(f"| {name} | {mark(S.K_COL not in sw['zero'])} | {mark(S.K_ENV not in sw['zero'])} | "
+                     f"{mark(not sw['mean'])} | {mark(sw['residual'])} | **{common.pair(r)}** | "
+                     f"{common.pair(r['ultra_oracle'])} | {'n/a' if paper is None else f'{paper[0]}/{paper[1]}'} |")
+    lines += ["", "## Against the paper", ""] + [f"- {c}" for c in res["claims"]]
+    return "\n".join(lines) + "\n"
+
+
+@cli_errors
+def main(argv=None) -> dict:
+    args = parse_args(argv)
+    t0 = time.time()
+    torch.set_num_threads(1)
+    cap = common.BUDGETS[args.budget]["test_windows"]
+    spec = common.exp_spec("sdd", "sdd", test_windows=cap, seed=args.seed)
+    run, _, wall = common.train_or_reuse(spec, args.budget, args.seed, Path(args.runs), progress=not args.no_progress)
+    cfg, model, goal_fn = common.load_trained(run)
+    windows = common.load_experiment_split(spec, "test")
+    print(f"ablations on {windows.summary()}", flush=True)
+    rows = run_variants(model, cfg, windows, goal_fn, args.seed, not args.no_progress)
+    res = {**common.provenance("ablations", args.budget, argv, t0), "model_run": str(run), "model_train_wall_s": wall,
+           "test_windows": len(windows), "agents": windows.num_scored, "rows": rows, "paper": PAPER}
+    res["claims"] = claims(rows)
+    fig, (ax1, ax2) = common.figure(2, width=6.0)
+    names = list(rows)
+    common.grouped_bars(ax1, [n.split(" (")[0] for n in names], {"best-of-20 ADE": [rows[n]["ade"] for n in names],
+                                                                  "best-of-20 FDE": [rows[n]["fde"] for n in names]},
+                        "px", "ablations: best-of-20")
+    common.grouped_bars(ax2, ["goal only", "all forces", "+ aleatoric", "+ epistemic"],
+                        {"ours, ultra-sampling ORACLE ADE": [rows[n]["ultra_oracle"]["ade"] for n in PAPER_COLUMNS],
+                         "ours, best-of-20 ADE": [rows[n]["ade"] for n in PAPER_COLUMNS]},
+                        "ADE (px)", "paper Table 9 columns", paper={"BNSP-SFM ADE": [PAPER[n][0] for n in PAPER_COLUMNS]})
+    common.write_outputs("ablations", res, markdown(res), fig, Path(args.out))
+    return res
+
+
+if __name__ == "__main__":
+    main()

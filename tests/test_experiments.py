@@ -1,0 +1,225 @@
+"""benchmarks/experiments: the simulator (tiny versions), the ablation switches, specs, and the CLIs' errors.
+
+The trained-model runs themselves take minutes to hours (their results are committed under
+benchmarks/results/experiments/); here an untrained BNSP (its guide outputs the priors, no repulsion yet)
+stands in, which is enough to test the machinery: spawning, the time loop, stability, the metrics.
+"""
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from benchmarks.experiments import common
+from benchmarks.experiments import simulation as sim
+from benchmarks.experiments.ablations import COEFFICIENTS, CoefficientSwitch, coefficient_of
+from bnsp_pyro.data.synthetic import synthetic_split
+from bnsp_pyro.errors import DataError
+from bnsp_pyro.obstacles import grid_for_scenes, obstacle_points
+from inference.forecast import forecast
+from models import sites as S
+from models.bnsp import BNSP
+
+pytestmark = pytest.mark.filterwarnings("ignore:.*requires_grad=False")
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+RADIUS = 7.5  # px, the SDD disc
+
+
+# ---------------------------------------------------------------------------------------------- simulator
+def plaza_map(rows=240, cols=320, block=(100, 80, 220, 160)) -> sim.SceneMap:
+    """An open plaza with one rectangular obstacle in the middle (x0, y0, x1, y1 px)."""
+    walk = np.ones((rows, cols), np.uint8)
+    x0, y0, x1, y1 = block
+    walk[y0:y1, x0:x1] = 0
+    w = torch.as_tensor(walk != 0)
+    return sim.SceneMap(name="plaza", walkable=w, clear=sim.clear_of_obstacles(w, 10.0),
+                        near_walkable=sim._dilate(w, RADIUS), obstacles=obstacle_points(walk), image=None,
+                        radius=RADIUS, speeds=np.array([18.0, 22.0, 25.0]))
+
+
+@pytest.fixture(scope="module")
+def tiny_runs():
+    m = plaza_map()
+    cfg = sim.SimConfig(hnp=16, duration_s=30.0, spawn_batches=4, candidates=4000)
+    torch.manual_seed(0)
+    model = BNSP().eval()
+    runs = {name: sim.simulate(m, cfg, mdl) for name, mdl in (("bnsp", model), ("cv", None))}
+    return m, cfg, {**runs, "model": model}
+
+
+def test_tiny_simulation_runs_30_s_stably_and_spawns_everyone(tiny_runs):
+    m, cfg, runs = tiny_runs
+    steps = int(round(cfg.duration_s / 0.4))
+    for name in ("bnsp", "cv"):
+        res, out = runs[name]
+        assert out["pos"].shape == (steps + 1, cfg.hnp, 2) and out["present"].shape == (steps + 1, cfg.hnp)
+        assert res["non_finite"] == 0 and bool(torch.isfinite(out["pos"]).all()), name
+        assert res["max_present"] == cfg.hnp, name  # everyone entered before anyone arrived
+        assert res["agents_off_walkable_2_steps"] == 0, name
+        t_in, p_in = out["entry_step"], out["entry"]
+        assert bool((t_in >= 0).all())
+        gap = cfg.spawn_gap * 2 * RADIUS
+        d = (p_in[:, None] - p_in[None]).norm(dim=-1) + torch.eye(cfg.hnp) * 1e9
+        assert bool((d[t_in[:, None] == t_in[None]] >= gap).all()), "agents of one batch entered overlapping"
+        before = out["pos"][t_in]  # [A(new), A, 2]: everyone's position when the agent entered
+        there = out["present"][t_in]  # [A(new), A]
+        d_old = (p_in[:, None] - before).norm(dim=-1)
+        assert bool((d_old[there] >= gap).all()), "an agent entered on top of someone already there"
+        assert 0 <= res["mean_rate"] <= 1 and len(res["intervals"]) == 3
+
+
+def test_simulation_is_reproducible_and_moves_towards_goals(tiny_runs):
+    m, cfg, runs = tiny_runs
+    for name, mdl in (("cv", None), ("bnsp", runs["model"])):
+        _, again = sim.simulate(m, cfg, mdl)
+        assert torch.equal(again["pos"], runs[name][1]["pos"]), name
+    res, out = runs["bnsp"]
+    sim_ = sim.Simulator(m, cfg, None)
+    p0 = out["entry"]
+    # After 30 s everyone is nearer to some far entrance-goal endpoint than at entry: the goal force works.
+    moved = (out["pos"][-1] - p0).norm(dim=-1)
+    assert float(moved.min()) > 0.5 * float(min(m.speeds)) * 10 * 0.4
+    assert sim_.pairs[0].shape[0] >= cfg.hnp
+
+
+def test_interval_collisions_count_pairs_present_together():
+    T, A = 41, 3
+    pos = torch.zeros(T, A, 2)
+    pos[:, 0, 0] = torch.linspace(0, 400, T)  # agent 0 walks along x
+    pos[:, 1, 0] = 200.0  # agent 1 stands where agent 0 passes at step 20 (8 s)
+    pos[:, 2, 0] = 1000.0
+    present = torch.ones(T, A, dtype=torch.bool)
+    r = sim.interval_collisions(pos, present, RADIUS, 4.0, 12.0)
+    assert r["collisions"] == 1 and r["agents"] == 3 and math.isclose(r["rate"], 1 / 3)
+    assert sim.interval_collisions(pos, present, RADIUS, 0.0, 4.0)["collisions"] == 0  # before the meeting
+    present[18:23, 1] = False  # agent 1 away while agent 0 passes
+    assert sim.interval_collisions(pos, present, RADIUS, 4.0, 12.0)["collisions"] == 0
+
+
+def test_stability_flags_agents_off_the_walkable_area():
+    m = plaza_map()
+    pos = torch.full((4, 2, 2), 20.0)
+    pos[1:3, 1] = torch.tensor([160.0, 120.0])  # inside the obstacle block for two steps
+    present = torch.ones(4, 2, dtype=torch.bool)
+    s = sim.stability(pos, present, m)
+    assert s["agents_off_walkable_2_steps"] == 1 and s["off_walkable_steps"] == 2 and s["non_finite"] == 0
+    pos[1, 0, 0] = float("nan")
+    assert sim.stability(pos, present, m)["non_finite"] == 1
+
+
+def test_spawnable_rejects_candidates_near_others():
+    crowd = sim.Crowd(p=torch.tensor([[0.0, 0.0], [500.0, 0.0]]), v=torch.zeros(2, 2), goal=torch.zeros(2, 2),
+                      speed=torch.zeros(2), alive=torch.tensor([True, False]), spawned=torch.ones(2, dtype=torch.bool),
+                      recent=torch.zeros(2, 8, 2))
+    cand = torch.tensor([[5.0, 0.0], [500.0, 0.0], [100.0, 0.0], [104.0, 0.0]])
+    ok = sim._spawnable(cand, crowd, 20.0)
+    assert ok.tolist() == [False, True, True, False]  # near alive 0; dead slot ignored; later of a close pair
+
+
+def test_simulation_on_coupa_0_with_its_semantic_map(real_data):
+    m = sim.scene_map("coupa_0", sim.SimConfig.clearance_px)
+    assert m.walkable.shape == (1093, 1980) and m.speeds.size > 10
+    cfg = sim.SimConfig(hnp=10, duration_s=8.0, spawn_batches=2)
+    res, out = sim.simulate(m, cfg, BNSP().eval())
+    assert res["non_finite"] == 0 and res["max_present"] == 10 and res["agents_off_walkable_2_steps"] == 0
+
+
+# ---------------------------------------------------------------------------------------------- ablation switches
+@pytest.fixture(scope="module")
+def small_forecast():
+    win = synthetic_split("test").index(torch.arange(3))
+    return win, grid_for_scenes(win.scenes), BNSP().eval()
+
+
+def test_coefficient_names():
+    assert coefficient_of("k_goal_3") == S.K_GOAL and coefficient_of("k_col_12") == S.K_COL
+    assert coefficient_of("k_env") == S.K_ENV and coefficient_of("z_residual_1") is None
+    with pytest.raises(ValueError):
+        CoefficientSwitch(zero=("k_mood",))
+
+
+def test_means_make_the_physics_deterministic_and_zeros_switch_forces_off(small_forecast):
+    win, grid, model = small_forecast
+    run = lambda seed, **kw: _forecast(model, win, grid, seed, **kw)  # noqa: E731
+    a, b = run(1, mean=COEFFICIENTS), run(2, mean=COEFFICIENTS)
+    assert torch.allclose(a[0], b[0])  # no randomness left without residual
+    assert not torch.allclose(run(1)[0], run(2)[0])  # sampled coefficients differ
+    _, rec = run(1, zero=(S.K_COL, S.K_ENV))
+    assert float(rec["F_col"].abs().max()) == 0 and float(rec["F_env"].abs().max()) == 0
+    assert float(rec["F_goal"].abs().max()) > 0
+    _, rec = run(1, mean=(S.K_GOAL,))
+    kg = rec["k_goal"]  # every draw of one agent and step equal (the goal is the same ORACLE endpoint)
+    assert torch.allclose(kg, kg[:1].expand_as(kg))
+
+
+def _forecast(model, win, grid, seed, zero=(), mean=()):
+    torch.manual_seed(seed)
+    sw = CoefficientSwitch(zero, mean)
+    with sw:
+        pred, rec = forecast(model, win, grid, 3, residual=False, goals="oracle", record=True)  # ORACLE goals: test only
+    if zero or mean:
+        assert all(sw.hits[c] > 0 for c in (*zero, *mean))
+    return pred, rec
+
+
+# ---------------------------------------------------------------------------------------------- specs and CLIs
+def test_exp_spec_round_trip_and_errors():
+    spec = common.exp_spec("eth_ucy_all", "sdd", train_fraction=0.25, test_windows=300, seed=3)
+    assert common.parse_exp_spec(spec) == {"train": "eth_ucy_all", "test": "sdd", "train_fraction": 0.25,
+                                           "test_windows": 300, "seed": 3}
+    assert common.run_name(spec, "quick") == "eth_ucy_all-frac0.25-test_sdd-quick-s3"
+    for bad in ("exp:train=mars,test=sdd", "exp:train=sdd", "exp:train=sdd,test=sdd,colour=blue", "exp:oops"):
+        with pytest.raises(DataError):
+            common.parse_exp_spec(bad)
+    with pytest.raises(DataError):
+        common.exp_spec("sdd", "sdd", train_fraction=1.5)
+
+
+def test_seeded_subset_is_reproducible():
+    win = synthetic_split("val")
+    a, b = common.seeded_subset(win, n=5, seed=1), common.seeded_subset(win, n=5, seed=1)
+    assert len(a) == 5 and torch.equal(a.frame, b.frame) and torch.equal(a.frame.sort().values, a.frame)
+    assert not torch.equal(a.frame, common.seeded_subset(win, n=5, seed=2).frame)
+    assert len(common.seeded_subset(win, fraction=0.5)) == round(0.5 * len(win))
+    assert common.load_experiment_split("synthetic", "val").summary() == win.summary()  # other specs pass through
+
+
+def test_score_arrays_ultra_sampling_is_no_worse_than_best_of_k():
+    g = torch.Generator().manual_seed(0)
+    gt = torch.randn(6, 12, 2, generator=g)
+    pred = gt[:, None] + torch.randn(6, 5, 12, 2, generator=g)
+    s = common.score_arrays(pred.numpy(), gt.numpy())
+    assert s["ultra_oracle"]["ade"] <= s["ade"] + 1e-9 and s["K"] == 5 and s["agents"] == 6
+
+
+def test_eth_ucy_all_is_the_union_of_the_sequences(real_data):
+    files = {f.name for e in common.ETH_UCY_EXPERIMENTS for f in (real_data / "eth_ucy" / e / "train").glob("*.txt")}
+    assert len(files) == 8
+    w = common.load_experiment_split(common.exp_spec("eth_ucy_all", "sdd", test_windows=4), "train")
+    assert {s.name for s in w.scenes} == {f[:-len("_train.txt")] for f in files}  # scene_name drops _train
+
+
+@pytest.mark.parametrize("module,args,needle", [
+    ("simulation", ["--hnp", "50,lots"], "--hnp"),
+    ("simulation", ["--hnp", "1"], "--hnp"),
+    ("data_efficiency", ["--fractions", "0,0.5"], "--fractions"),
+])
+def test_cli_bad_arguments_exit_2_with_one_line(module, args, needle):
+    proc = subprocess.run([sys.executable, "-m", f"benchmarks.experiments.{module}", *args, "--out", "/nonexistent"],
+                          capture_output=True, text=True, env=ENV, timeout=120)
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1 and needle in proc.stderr
+
+
+def test_claims_say_when_ours_does_not_hold():
+    row = lambda b, c: {"hnp": 200, "bnsp": b, "cv": c}  # noqa: E731
+    bad = {"mean_rate": 0.05, "mean_collisions": 30.0, "rate_per_interval": [0.04, 0.05, 0.06], "non_finite": 0,
+           "agents_off_walkable_2_steps": 2}
+    good = {**bad, "mean_rate": 0.01, "mean_collisions": 10.0, "agents_off_walkable_2_steps": 0}
+    text = " ".join(sim.claims([row(bad, good)]))
+    assert text.count("NOT") == 4
+    assert " ".join(sim.claims([row(good, bad)])).count("NOT") == 1  # 1% worst interval is above the paper's 0.5%
