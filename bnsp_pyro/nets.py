@@ -45,7 +45,7 @@ def mlp(dims: tuple[int, ...]) -> nn.Sequential:
     for i in range(len(dims) - 1):
         layers.append(nn.Linear(dims[i], dims[i + 1]))
         if i < len(dims) - 2:
-            layers.append(nn.ReLU())
+            layers.append(nn.ReLU(inplace=True))  # the Linear before it does not need its output
     return nn.Sequential(*layers)
 
 
@@ -76,11 +76,26 @@ def _zero_last(seq: nn.Sequential) -> None:
 
 
 def _lstm_step(cell: nn.LSTMCell, x: Tensor, hidden: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor]:
-    """LSTMCell over arbitrary batch dims: x [..., D], hidden ([..., R], [..., R])."""
+    """``cell(x, hidden)`` over arbitrary batch dims: x [..., D], hidden ([..., R], [..., R]).
+
+    The same function as ``nn.LSTMCell`` (its parameters, gate order i, f, g, o), computed as one matrix
+    product ``[x, h] @ [W_ih, W_hh]^T`` instead of two: the input product alone (inner dim 64) runs at a
+    third of the machine's matmul rate. Equal to ``cell`` within float32 rounding (``tests/test_nets.py``).
+    """
     batch = x.shape[:-1]
+    R = cell.hidden_size
     h, c = hidden
-    h, c = cell(x.reshape(-1, x.shape[-1]), (h.expand(*batch, -1).reshape(-1, h.shape[-1]),
-                                             c.expand(*batch, -1).reshape(-1, c.shape[-1])))
+    h = h.expand(*batch, -1).reshape(-1, R)
+    c = c.expand(*batch, -1).reshape(-1, R)
+    w = torch.cat([cell.weight_ih, cell.weight_hh], 1)  # [4R, D + R]
+    gates = torch.addmm(cell.bias_ih + cell.bias_hh, torch.cat([x.reshape(-1, x.shape[-1]), h], 1), w.t())
+    i, f, g, o = gates.chunk(4, 1)
+    if torch.is_grad_enabled():
+        c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+        h = torch.sigmoid(o) * torch.tanh(c)
+    else:  # in place: no autograd graph to keep
+        c = torch.addcmul(f.sigmoid_() * c, i.sigmoid_(), g.tanh_())
+        h = o.sigmoid_() * torch.tanh(c)
     return h.reshape(*batch, -1), c.reshape(*batch, -1)
 
 
@@ -182,7 +197,7 @@ class _RecurrentHead(nn.Module):
         return z, z.clone()
 
     def _advance(self, state: Tensor, hidden: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor]:
-        return _lstm_step(self.cell, torch.relu(self.embed(state)), hidden)
+        return _lstm_step(self.cell, torch.relu_(self.embed(state)), hidden)
 
 
 class GoalNetwork(_RecurrentHead):
@@ -197,6 +212,12 @@ class GoalNetwork(_RecurrentHead):
 
     def _build_second_input(self, cfg) -> None:
         self.goal_enc = mlp((cfg.goal_input_dim, *cfg.goal_hidden, cfg.feat_dim))
+
+    def advance(self, pos: Tensor, vel: Tensor, goal: Tensor, hidden: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor]:
+        """Advance the LSTM by one state without the outputs (history warm-up; the same ``hidden`` as
+        :meth:`forward`, without its goal encoder and decoder)."""
+        c = self.cfg
+        return self._advance(torch.cat([(pos - goal) / c.length_scale, vel / c.speed_scale], -1), hidden)
 
     def forward(self, pos: Tensor, vel: Tensor, goal: Tensor,
                 hidden: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor, tuple[Tensor, Tensor]]:

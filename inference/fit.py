@@ -22,6 +22,8 @@ import torch
 from pyro.infer import SVI, Trace_ELBO
 from tqdm.auto import tqdm
 
+from inference import distributed
+
 warnings.filterwarnings("ignore", message=".*was not registered in the param store because requires_grad=False.*")
 
 
@@ -92,7 +94,8 @@ class Checkpoint:
     def save(self, name: str, phase_state: dict) -> None:
         self.state["phases"][name] = phase_state
         self.state["model"] = self.module.state_dict()
-        save_atomic(self.state, self.path)
+        if distributed.is_main():  # one writer when data-parallel (every rank holds the same state)
+            save_atomic(self.state, self.path)
 
 
 def fit(module, spec: PhaseSpec, ckpt: Checkpoint, set_groups: Callable, log: Callable = print,
@@ -106,12 +109,24 @@ def fit(module, spec: PhaseSpec, ckpt: Checkpoint, set_groups: Callable, log: Ca
         set_groups: ``set_groups(*groups)`` freezes everything else.
     """
     pyro.clear_param_store()
+    dist_info = distributed.current()
+    if dist_info is not None and not dist_info.is_main:
+        log, progress = (lambda *a, **k: None), False
+
     def optim_args(module_name: str, param_name: str) -> dict:
         lrd = spec.final_lr_ratio ** (1.0 / max(spec.num_steps, 1))  # ClippedAdam: lr * lrd^step
         return {"lr": spec.lr_overrides.get(param_name, spec.lr), "clip_norm": spec.clip_norm, "lrd": lrd}
 
     optim = pyro.optim.ClippedAdam(optim_args)
-    svi = SVI(spec.model, spec.guide, optim, loss=Trace_ELBO())
+    elbo = Trace_ELBO()
+    if dist_info is None:
+        svi = SVI(spec.model, spec.guide, optim, loss=elbo)
+    else:
+        # DDP registers the parameters that require grad when it is built: all of this phase's groups.
+        set_groups(*sorted({g for gs in spec.groups for g in gs}))
+        # (SVI ignores loss_and_grads when given an ELBO object, hence its bound ``loss`` method.)
+        svi = SVI(spec.model, spec.guide, optim, loss=elbo.loss,
+                  loss_and_grads=distributed.ddp_loss_and_grads(module, spec.model, spec.guide, elbo))
     st = ckpt.phase_state(spec.name)
     if st is not None and st.get("done"):
         # The checkpoint's model already holds this phase's best parameters (later phases start from them).
@@ -124,13 +139,19 @@ def fit(module, spec: PhaseSpec, ckpt: Checkpoint, set_groups: Callable, log: Ca
         log(f"[{spec.name}] resuming at step {st['step']} (best validation score {st['best_score']:.4g} "
             f"at step {st['best_step']})")
         optim.set_state(st["optim"])
-        torch.set_rng_state(st["rng_torch"])
+        ranks = st.get("rng_torch_ranks")
+        if dist_info is not None and ranks is not None and len(ranks) == dist_info.world:
+            torch.set_rng_state(ranks[dist_info.rank])
+        else:
+            torch.set_rng_state(st["rng_torch"])
     t0 = time.time() - st["elapsed_s"]
     last_val = st["history"][-1] if st["history"] else {}
     bar = tqdm(total=spec.num_steps, initial=st["step"], desc=spec.name, disable=not progress, dynamic_ncols=True)
 
     def snapshot(done: bool) -> dict:
         st.update(optim=optim.get_state(), rng_torch=torch.get_rng_state(), elapsed_s=time.time() - t0, done=done)
+        if dist_info is not None:
+            st["rng_torch_ranks"] = distributed.all_gather(torch.get_rng_state())
         return st
 
     stop = False
@@ -143,8 +164,11 @@ def fit(module, spec: PhaseSpec, ckpt: Checkpoint, set_groups: Callable, log: Ca
         if not torch.isfinite(torch.tensor(loss)):
             raise FloatingPointError(f"[{spec.name}] ELBO loss is {loss} at step {step}: lower the learning rate")
         if step % spec.eval_every == 0 or step == spec.num_steps:
-            with torch.no_grad():
-                val = spec.validate()
+            val = None
+            if distributed.is_main():  # rank 0 validates; every rank takes the same decisions from its score
+                with torch.no_grad():
+                    val = spec.validate()
+            val, spec.num_steps = distributed.broadcast((val, spec.num_steps))
             val = {"step": step, "loss": float(loss), **val}
             st["history"].append(val)
             last_val = val

@@ -29,7 +29,7 @@ def oracle_goals(win: SceneWindows, num_samples: int) -> torch.Tensor:
 def forecast(bnsp: BNSP, windows: SceneWindows, grid: ObstacleGrid, num_samples: int, residual: bool,
              goals: Callable | str = "oracle", chunk: int = 32, device="cpu", progress: bool = False,
              desc: str = "forecast", record: bool = False, replay_model: bool = False,
-             ground_truth_neighbours: bool = False):
+             ground_truth_neighbours: bool = False, max_rows: int = 1024):
     """K joint samples of every rolled-out agent's future.
 
     Args:
@@ -42,6 +42,8 @@ def forecast(bnsp: BNSP, windows: SceneWindows, grid: ObstacleGrid, num_samples:
             rollout (half the cost; ``tests/test_model.py`` checks the two agree).
         ground_truth_neighbours: the paper's ORACLE setting: each agent sees the others at their true
             future positions (default False: everyone's prediction, from the history alone).
+        chunk, max_rows: a forward pass holds at most ``chunk`` consecutive windows and at most
+            ``max_rows`` = K x windows x padded agents rows (see :func:`chunk_bounds`).
 
     Returns:
         pred float32 [K, W, A, F, 2] world units (CPU); with ``record``, ``(pred, rec)`` where ``rec`` has
@@ -55,8 +57,9 @@ def forecast(bnsp: BNSP, windows: SceneWindows, grid: ObstacleGrid, num_samples:
     cond = {S.K_ENV: k_env.reshape(num_samples, 1, 1, 1).to(device)}
     out, recs = [], []
     nn_max = min(bnsp.cfg.physics.max_neighbours, max(windows.num_agents - 1, 1))
-    for s in tqdm(range(0, len(windows), chunk), desc=desc, disable=not progress, leave=False):
-        win = windows.index(torch.arange(s, min(s + chunk, len(windows)))).to(device)
+    for s, e in tqdm(chunk_bounds(windows, num_samples, chunk, max_rows), desc=desc, disable=not progress,
+                     leave=False):
+        win = windows.index(torch.arange(s, e)).to(device)
         if isinstance(goal_fn, torch.Tensor):
             g = goal_fn[:, s:s + len(win), :win.num_agents]
         else:
@@ -77,6 +80,28 @@ def forecast(bnsp: BNSP, windows: SceneWindows, grid: ObstacleGrid, num_samples:
     merged = {k: torch.cat([r[k] for r in recs], 1) for k in recs[0]}
     merged["k_env"] = k_env.cpu()
     return pred, merged
+
+
+def chunk_bounds(windows: SceneWindows, num_samples: int, chunk: int, max_rows: int) -> list[tuple[int, int]]:
+    """Split the windows into consecutive ``[start, end)`` chunks of at most ``chunk`` windows whose
+    ``num_samples x windows x padded agents`` rows stay within ``max_rows`` (one window always fits).
+
+    Why: the networks' largest activations are ``rows x 1024`` float32 (the LSTM gates). Above ~8k rows
+    they pass glibc's 32 MiB mmap threshold, and every allocation then page-faults fresh memory: on
+    zara1 at K = 20 that cost more time than the matrix products. Consecutive windows of a scene share
+    most of their agents, so bounding rows also keeps the padding small.
+    """
+    per = windows.rolled.sum(1).clamp(min=1).tolist()  # agents of each window after trimming
+    out, s, amax = [], 0, 0
+    for i, a in enumerate(per):
+        amax_new = max(amax, a)
+        if i > s and ((i - s + 1) * amax_new * num_samples > max_rows or i - s + 1 > chunk):
+            out.append((s, i))
+            s, amax_new = i, a
+        amax = amax_new
+    if len(per):
+        out.append((s, len(per)))
+    return out
 
 
 @torch.no_grad()

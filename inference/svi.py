@@ -31,6 +31,7 @@ from bnsp_pyro.data.paths import REPO_ROOT
 from bnsp_pyro.errors import DataError, cli_errors
 from bnsp_pyro.obstacles import grid_for_scenes
 from bnsp_pyro.predictions import from_windows, save_predictions
+from inference import distributed
 from inference.config import TrainConfig, from_dict, load_config, to_dict
 from inference.fit import Checkpoint, PhaseSpec, fit
 from inference.forecast import draw_goals, forecast, score, straight_line_to_goal, straight_lines_to_goals
@@ -57,6 +58,9 @@ def parse_args(argv=None):
     ap.add_argument("--seed", type=int)
     ap.add_argument("--resume", action="store_true", help="continue the run in --out (or the latest run of --data)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bars")
+    ap.add_argument("--distributed", action="store_true",
+                    help="data-parallel training over the processes of `torchrun --nproc_per_node N` (DDP; gloo on "
+                         "CPU, nccl on CUDA); --batch-size is the global batch; rank 0 evaluates and writes")
     return ap.parse_args(argv)
 
 
@@ -100,7 +104,7 @@ def _batcher(windows, grid, cfg: TrainConfig, device, build):
             g = torch.Generator().manual_seed(cfg.seed * 100003 + epoch)
             cache[epoch] = torch.randperm(n, generator=g)
         idx = cache[epoch][k * cfg.batch_size:(k + 1) * cfg.batch_size]
-        return build(windows.index(idx).to(device))
+        return build(windows.index(distributed.shard(idx)).to(device))
 
     return batches
 
@@ -108,7 +112,8 @@ def _batcher(windows, grid, cfg: TrainConfig, device, build):
 def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=print) -> dict:
     """Train both phases into ``out`` and evaluate; returns the result dict (also ``metrics.json``)."""
     t_start = time.time()
-    device = torch.device(cfg.device)
+    dist_info = distributed.current()
+    device = torch.device(cfg.device) if dist_info is None else dist_info.device
     out.mkdir(parents=True, exist_ok=True)
     ckpt_path = out / "checkpoint.pt"
     cfg_path = out / "config.json"
@@ -121,10 +126,19 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
         cfg = dataclasses.replace(saved, device=cfg.device)
     elif ckpt_path.exists():
         raise DataError(f"{out}: already holds a run (checkpoint.pt); pass --resume or another --out")
-    cfg_path.write_text(json.dumps(to_dict(cfg), indent=2))
+    distributed.barrier()  # every rank has checked the run directory before rank 0 writes into it
+    if distributed.is_main():
+        cfg_path.write_text(json.dumps(to_dict(cfg), indent=2))
     log(f"run directory: {out}")
+    if dist_info is not None:
+        log(f"data-parallel: {dist_info.world} processes ({dist_info.device.type}), global batch {cfg.batch_size} "
+            f"windows = {cfg.batch_size // dist_info.world} per process")
+        if cfg.batch_size % dist_info.world:
+            raise DataError(f"--distributed: batch size {cfg.batch_size} does not split over {dist_info.world} "
+                            "processes")
 
-    pyro.set_rng_seed(cfg.seed)
+    # Ranks draw their own noise (DDP broadcasts rank 0's initial parameters); rank 0 = a single process.
+    pyro.set_rng_seed(cfg.seed + 1009 * distributed.rank())
     log(f"loading {cfg.data} ...")
     train_w, val_w, test_w = (load_split(cfg.data, s) for s in ("train", "val", "test"))
     for name, w in (("train", train_w), ("val", val_w), ("test", test_w)):
@@ -209,7 +223,7 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
         per_epoch = max(n2 // cfg.batch_size, 1)
         epoch, k = divmod(step, per_epoch)
         perm = torch.randperm(n2, generator=torch.Generator().manual_seed(cfg.seed * 7919 + epoch))
-        return r_train.index(perm[k * cfg.batch_size:(k + 1) * cfg.batch_size])
+        return r_train.index(distributed.shard(perm[k * cfg.batch_size:(k + 1) * cfg.batch_size]))
 
     if ckpt.phase_state("phase2") is None:
         # Start the CVAE's likelihood scale at the training residuals' RMS (data-driven initialisation;
@@ -220,6 +234,8 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
                    cfg.phase2_steps, **fit_kw)
     st2 = fit(model, p2, ckpt, model.train_only, log=log, progress=progress)
     model.train_only()  # freeze all for evaluation
+    if not distributed.is_main():
+        return {"run_dir": str(out), "rank": distributed.rank()}  # rank 0 evaluates and writes the outputs
 
     # ---------------- test, once
     log(f"evaluating on test ({test_w.num_scored} scored agents, K={cfg.test_samples}, {goals_label}) ...")
@@ -303,10 +319,21 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
 def main(argv=None) -> dict:
     args = parse_args(argv)
     cfg = resolve(args)
-    out = run_dir(args, cfg)
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
-    return train(cfg, out, resume=args.resume, progress=not args.no_progress)
+    from bnsp_pyro.runtime import tune_allocator
+
+    tune_allocator()
+    if not args.distributed:
+        return train(cfg, run_dir(args, cfg), resume=args.resume, progress=not args.no_progress)
+    distributed.init(cfg.device)
+    try:
+        out = Path(distributed.broadcast(str(run_dir(args, cfg))))  # rank 0's timestamp names the run
+        quiet = not distributed.is_main()
+        return train(cfg, out, resume=args.resume, progress=not (args.no_progress or quiet),
+                     log=(lambda *a, **k: None) if quiet else print)
+    finally:
+        distributed.shutdown()
 
 
 if __name__ == "__main__":

@@ -88,6 +88,11 @@ class BNSPConfig:
     sigma_obs_init: float = 1.0
     learn_sigma_obs: bool = False
     sigma_env_init: float = 5.0    # initial q(k_env) scale
+    # Which forces the rollout has (both True = the paper's model). ``use_collision=False`` drops the
+    # Collision Network and the ``k_col_t`` sites, ``use_environment=False`` the obstacle term (``k_env``
+    # stays a site, unused): the reference code's goal-network-only configuration, and ablations.
+    use_collision: bool = True
+    use_environment: bool = True
 
 
 @dataclass
@@ -295,8 +300,9 @@ class BNSP(nn.Module):
             # Warm the LSTMs up on the observed history (true states up to t_h - 1).
             for k in range(1, hist.shape[-2] - 1):
                 pk, vk = hist[..., k, :], (hist[..., k, :] - hist[..., k - 1, :]) / pc.dt
-                _, _, hg = self.goal_net(pk, vk, goal, hg)
-                hc = self.col_net.advance(vk, hc)
+                hg = self.goal_net.advance(pk, vk, goal, hg)
+                if cfg.use_collision:
+                    hc = self.col_net.advance(vk, hc)
             k_env = pyro.sample(S.K_ENV, dist.Normal(self.mu_env, self.sigma_env))
         else:
             k_env = pyro.sample(S.K_ENV, dist.Normal(torch.tensor(pr.k_env_mean, device=dev),
@@ -309,29 +315,39 @@ class BNSP(nn.Module):
                         dim=S.WINDOWS_DIM), pyro.plate(S.AGENTS_PLATE, A, dim=S.AGENTS_DIM):
             agent_mask = valid[..., None]  # [..., W, A, 1]
             for t in range(1, cfg.future_steps + 1):
-                others = batch.others_at(t, p, v, pc.dt)  # None unless the ground-truth-neighbours oracle
-                o_p = None if others is None else others[0]
-                idx, nmask = physics.neighbours(p, v, valid, pc, others=o_p)  # [..., W, A, N]
                 steps_left = (batch.goal_steps - (t - 1)).clamp(min=1.0)
                 gdir = physics.goal_direction(p, v, goal, steps_left, pc.dt)
-                cdir = physics.collision_directions(p, idx, nmask, pc.r_col, others=o_p)  # [..., W, A, N, 2]
-                pts, pmask = lookup(batch.grid, batch.scene_idx, p)
-                edir = physics.environment_direction(p, v, pts, pmask, pc)
                 if is_guide:
                     mg, sg, hg = self.goal_net(p, v, goal, hg)
-                    mc, sc, hc = self.col_net(p, v, idx, nmask, hc, others=others)
-                    d_goal, d_col = dist.Normal(mg[..., None], sg[..., None]), dist.Normal(mc, sc)
+                    d_goal = dist.Normal(mg[..., None], sg[..., None])
                 else:
                     d_goal = dist.Normal(torch.tensor(pr.k_goal_mean, device=dev),
                                          torch.tensor(pr.k_goal_sd, device=dev)).expand(agent_mask.shape)
-                    d_col = dist.Normal(torch.tensor(pr.k_col_mean, device=dev),
-                                        torch.tensor(pr.k_col_sd, device=dev)).expand(nmask.shape)
                 k_goal = pyro.sample(S.step_site(S.K_GOAL, t), d_goal.mask(agent_mask))
-                with neighbour_plate:
-                    k_col = pyro.sample(S.step_site(S.K_COL, t), d_col.mask(nmask & agent_mask))
                 f_goal = k_goal * gdir
-                f_col = (k_col[..., None] * cdir * nmask[..., None]).sum(-2)
-                f_env = _k_env_b(k_env) * edir
+                if cfg.use_collision:
+                    others = batch.others_at(t, p, v, pc.dt)  # None unless the ground-truth-neighbours oracle
+                    o_p = None if others is None else others[0]
+                    idx, nmask = physics.neighbours(p, v, valid, pc, others=o_p)  # [..., W, A, N]
+                    cdir = physics.collision_directions(p, idx, nmask, pc.r_col, others=o_p)  # [..., W, A, N, 2]
+                    if is_guide:
+                        mc, sc, hc = self.col_net(p, v, idx, nmask, hc, others=others)
+                        d_col = dist.Normal(mc, sc)
+                    else:
+                        d_col = dist.Normal(torch.tensor(pr.k_col_mean, device=dev),
+                                            torch.tensor(pr.k_col_sd, device=dev)).expand(nmask.shape)
+                    with neighbour_plate:
+                        k_col = pyro.sample(S.step_site(S.K_COL, t), d_col.mask(nmask & agent_mask))
+                    f_col = (k_col[..., None] * cdir * nmask[..., None]).sum(-2)
+                else:
+                    idx = torch.zeros((*valid.shape, 0), dtype=torch.long, device=dev)
+                    nmask = torch.zeros(idx.shape, dtype=torch.bool, device=dev)
+                    k_col, f_col = torch.zeros(idx.shape, device=dev), torch.zeros_like(p)
+                if cfg.use_environment:
+                    pts, pmask = lookup(batch.grid, batch.scene_idx, p)
+                    f_env = _k_env_b(k_env) * physics.environment_direction(p, v, pts, pmask, pc)
+                else:
+                    f_env = torch.zeros_like(p)
                 force = physics.clamp_force(f_goal + f_col + f_env, pc.max_force)
                 if record is not None:
                     for key, val in (("k_goal", k_goal[..., 0]), ("k_col", k_col), ("k_env", k_env),

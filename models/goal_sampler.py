@@ -432,6 +432,7 @@ def train_goal_sampler(train: SceneWindows, val: SceneWindows, cfg: GoalSamplerC
     import tempfile
     from pathlib import Path
 
+    from inference import distributed
     from inference.fit import Checkpoint, PhaseSpec, fit
 
     pyro.set_rng_seed(seed)
@@ -449,7 +450,7 @@ def train_goal_sampler(train: SceneWindows, val: SceneWindows, cfg: GoalSamplerC
     def batches(step: int) -> GoalBatch:
         epoch, k = divmod(step, per_epoch)
         perm = torch.randperm(rows, generator=torch.Generator().manual_seed(seed * 100003 + epoch))
-        i = perm[k * rows_per_batch:(k + 1) * rows_per_batch]
+        i = distributed.shard(perm[k * rows_per_batch:(k + 1) * rows_per_batch])
         return GoalBatch(data.hist[i], data.valid[i], data.goal[i], rows)
 
     # A fixed validation subset: windows drawn once, until they hold about val_agents scored agents.

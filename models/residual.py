@@ -69,20 +69,24 @@ def teacher_forced(bnsp: BNSP, win: SceneWindows, grid: ObstacleGrid) -> Residua
     for c in range(1, T - 1):
         p, v = pos[:, :, c], (pos[:, :, c] - pos[:, :, c - 1]) / pc.dt
         valid = valid_all[:, :, c] & valid_all[:, :, c - 1]
-        idx, nmask = physics.neighbours(p, v, valid_all[:, :, c], pc)
-        mg, _, hg = bnsp.goal_net(p, v, goal, hg)
         if c < H - 1:
-            hc = bnsp.col_net.advance(v, hc)
+            hg = bnsp.goal_net.advance(p, v, goal, hg)
+            if cfg.use_collision:
+                hc = bnsp.col_net.advance(v, hc)
             continue
-        mc, _, hc = bnsp.col_net(p, v, idx, nmask, hc)
+        mg, _, hg = bnsp.goal_net(p, v, goal, hg)
         t = c - (H - 1) + 1  # future step 1..F
         steps_left = (goal_steps - (t - 1)).clamp(min=1.0)
-        gdir = physics.goal_direction(p, v, goal, steps_left, pc.dt)
-        cdir = physics.collision_directions(p, idx, nmask, pc.r_col)
-        pts, pm = lookup(grid, win.scene_idx, p)
-        edir = physics.environment_direction(p, v, pts, pm, pc)
-        force = physics.clamp_force(mg[..., None] * gdir + (mc[..., None] * cdir * nmask[..., None]).sum(-2)
-                                    + bnsp.mu_env * edir, pc.max_force)
+        force = mg[..., None] * physics.goal_direction(p, v, goal, steps_left, pc.dt)
+        if cfg.use_collision:
+            idx, nmask = physics.neighbours(p, v, valid_all[:, :, c], pc)
+            mc, _, hc = bnsp.col_net(p, v, idx, nmask, hc)
+            force = force + (mc[..., None] * physics.collision_directions(p, idx, nmask, pc.r_col)
+                             * nmask[..., None]).sum(-2)
+        if cfg.use_environment:
+            pts, pm = lookup(grid, win.scene_idx, p)
+            force = force + bnsp.mu_env * physics.environment_direction(p, v, pts, pm, pc)
+        force = physics.clamp_force(force, pc.max_force)
         _, _, p_bar = physics.step(p, v, force, pc.dt)
         p_bars.append(torch.where(valid[..., None], p_bar, torch.zeros_like(p_bar)))
         recents.append(pos[:, :, c - M:c + 1])

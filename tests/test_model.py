@@ -153,6 +153,31 @@ def test_phase1_svi_steps_train_only_the_chosen_group(windows, group):
         assert float(m.mu_env.detach()) == mu_env
 
 
+def test_fit_alternation_keeps_the_frozen_group_exactly_fixed(windows, tmp_path):
+    """Algorithm 1 alternates: on a goal-network step the collision group must not move at all (Adam
+    would keep stepping it on its momentum if a frozen parameter ever reached the optimiser)."""
+    from inference.fit import PhaseSpec, fit
+
+    pyro.set_rng_seed(5)
+    m = BNSP()
+    rb = _batch(windows)
+    snaps = []
+
+    def batches(step):
+        snaps.append(_params(m))  # the parameters before step `step`
+        return rb
+
+    spec = PhaseSpec("phase1", m.model, m.guide, [("goal",), ("collision_env",)], 1e-2, batches,
+                     lambda: {"score": 0.0}, num_steps=4, eval_every=100, checkpoint_every=100)
+    fit(m, spec, Checkpoint(tmp_path / "c.pt", m), m.train_only, log=lambda *_: None, progress=False)
+    snaps.append(_params(m))
+    for step in range(4):
+        trained = ("goal", "collision_env")[step % 2]
+        changed = {n for n in snaps[step] if not torch.equal(snaps[step][n], snaps[step + 1][n])}
+        assert changed, step
+        assert changed <= _group_names(m, trained), (step, sorted(changed - _group_names(m, trained)))
+
+
 # ---------------------------------------------------------------------------------------- phase 2
 def test_phase2_leaves_every_phase1_parameter_bit_identical(windows):
     pyro.set_rng_seed(2)
@@ -445,3 +470,46 @@ def test_goals_drawn_once_equal_the_goal_function_chunk_by_chunk(train_split):
     end = line[:, :, :, -1][:, sub.scored]
     from bnsp_pyro.predictions import model_to_world
     torch.testing.assert_close(end, model_to_world(sub, g, window_dim=1)[:, sub.scored])
+
+
+class _AtMean(poutine.messenger.Messenger):
+    """Every unobserved sample site at its distribution's mean: a deterministic forecast."""
+
+    def _pyro_sample(self, msg):
+        fn = msg["fn"]
+        if not msg["is_observed"] and msg["value"] is None and not type(fn).__name__.startswith("_Subsample"):
+            msg["value"] = fn.mean
+
+
+def test_forecast_chunking_does_not_change_the_forecast(train_split):
+    """The row-bounded chunks of :func:`inference.forecast.forecast` (a speed knob) give the forecast of
+    one big pass: compared with every latent at its mean, so that both see the same draws."""
+    from inference.forecast import chunk_bounds, forecast
+
+    full, grid = train_split
+    win = full.index(torch.arange(12))
+    pyro.set_rng_seed(7)
+    m = BNSP()
+    for lin in (m.goal_net.dec[-1], m.col_net.dec[-1], m.cvae.d6[-1]):  # away from the zero-initialised
+        torch.nn.init.normal_(lin.weight, std=0.05)                      # prior outputs: the nets matter
+    bounds = chunk_bounds(win, 3, chunk=5, max_rows=60)
+    assert len(bounds) > 3 and bounds[0][0] == 0 and bounds[-1][1] == len(win)
+    assert all(a < b and b == c for (a, b), (c, _) in zip(bounds, bounds[1:]))
+    out = []
+    for chunk, rows in ((len(win), 10 ** 9), (5, 60)):
+        pyro.set_rng_seed(8)  # the same k_env draws (forecast draws them once, outside the guide)
+        with _AtMean():
+            out.append(forecast(m, win, grid, 3, residual=True, chunk=chunk, max_rows=rows))
+    one, many = out
+    assert torch.isfinite(one).all() and (one[:, :, :, -1] - one[:, :, :, 0]).abs().max() > 1.0  # metres
+    torch.testing.assert_close(many, one, rtol=0, atol=2e-5)
+
+
+def test_goal_only_configuration_has_no_collision_sites(windows):
+    from models.bnsp import BNSPConfig
+
+    m = BNSP(BNSPConfig(use_collision=False, use_environment=False))
+    tr = poutine.trace(m.guide).get_trace(_batch(windows))
+    names = set(tr.stochastic_nodes)
+    assert S.step_site(S.K_GOAL, 1) in names and not any(n.startswith(S.K_COL) for n in names)
+    assert not any(n.startswith("col_net") for n, _ in m.named_parameters() if _.grad is not None)

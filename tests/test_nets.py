@@ -98,3 +98,21 @@ def test_nets_run_on_another_device():
     assert cn(pos, pos, idx, mask, cn.init_hidden((2, 5), d))[1].shape == (2, 5, 4)
     feat = cv.encode_condition(torch.empty(2, 5, 8, 2, device=d), pos)
     assert cv.decode(torch.empty(2, 5, 16, device=d), feat).device.type == d
+
+
+def test_fused_lstm_step_equals_lstm_cell_values_and_gradients():
+    from bnsp_pyro.nets import _lstm_step
+
+    torch.manual_seed(0)
+    cell = torch.nn.LSTMCell(64, 256)
+    x, h, c = torch.randn(3, 5, 64), torch.randn(3, 5, 256), torch.randn(3, 5, 256)
+    ref_h, ref_c = cell(x.reshape(15, 64), (h.reshape(15, 256), c.reshape(15, 256)))
+    with torch.no_grad():
+        nh, nc = _lstm_step(cell, x, (h, c))
+    torch.testing.assert_close(nh.reshape(15, 256), ref_h.detach(), rtol=1e-5, atol=2e-6)
+    torch.testing.assert_close(nc.reshape(15, 256), ref_c.detach(), rtol=1e-5, atol=2e-6)
+    gh, gc = _lstm_step(cell, x, (h, c))
+    ref = torch.autograd.grad((ref_h.sum() + 2 * ref_c.sum()), list(cell.parameters()))
+    got = torch.autograd.grad((gh.sum() + 2 * gc.sum()), list(cell.parameters()))
+    for a, b in zip(got, ref):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
