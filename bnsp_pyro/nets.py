@@ -69,6 +69,42 @@ def apply_masked(fn, mask: Tensor, *xs: Tensor, out_dim: int) -> Tensor:
     return out.index_put((sel.nonzero().squeeze(-1),), y).reshape(*mask.shape, out_dim)
 
 
+class RowPacking:
+    """The real agents of a padded ``[W, A]`` batch as packed rows, for the per-agent networks.
+
+    The Goal Network and the Collision Network's LSTM are per agent; on padding they compute values
+    nobody reads (masked sites, zeroed positions). Batches of random training windows are mostly
+    padding (zara1, batch 16: 892 agent slots for 324 agents), so the guide runs them on the real rows
+    only: ``pack`` selects them, ``unpack`` scatters results back (``fill`` elsewhere). Same numbers.
+
+    Args:
+        valid: bool [W, A] real agents (no sample dims; the same rows are selected in every sample).
+    """
+
+    def __init__(self, valid: Tensor):
+        self.shape = tuple(valid.shape)
+        self.n = valid.numel()
+        # Dense on the shape-only meta device (no data-dependent sizes) and when there is no padding.
+        self.dense = valid.device.type == "meta" or bool(valid.all())
+        self.sel = None if self.dense else valid.reshape(-1).nonzero().squeeze(-1)
+
+    @property
+    def rows(self) -> int:
+        return self.n if self.dense else int(self.sel.numel())
+
+    def pack(self, x: Tensor) -> Tensor:
+        """[..., W, A, D] -> [..., rows, D]."""
+        x = x.reshape(*x.shape[:-3], self.n, x.shape[-1])
+        return x if self.dense else x.index_select(-2, self.sel)
+
+    def unpack(self, y: Tensor, fill: float = 0.0) -> Tensor:
+        """[..., rows, D] -> [..., W, A, D] (``fill`` on padding)."""
+        if not self.dense:
+            out = y.new_full((*y.shape[:-2], self.n, y.shape[-1]), fill)
+            y = out.index_copy(-2, self.sel, y)
+        return y.reshape(*y.shape[:-2], *self.shape, y.shape[-1])
+
+
 def _zero_last(seq: nn.Sequential) -> None:
     last = seq[-1]
     nn.init.zeros_(last.weight)
@@ -279,9 +315,15 @@ class CollisionNetwork(_RecurrentHead):
             ``(mu [..., A, N], sigma [..., A, N] > 0, hidden)``: Normal over ``k_col`` (px/s^2) per pair;
             masked slots return the prior ``(prior_mean, prior_sd)``.
         """
-        c = self.cfg
         hidden = self.advance(vel, hidden)
-        f_i = self.state_out(hidden[0])  # [..., A, 16]
+        mu, sigma = self.pairs(pos, vel, idx, mask, self.state_out(hidden[0]), others)
+        return mu, sigma, hidden
+
+    def pairs(self, pos: Tensor, vel: Tensor, idx: Tensor, mask: Tensor, f_i: Tensor,
+              others: tuple[Tensor, Tensor] | None = None) -> tuple[Tensor, Tensor]:
+        """The pair part of :meth:`forward` from the agents' LSTM features ``f_i`` [..., A, feat_dim]
+        (``state_out`` of the advanced hidden state), for callers that run the LSTM on packed rows."""
+        c = self.cfg
         o_pos, o_vel = (pos, vel) if others is None else others
         rel_p = (gather_neighbours(o_pos, idx) - pos.unsqueeze(-2)) / c.length_scale  # [..., A, N, 2]
         rel_v = (gather_neighbours(o_vel, idx) - vel.unsqueeze(-2)) / c.speed_scale  # [..., A, N, 2]
@@ -294,7 +336,7 @@ class CollisionNetwork(_RecurrentHead):
         mu, sigma = _prior_head(out, c.prior_mean, c.prior_sd, c.log_ratio_min, c.log_ratio_max)
         mu = torch.where(mask, mu, torch.full_like(mu, c.prior_mean))
         sigma = torch.where(mask, sigma, torch.full_like(sigma, c.prior_sd))
-        return mu, sigma, hidden
+        return mu, sigma
 
 
 @dataclass(frozen=True)

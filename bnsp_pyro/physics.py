@@ -240,16 +240,22 @@ def environment_direction(pos: Tensor, vel: Tensor, obs_pts: Tensor, obs_mask: T
         ``"sum"``: ``sum_{q in B} (p - q) / |p - q|^2``. ``F_env = k_env * out`` (px/s^2 with
         ``k_env`` in px^2/s^2).
     """
-    inside = in_obstacle_box(pos, vel, obs_pts, obs_mask, cfg)  # [..., A, K]
-    w = inside.to(pos.dtype).unsqueeze(-1)  # [..., A, K, 1]
-    pts = torch.where(inside.unsqueeze(-1), obs_pts, torch.zeros_like(obs_pts))  # keeps padding finite
     if cfg.env_reduce == "mean":
-        count = w.sum(-2)  # [..., A, 1]
-        centroid = (w * pts).sum(-2) / count.clamp_min(1)
+        # Which points are in the box, and their centroid, are piecewise constant in (p, v): no gradient
+        # flows through them (the obstacle points are data), so they are computed outside autograd.
+        with torch.no_grad():
+            inside = in_obstacle_box(pos, vel, obs_pts, obs_mask, cfg)  # [..., A, K]
+            w = inside.to(pos.dtype)
+            pts = torch.where(inside.unsqueeze(-1), obs_pts, torch.zeros_like(obs_pts))  # keeps padding finite
+            count = w.sum(-1, keepdim=True)  # [..., A, 1]
+            centroid = torch.einsum("...k,...kd->...d", w, pts) / count.clamp_min(1)
         diff = pos - centroid  # [..., A, 2]
         out = diff / diff.square().sum(-1, keepdim=True).clamp_min(max(cfg.env_min_dist ** 2, cfg.eps))
         return torch.where(count > 0, out, torch.zeros_like(out))
     if cfg.env_reduce == "sum":
+        inside = in_obstacle_box(pos, vel, obs_pts, obs_mask, cfg)  # [..., A, K]
+        w = inside.to(pos.dtype).unsqueeze(-1)  # [..., A, K, 1]
+        pts = torch.where(inside.unsqueeze(-1), obs_pts, torch.zeros_like(obs_pts))  # keeps padding finite
         diff = pos.unsqueeze(-2) - pts  # [..., A, K, 2]
         return (w * diff / diff.square().sum(-1, keepdim=True).clamp_min(max(cfg.env_min_dist ** 2, cfg.eps))).sum(-2)
     raise ValueError(f"env_reduce must be 'mean' or 'sum', got {cfg.env_reduce!r}")

@@ -49,7 +49,8 @@ from torch import nn
 
 from bnsp_pyro import physics
 from bnsp_pyro.data.batch import DT, F_FUT, H_OBS, SceneWindows
-from bnsp_pyro.nets import CollisionNetwork, CollisionNetConfig, CVAEConfig, GoalNetConfig, GoalNetwork, ResidualCVAE
+from bnsp_pyro.nets import (CollisionNetwork, CollisionNetConfig, CVAEConfig, GoalNetConfig, GoalNetwork, ResidualCVAE,
+                            RowPacking)
 from bnsp_pyro.obstacles import ObstacleGrid, lookup
 from models import sites as S
 
@@ -295,12 +296,15 @@ class BNSP(nn.Module):
         recent = hist[..., -(cfg.residual_history + 1):, :]  # [..., W, A, M+1, 2] for E4
 
         if is_guide:
-            hg = self.goal_net.init_hidden(valid.shape, dev)
-            hc = self.col_net.init_hidden(valid.shape, dev)
+            # The per-agent networks run on the real agents only (packed rows; same numbers).
+            rows = RowPacking(batch.valid)
+            pk_goal = rows.pack(goal.expand(*shape, W, A, 2))
+            hg = self.goal_net.init_hidden((*shape, rows.rows), dev)
+            hc = self.col_net.init_hidden((*shape, rows.rows), dev)
             # Warm the LSTMs up on the observed history (true states up to t_h - 1).
             for k in range(1, hist.shape[-2] - 1):
-                pk, vk = hist[..., k, :], (hist[..., k, :] - hist[..., k - 1, :]) / pc.dt
-                hg = self.goal_net.advance(pk, vk, goal, hg)
+                pk, vk = rows.pack(hist[..., k, :]), rows.pack((hist[..., k, :] - hist[..., k - 1, :]) / pc.dt)
+                hg = self.goal_net.advance(pk, vk, pk_goal, hg)
                 if cfg.use_collision:
                     hc = self.col_net.advance(vk, hc)
             k_env = pyro.sample(S.K_ENV, dist.Normal(self.mu_env, self.sigma_env))
@@ -318,8 +322,10 @@ class BNSP(nn.Module):
                 steps_left = (batch.goal_steps - (t - 1)).clamp(min=1.0)
                 gdir = physics.goal_direction(p, v, goal, steps_left, pc.dt)
                 if is_guide:
-                    mg, sg, hg = self.goal_net(p, v, goal, hg)
-                    d_goal = dist.Normal(mg[..., None], sg[..., None])
+                    p_rows, v_rows = rows.pack(p), rows.pack(v)
+                    mg, sg, hg = self.goal_net(p_rows, v_rows, pk_goal, hg)  # [..., rows]
+                    d_goal = dist.Normal(rows.unpack(mg[..., None], pr.k_goal_mean),
+                                         rows.unpack(sg[..., None], pr.k_goal_sd))  # [..., W, A, 1]
                 else:
                     d_goal = dist.Normal(torch.tensor(pr.k_goal_mean, device=dev),
                                          torch.tensor(pr.k_goal_sd, device=dev)).expand(agent_mask.shape)
@@ -331,7 +337,9 @@ class BNSP(nn.Module):
                     idx, nmask = physics.neighbours(p, v, valid, pc, others=o_p)  # [..., W, A, N]
                     cdir = physics.collision_directions(p, idx, nmask, pc.r_col, others=o_p)  # [..., W, A, N, 2]
                     if is_guide:
-                        mc, sc, hc = self.col_net(p, v, idx, nmask, hc, others=others)
+                        hc = self.col_net.advance(v_rows, hc)
+                        f_i = rows.unpack(self.col_net.state_out(hc[0]))  # [..., W, A, 16], 0 on padding
+                        mc, sc = self.col_net.pairs(p, v, idx, nmask, f_i, others=others)
                         d_col = dist.Normal(mc, sc)
                     else:
                         d_col = dist.Normal(torch.tensor(pr.k_col_mean, device=dev),

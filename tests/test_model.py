@@ -513,3 +513,21 @@ def test_goal_only_configuration_has_no_collision_sites(windows):
     names = set(tr.stochastic_nodes)
     assert S.step_site(S.K_GOAL, 1) in names and not any(n.startswith(S.K_COL) for n in names)
     assert not any(n.startswith("col_net") for n, _ in m.named_parameters() if _.grad is not None)
+
+
+def test_model_guide_and_predictive_keep_every_tensor_on_the_device(windows):
+    """``--device cuda`` plumbing, checked on CPU: on the shape-only ``meta`` device any tensor created on
+    the CPU inside the model, the guide, the physics or the networks would raise."""
+    win, grid, n = windows
+    pyro.enable_validation(False)  # distribution argument checks read values (.item()); meta has none
+    try:
+        m = BNSP().to("meta")
+        rb = rollout_batch(win.to("meta"), grid.to("meta"), num_windows=n)
+        guide_tr = poutine.trace(m.guide).get_trace(rb, residual=True)
+        model_tr = poutine.trace(poutine.replay(m.model, trace=guide_tr)).get_trace(rb, residual=True)
+        assert model_tr.log_prob_sum().device.type == "meta"
+        fc = rb.without_future().with_goal(rb.goal.expand(2, *rb.goal.shape))
+        out = sample_posterior_predictive(m, fc, residual=True)
+        assert out.device.type == "meta" and out.shape == (2, *win.rolled.shape, F, 2)
+    finally:
+        pyro.enable_validation(True)
