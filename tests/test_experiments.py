@@ -223,3 +223,24 @@ def test_claims_say_when_ours_does_not_hold():
     text = " ".join(sim.claims([row(bad, good)]))
     assert text.count("NOT") == 4
     assert " ".join(sim.claims([row(good, bad)])).count("NOT") == 1  # 1% worst interval is above the paper's 0.5%
+
+
+def test_summary_collects_each_experiments_claims(tmp_path):
+    import json
+
+    res = {"budget": "smoke", "budget_settings": common.BUDGETS["smoke"], "commit": "abc1234", "command": "x",
+           "wall_time_s": 60.0, "finished": "now", "machine": "test", "claims": ["Paper: A. Ours: B: does NOT hold."],
+           "working_tree": {"modified_tracked_files": ["models/bnsp.py"], "diff_sha1": "0123456789ab"}}
+    (tmp_path / "ablations.json").write_text(json.dumps(res))
+    text = common.write_summary(tmp_path).read_text()
+    assert "Ours: B: does NOT hold." in text and "budget `smoke`" in text and "models/bnsp.py" in text
+    assert text.count("not run yet") == 3
+
+
+def test_paired_verdict_needs_a_change_beyond_the_noise():
+    g = np.random.default_rng(0)
+    a = g.normal(10, 3, 400)
+    same = common.paired(a, a + g.normal(0, 0.1, 400))
+    assert common.verdict(same) == "no measurable change"
+    assert common.verdict(common.paired(a, a - 1 + g.normal(0, 0.1, 400))) == "better"
+    assert common.verdict(common.paired(a, a + 1 + g.normal(0, 0.1, 400))) == "worse"

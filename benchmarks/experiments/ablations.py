@@ -93,12 +93,16 @@ def parse_args(argv=None):
     return ap.parse_args(argv)
 
 
-def run_variants(model, cfg, windows, goal_fn, seed: int, progress: bool, variants=VARIANTS) -> dict:
-    """Forecast every variant with the identical goals and seed; returns name -> scores."""
+def run_variants(model, cfg, windows, goal_fn, seed: int, progress: bool, variants=VARIANTS) -> tuple[dict, dict]:
+    """Forecast every variant with the identical goals and seed.
+
+    Returns:
+        (name -> scores, name -> per-agent ADE arrays ``{"best", "ultra"}`` for paired comparisons).
+    """
     grid = grid_for_scenes(windows.scenes, cfg.model.physics)
     torch.manual_seed(seed)
     goals = draw_goals(windows, goal_fn, cfg.test_samples, chunk=cfg.eval_chunk)
-    out = {}
+    out, per_agent = {}, {}
     for i, (name, (zero, mean, residual)) in enumerate(variants.items()):
         t0 = time.time()
         torch.manual_seed(seed)
@@ -107,33 +111,57 @@ def run_variants(model, cfg, windows, goal_fn, seed: int, progress: bool, varian
             pred = forecast(model, windows, grid, cfg.test_samples, residual=residual, goals=goals,
                             chunk=cfg.eval_chunk, progress=progress, desc=name[:24])
         arr = from_windows(windows, pred, layout="KWA")
+        per_agent[name] = common.per_agent_ade(arr["pred"].numpy(), arr["gt"].numpy())
         out[name] = {**common.score_arrays(arr["pred"].numpy(), arr["gt"].numpy()),
                      "switch": {"zero": sorted(zero), "mean": sorted(mean), "residual": residual},
                      "sites_switched": switch.hits, "seconds": time.time() - t0}
         print(f"[{i + 1}/{len(variants)}] {name}: {common.pair(out[name])} (ultra-sampling ORACLE "
               f"{common.pair(out[name]['ultra_oracle'])}), {out[name]['seconds']:.0f} s", flush=True)
+    return out, per_agent
+
+
+FULL = "full (all forces + aleatoric + epistemic)"
+# (from, to) pairs whose per-agent change the claims test: the paper's cumulative steps and the single switches.
+COMPARISONS = (("goal force only, no uncertainty", "all forces, no uncertainty"),
+               ("all forces, no uncertainty", "all forces + aleatoric"),
+               ("all forces + aleatoric", FULL),
+               (FULL, "no collision term"), (FULL, "no environment term"),
+               (FULL, "no aleatoric part (coefficients at their means)"), (FULL, "no epistemic part (no residual)"))
+
+
+def paired_changes(per_agent: dict) -> dict:
+    """``"a -> b"`` -> paired per-agent ADE change (best-of-20 and ultra-sampling ORACLE) and verdicts."""
+    out = {}
+    for a, b in COMPARISONS:
+        if a in per_agent and b in per_agent:
+            best = common.paired(per_agent[a]["best"], per_agent[b]["best"])
+            ultra = common.paired(per_agent[a]["ultra"], per_agent[b]["ultra"])
+            out[f"{a} -> {b}"] = {"best_of_20": {**best, "verdict": common.verdict(best)},
+                                  "ultra_oracle": {**ultra, "verdict": common.verdict(ultra)}}
     return out
 
 
-def claims(rows: dict) -> list[str]:
-    full = rows["full (all forces + aleatoric + epistemic)"]
-    g, a, al = (rows[k] for k in PAPER_COLUMNS[:3])
-    out = []
-    out.append("Paper: the collision and environment terms improve on the goal force alone (6.52 -> 6.46 px ADE, "
-               f"no uncertainty). Ours: {g['ade']:.2f} -> {a['ade']:.2f} px: "
-               + ("holds." if a["ade"] < g["ade"] else "does NOT hold."))
-    out.append("Paper: the aleatoric part gives a large gain (6.46 -> 2.32 px ADE, ultra-sampling). Ours (ultra-sampling "
-               f"ORACLE): {a['ultra_oracle']['ade']:.2f} -> {al['ultra_oracle']['ade']:.2f} px; best-of-20 "
-               f"{a['ade']:.2f} -> {al['ade']:.2f} px: "
-               + ("holds." if al["ultra_oracle"]["ade"] < a["ultra_oracle"]["ade"] else "does NOT hold."))
-    out.append("Paper: the epistemic part improves further (2.32 -> 1.52 px ADE, ultra-sampling). Ours (ultra-sampling "
-               f"ORACLE): {al['ultra_oracle']['ade']:.2f} -> {full['ultra_oracle']['ade']:.2f} px; best-of-20 "
-               f"{al['ade']:.2f} -> {full['ade']:.2f} px: "
-               + ("holds." if full["ultra_oracle"]["ade"] < al["ultra_oracle"]["ade"] else "does NOT hold."))
-    for k in ("no collision term", "no environment term"):
-        d = rows[k]["ade"] - full["ade"]
-        out.append(f"Single switch, {k}: best-of-20 ADE {full['ade']:.2f} -> {rows[k]['ade']:.2f} px ({d:+.2f}); "
-                   "the paper reports no single-term ablation with uncertainty on.")
+def claims(rows: dict, changes: dict) -> list[str]:
+    """One line per paper claim of Table 9 and per single switch; a change counts beyond 2 paired SEs."""
+    def line(a, b, paper, key="best_of_20"):
+        c = changes[f"{a} -> {b}"]
+        u, bo = c["ultra_oracle"], c["best_of_20"]
+        held = (u if key == "ultra_oracle" else bo)["verdict"] == "better"
+        return (f"{paper} Ours, {a} -> {b}: best-of-20 ADE {rows[a]['ade']:.2f} -> {rows[b]['ade']:.2f} px "
+                f"({common.change_text(bo, 'px')}, {bo['verdict']}); ultra-sampling ORACLE "
+                f"{rows[a]['ultra_oracle']['ade']:.2f} -> {rows[b]['ultra_oracle']['ade']:.2f} px "
+                f"({common.change_text(u, 'px')}, {u['verdict']}): " + ("holds." if held else "does NOT hold."))
+
+    out = [line(*PAPER_COLUMNS[0:2], "Paper: the collision and environment terms improve on the goal force alone "
+                "(6.52 -> 6.46 px ADE, no uncertainty)."),
+           line(*PAPER_COLUMNS[1:3], "Paper: the aleatoric part gives a large gain (6.46 -> 2.32 px ADE; its "
+                "uncertainty columns are ultra-sampling).", key="ultra_oracle"),
+           line(*PAPER_COLUMNS[2:4], "Paper: the epistemic part improves further (2.32 -> 1.52 px ADE, "
+                "ultra-sampling).", key="ultra_oracle")]
+    for a, b in COMPARISONS[3:]:
+        c = changes[f"{a} -> {b}"]["best_of_20"]
+        out.append(f"Single switch (not in the paper), {b}: best-of-20 ADE {rows[a]['ade']:.2f} -> {rows[b]['ade']:.2f} px "
+                   f"({common.change_text(c, 'px')}): switching it off is {c['verdict'].replace('better', 'better (the part hurts)').replace('worse', 'worse (the part helps)')}.")
     return out
 
 
@@ -154,7 +182,8 @@ def markdown(res: dict) -> str:
         lines.append(f"| {name} | {mark(S.K_COL not in sw['zero'])} | {mark(S.K_ENV not in sw['zero'])} | "
                      f"{mark(not sw['mean'])} | {mark(sw['residual'])} | **{common.pair(r)}** | "
                      f"{common.pair(r['ultra_oracle'])} | {'n/a' if paper is None else f'{paper[0]}/{paper[1]}'} |")
-    lines += ["", "## Against the paper", ""] + [f"- {c}" for c in res["claims"]]
+    lines += ["", f"A change counts (better/worse) only beyond {common.NOISE_SE:g} standard errors of the paired per-agent "
+              "difference (same agents, same goals).", "", "## Against the paper", ""] + [f"- {c}" for c in res["claims"]]
     return "\n".join(lines) + "\n"
 
 
@@ -169,10 +198,12 @@ def main(argv=None) -> dict:
     cfg, model, goal_fn = common.load_trained(run)
     windows = common.load_experiment_split(spec, "test")
     print(f"ablations on {windows.summary()}", flush=True)
-    rows = run_variants(model, cfg, windows, goal_fn, args.seed, not args.no_progress)
+    rows, per_agent = run_variants(model, cfg, windows, goal_fn, args.seed, not args.no_progress)
+    changes = paired_changes(per_agent)
     res = {**common.provenance("ablations", args.budget, argv, t0), "model_run": str(run), "model_train_wall_s": wall,
-           "test_windows": len(windows), "agents": windows.num_scored, "rows": rows, "paper": PAPER}
-    res["claims"] = claims(rows)
+           "test_windows": len(windows), "agents": windows.num_scored, "rows": rows, "paired_changes": changes,
+           "paper": PAPER}
+    res["claims"] = claims(rows, changes)
     fig, (ax1, ax2) = common.figure(2, width=6.0)
     names = list(rows)
     common.grouped_bars(ax1, [n.split(" (")[0] for n in names], {"best-of-20 ADE": [rows[n]["ade"] for n in names],
@@ -183,6 +214,7 @@ def main(argv=None) -> dict:
                          "ours, best-of-20 ADE": [rows[n]["ade"] for n in PAPER_COLUMNS]},
                         "ADE (px)", "paper Table 9 columns", paper={"BNSP-SFM ADE": [PAPER[n][0] for n in PAPER_COLUMNS]})
     common.write_outputs("ablations", res, markdown(res), fig, Path(args.out))
+    common.write_summary(Path(args.out))
     return res
 
 

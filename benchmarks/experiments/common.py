@@ -1,8 +1,9 @@
 """What the four experiments share: budgets, the experiment data specs, train-or-reuse, provenance, plots.
 
-Budgets (``--budget``): ``default`` is :class:`inference.config.TrainConfig` as shipped (about 20 min of
-training per SDD model on 2 CPU cores, plus the test passes); ``quick`` shortens training and scores a
-seeded subset of the test windows; ``smoke`` is for tests (seconds of training, meaningless numbers).
+Budgets (``--budget``): ``default`` is :class:`inference.config.TrainConfig` as shipped on the whole test
+sets (about 15 min per SDD model on 2 CPU cores, plus the test passes); ``standard`` trains the same but
+scores the seeded 300-window test subset; ``quick`` also shortens training (600/80/100 SVI steps for
+phases 0/1/2, about 5 min per SDD model); ``smoke`` is for tests (seconds of training, meaningless numbers).
 Every result file states the budget it was produced with.
 
 Experiment data specs. ``inference.svi.train`` loads its three splits with ``load_split(cfg.data, split)``;
@@ -59,6 +60,7 @@ ETH_UCY_EXPERIMENTS = ("eth", "hotel", "univ", "zara1", "zara2")
 # Training overrides of TrainConfig per budget, and the test-window cap (None = the whole test split).
 BUDGETS = {
     "default": {"train": {"test_extras": False}, "test_windows": None},
+    "standard": {"train": {"test_extras": False}, "test_windows": 300},
     "quick": {"train": {"phase0_steps": 600, "phase1_steps": 80, "phase2_steps": 100, "eval_every": 20,
                         "checkpoint_every": 20, "test_extras": False},
               "test_windows": 300},
@@ -379,3 +381,60 @@ def cv_baseline(windows: SceneWindows) -> dict:
 
     arr = from_windows(windows, constant_velocity(windows.world), layout="WAK")  # [W, A, 1, F, 2]
     return score_arrays(arr["pred"].numpy(), arr["gt"].numpy())
+
+
+EXPERIMENTS = ("cross_scene", "simulation", "data_efficiency", "ablations")
+TITLES = {"cross_scene": "Cross-scene (Table 5)", "simulation": "High-density simulation (Figs. col_rate, col_number)",
+          "data_efficiency": "Data efficiency (Table 8)", "ablations": "Ablations (Table 9)"}
+
+
+def write_summary(out: Path = RESULTS_DIR) -> Path:
+    """``README.md`` of the results folder: each finished experiment's provenance and its one-line
+    comparisons with the paper (read back from the ``<name>.json`` files)."""
+    out = Path(out)
+    lines = ["# The paper's experiments: results against the paper's claims", "",
+             "Written by every `python -m benchmarks.experiments.<name>` run from the `<name>.json` files present; "
+             "tables and plots are in `<name>.md` / `<name>.png`.", ""]
+    for name in EXPERIMENTS:
+        path = out / f"{name}.json"
+        if not path.exists():
+            lines += [f"## {TITLES[name]}", "", "not run yet", ""]
+            continue
+        res = json.loads(path.read_text())
+        lines += [f"## {TITLES[name]} ([table]({name}.md), [plot]({name}.png))", "", *provenance_lines(res), ""]
+        lines += [f"- {c}" for c in res.get("claims", [])] + [""]
+    path = out / "README.md"
+    path.write_text("\n".join(lines))
+    print(f"wrote {path}")
+    return path
+
+
+def per_agent_ade(pred: np.ndarray, gt: np.ndarray) -> dict:
+    """Per-agent best-of-K ADE and ultra-sampling (ORACLE) ADE, float [N] each (world units)."""
+    from bnsp_pyro.metrics import ade_fde
+    from inference.predict import per_step_oracle
+
+    pred, gt = np.asarray(pred), np.asarray(gt)
+    best = ade_fde(torch.as_tensor(pred), torch.as_tensor(gt))["ade_per_agent"].numpy()
+    ultra = ade_fde(torch.as_tensor(per_step_oracle(pred, gt)), torch.as_tensor(gt))["ade_per_agent"].numpy()
+    return {"best": best, "ultra": ultra}
+
+
+def paired(a: np.ndarray, b: np.ndarray) -> dict:
+    """Mean per-agent change ``b - a`` of the same agents and its standard error (N >= 2)."""
+    d = np.asarray(b, float) - np.asarray(a, float)
+    return {"diff": float(d.mean()), "se": float(d.std(ddof=1) / np.sqrt(d.size)) if d.size > 1 else float("nan")}
+
+
+NOISE_SE = 2.0  # a change counts only beyond 2 standard errors of the paired per-agent difference
+
+
+def verdict(change: dict, want_lower: bool = True) -> str:
+    """"better" / "worse" / "no measurable change" for a :func:`paired` change (lower is better)."""
+    if not np.isfinite(change["se"]) or abs(change["diff"]) <= NOISE_SE * change["se"]:
+        return "no measurable change"
+    return "better" if (change["diff"] < 0) == want_lower else "worse"
+
+
+def change_text(change: dict, unit: str) -> str:
+    return f"{change['diff']:+.3f} {unit} +- {change['se']:.3f} (paired SE)"

@@ -188,6 +188,7 @@ def main(argv=None) -> dict:
         ser["in-domain, accuracy.json"] = [acc["rows"].get(s, {}).get("ade") for s in scenes]
     common.grouped_bars(ax2, list(scenes), ser, "ADE (m)", "tested on ETH/UCY (best-of-20 ADE)")
     common.write_outputs("cross_scene", res, markdown(res), fig, out)
+    common.write_summary(out)
     return res
 
 

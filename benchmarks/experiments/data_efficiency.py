@@ -42,25 +42,48 @@ def parse_args(argv=None):
     return args
 
 
-def claims(rows: list[dict]) -> list[str]:
+def paired_changes(rows: list[dict]) -> dict:
+    """Per-agent ADE change of each fraction against the largest one (the same test agents, in the same
+    order in every run's predictions.npz)."""
+    from bnsp_pyro.predictions import load_predictions
+
+    per = {}
+    for r in rows:
+        p = load_predictions(r["file"])
+        per[r["fraction"]] = common.per_agent_ade(p.pred, p.gt)
+    ref = max(per)
+    out = {}
+    for f in sorted(per):
+        if f == ref:
+            continue
+        best = common.paired(per[ref]["best"], per[f]["best"])
+        ultra = common.paired(per[ref]["ultra"], per[f]["ultra"])
+        out[f"{ref:g} -> {f:g}"] = {"best_of_20": {**best, "verdict": common.verdict(best)},
+                                    "ultra_oracle": {**ultra, "verdict": common.verdict(ultra)}}
+    return out
+
+
+def claims(rows: list[dict], changes: dict) -> list[str]:
     by = {r["fraction"]: r for r in rows}
     out = []
+    p = PAPER["BNSP-SFM"]
     if 1.0 in by and 0.25 in by:
         full, quarter = by[1.0], by[0.25]
+        c = changes["1 -> 0.25"]
         loss_u = quarter["ultra_oracle"]["ade"] / full["ultra_oracle"]["ade"] - 1
-        loss_b = quarter["ade"] / full["ade"] - 1
-        p = PAPER["BNSP-SFM"]
         paper_loss = p[0.25][0] / p[1.0][0] - 1
-        out.append(f"Paper: BNSP-SFM degrades gracefully, 100% -> 25% costs {100 * paper_loss:.0f}% ultra-sampling ADE "
-                   f"({p[1.0][0]} -> {p[0.25][0]} px). Ours: {full['ultra_oracle']['ade']:.2f} -> "
-                   f"{quarter['ultra_oracle']['ade']:.2f} px ({100 * loss_u:+.0f}%), best-of-20 {full['ade']:.2f} -> "
-                   f"{quarter['ade']:.2f} px ({100 * loss_b:+.0f}%): "
+        out.append(f"Paper: BNSP-SFM degrades gracefully, 100% -> 25% of the data costs {100 * paper_loss:.0f}% "
+                   f"ultra-sampling ADE ({p[1.0][0]} -> {p[0.25][0]} px). Ours: {full['ultra_oracle']['ade']:.2f} -> "
+                   f"{quarter['ultra_oracle']['ade']:.2f} px ({100 * loss_u:+.0f}%, "
+                   f"{common.change_text(c['ultra_oracle'], 'px')}), best-of-20 {full['ade']:.2f} -> {quarter['ade']:.2f} px "
+                   f"({common.change_text(c['best_of_20'], 'px')}): "
                    + ("holds (no larger a loss than the paper's)." if loss_u <= paper_loss else
                       "does NOT hold (a larger loss than the paper's)."))
-    mono = all(a["ade"] >= b["ade"] for a, b in zip(rows, rows[1:]))
-    out.append("Paper: less data, worse error (monotone). Ours, best-of-20 ADE by fraction "
-               + ", ".join(f"{r['fraction']:g}: {r['ade']:.2f}" for r in rows)
-               + (": holds." if mono else ": does NOT hold (not monotone at this budget)."))
+    worse = [k for k, c in changes.items() if c["best_of_20"]["verdict"] == "worse"]
+    out.append("Paper: less data gives a worse error at every step (1.52 -> 1.89 -> 2.01 px). Ours, best-of-20 ADE by "
+               "fraction " + ", ".join(f"{r['fraction']:g}: {r['ade']:.2f}" for r in rows) + "; measurably worse "
+               f"(beyond {common.NOISE_SE:g} paired SEs) for: " + (", ".join(worse) if worse else "none")
+               + (": holds." if len(worse) == len(changes) else ": does NOT hold at this budget."))
     out.append("Paper: BNSP-SFM degrades less than NSP-SFM and S-CSR; those are not run here.")
     return out
 
@@ -106,7 +129,8 @@ def main(argv=None) -> dict:
     test_w = len(common.load_experiment_split(rows[0]["spec"], "test"))
     res = {**common.provenance("data_efficiency", args.budget, argv, t0), "rows": rows, "test_windows": test_w,
            "paper": {k: {str(f): v for f, v in d.items()} for k, d in PAPER.items()}}
-    res["claims"] = claims(rows)
+    res["paired_changes"] = paired_changes(rows)
+    res["claims"] = claims(rows, res["paired_changes"])
     fig, (ax1, ax2) = common.figure(2)
     x = [100 * r["fraction"] for r in rows]
     common.curves(ax1, x, {"ours ADE": [r["ade"] for r in rows], "ours FDE": [r["fde"] for r in rows]},
@@ -119,6 +143,7 @@ def main(argv=None) -> dict:
         ax2.plot(paper_x, [PAPER[k][f][0] for f in sorted(PAPER[k])], style, label=f"paper {k} ADE")
     ax2.legend(fontsize=7)
     common.write_outputs("data_efficiency", res, markdown(res), fig, Path(args.out))
+    common.write_summary(Path(args.out))
     return res
 
 

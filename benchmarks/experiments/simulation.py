@@ -285,7 +285,7 @@ class Simulator:
                     h2 = bn.col_net.init_hidden((slots.numel(),))
                     for k in range(1, M1 - 1):  # warm-up over the walk-in history (as the guide does)
                         vk = (hist[k] - hist[k - 1]) / DT
-                        _, _, h1 = bn.goal_net(hist[k], vk, g0, h1)
+                        h1 = bn.goal_net.advance(hist[k], vk, g0, h1)
                         h2 = bn.col_net.advance(vk, h2)
                     hg[0][slots], hg[1][slots] = h1
                     hc[0][slots], hc[1][slots] = h2
@@ -393,7 +393,8 @@ def animate(m: SceneMap, out: dict, path: Path, radius: float, every: int = 1, w
     ax.set_ylim(rows, 0)
     ax.axis("off")
     sc = ax.scatter([], [], s=(2 * radius * width_px / cols * 72 / 80) ** 2, c=[], cmap="bwr", vmin=0, vmax=1)
-    txt = ax.text(10, 40, "", color="yellow", fontsize=9)
+    txt = ax.text(0.01, 0.97, "", color="yellow", fontsize=9, transform=ax.transAxes, va="top",
+                  bbox={"facecolor": "black", "alpha": 0.6, "pad": 2})
 
     def draw(t):
         p, a = pos[t][present[t]], present[t].sum()
@@ -567,6 +568,7 @@ def main(argv=None) -> dict:
            "paper_worse_than_bnsp": PAPER_WORSE_THAN_BNSP}
     res["claims"] = claims(table)
     common.write_outputs("simulation", res, markdown(res), fig, out_dir)
+    common.write_summary(out_dir)
     print(f"wrote {gif}")
     return res
 
