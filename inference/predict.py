@@ -83,6 +83,9 @@ def main(argv=None) -> dict:
         raise DataError("--num-samples must be >= 1")
     if args.device == "cuda" and not torch.cuda.is_available():
         raise DataError("--device cuda: no CUDA device is available on this machine")
+    from bnsp_pyro.runtime import tune_allocator
+
+    tune_allocator()
     run = Path(args.run)
     cfg, model = load_run(run, args.device)
     spec = args.data or cfg.data
