@@ -129,6 +129,10 @@ COMPARISONS = (("goal force only, no uncertainty", "all forces, no uncertainty")
                (FULL, "no aleatoric part (coefficients at their means)"), (FULL, "no epistemic part (no residual)"))
 
 
+SWITCH_EFFECT = {"better": "the forecast better (the part hurts)", "worse": "the forecast worse (the part helps)",
+                 "no measurable change": "no measurable change"}
+
+
 def paired_changes(per_agent: dict) -> dict:
     """``"a -> b"`` -> paired per-agent ADE change (best-of-20 and ultra-sampling ORACLE) and verdicts."""
     out = {}
@@ -161,7 +165,7 @@ def claims(rows: dict, changes: dict) -> list[str]:
     for a, b in COMPARISONS[3:]:
         c = changes[f"{a} -> {b}"]["best_of_20"]
         out.append(f"Single switch (not in the paper), {b}: best-of-20 ADE {rows[a]['ade']:.2f} -> {rows[b]['ade']:.2f} px "
-                   f"({common.change_text(c, 'px')}): switching it off is {c['verdict'].replace('better', 'better (the part hurts)').replace('worse', 'worse (the part helps)')}.")
+                   f"({common.change_text(c, 'px')}): switching it off makes {SWITCH_EFFECT[c['verdict']]}.")
     return out
 
 

@@ -241,6 +241,15 @@ def tree_state() -> dict:
     return {"modified_tracked_files": names, "diff_sha1": hashlib.sha1(diff).hexdigest()[:12] if names else None}
 
 
+def own_code_state() -> dict:
+    """This package's own code: the last commit that touched it and whether it has uncommitted changes."""
+    last = subprocess.run(["git", "log", "-1", "--format=%h", "--", *OWN_PATHS[:1], OWN_PATHS[2]], capture_output=True,
+                          text=True, cwd=str(REPO_ROOT)).stdout.strip()
+    dirty = subprocess.run(["git", "status", "--porcelain", "--", "benchmarks/experiments"], capture_output=True,
+                           text=True, cwd=str(REPO_ROOT)).stdout.strip()
+    return {"last_commit": last, "uncommitted_changes": bool(dirty)}
+
+
 def machine() -> str:
     return (f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
             f"torch {torch.__version__}, OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}")
@@ -248,7 +257,7 @@ def machine() -> str:
 
 def provenance(name: str, budget: str, argv, t0: float) -> dict:
     return {"experiment": name, "budget": budget, "budget_settings": BUDGETS[budget], "commit": commit(),
-            "working_tree": tree_state(),
+            "working_tree": tree_state(), "experiments_code": own_code_state(),
             "command": f"python -m benchmarks.experiments.{name} " + " ".join(sys.argv[1:] if argv is None else argv),
             "machine": machine(), "wall_time_s": time.time() - t0,
             "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
@@ -258,7 +267,10 @@ def provenance_lines(res: dict) -> list[str]:
     tree = res.get("working_tree") or {}
     dirty = (f"; uncommitted changes to shared files at run time: {', '.join(tree['modified_tracked_files'])} "
              f"(diff sha1 {tree['diff_sha1']})" if tree.get("modified_tracked_files") else "")
-    return [f"- budget `{res['budget']}` ({json.dumps(res['budget_settings'])}), commit `{res['commit']}`{dirty}",
+    own = res.get("experiments_code") or {}
+    code = (f"; benchmarks/experiments code of commit `{own['last_commit']}`"
+            + (" plus uncommitted changes" if own.get("uncommitted_changes") else "") if own else "")
+    return [f"- budget `{res['budget']}` ({json.dumps(res['budget_settings'])}), commit `{res['commit']}`{code}{dirty}",
             f"- command `{res['command']}`; wall time {res['wall_time_s'] / 60:.1f} min ({res['finished']})",
             f"- machine: {res['machine']}"]
 
