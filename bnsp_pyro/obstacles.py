@@ -21,12 +21,13 @@ walkable 4-neighbour (fewer points, but shifts the centroid towards the obstacle
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from functools import cached_property
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from bnsp_pyro.physics import PhysicsConfig
+from bnsp_pyro.physics import PhysicsConfig, environment_direction, in_obstacle_box
 
 OBSTACLE_SPACING_PX = 8     # px, block side for subsampling obstacle pixels (ours; the reference uses every pixel)
 GRID_CELL_PX = 10.0         # px, side of a lookup cell (ours; K grows like (cell + 2 reach)^2 / spacing^2)
@@ -93,6 +94,11 @@ class ObstacleGrid:
     @property
     def K(self) -> int:
         return int(self.points.shape[-2])
+
+    @cached_property
+    def counts(self) -> Tensor:
+        """int64 [S * Gy * Gx] real candidates of each cell (they come first in its ``K`` slots)."""
+        return self.mask.sum(-1).reshape(-1)
 
     def to(self, device) -> "ObstacleGrid":
         device = torch.device(device)
@@ -174,6 +180,58 @@ def build_obstacle_grid(points_per_scene: list, cfg: PhysicsConfig | None = None
 def grid_for_scenes(scenes, cfg: PhysicsConfig | None = None, **kwargs) -> ObstacleGrid:
     """:func:`build_obstacle_grid` of ``SceneInfo.obstacles`` of each scene (index = ``scene_idx``)."""
     return build_obstacle_grid([s.obstacles for s in scenes], cfg, **kwargs)
+
+
+def _cell_ids(grid: ObstacleGrid, scene_idx: Tensor, pos: Tensor) -> Tensor:
+    """Flat cell id [..., W, A] of each position (out-of-grid positions: the nearest edge cell)."""
+    org = grid.origin[scene_idx].unsqueeze(-2)  # [W, 1, 2]
+    last = (grid.dims[scene_idx].flip(-1) - 1).unsqueeze(-2)  # [W, 1, 2] (gx-1, gy-1)
+    c = torch.floor((pos.detach() - org) / grid.cell).to(torch.long)  # [..., W, A, 2]
+    c = torch.minimum(torch.maximum(c, torch.zeros_like(c)), last)
+    S, gy, gx, k = grid.mask.shape
+    return (scene_idx.unsqueeze(-1) * gy + c[..., 1]) * gx + c[..., 0]
+
+
+def environment_direction_at(grid: ObstacleGrid, scene_idx: Tensor, pos: Tensor, vel: Tensor,
+                             cfg: PhysicsConfig) -> Tensor:
+    """``environment_direction(pos, vel, *lookup(grid, scene_idx, pos), cfg)``, computed on each agent's
+    real candidate points only.
+
+    A cell lists up to ``K`` candidates (225 on zara1) but an agent has ~11 real ones on average; the
+    dense form spends ~20x its work on padding. Here the (agent, candidate) pairs are enumerated, tested
+    against the box ahead and summed into per-agent centroids (``index_add``). Same result (the
+    centroid is outside autograd in both: the obstacle points are data). Falls back to the dense form
+    for ``env_reduce="sum"`` and on the shape-only meta device.
+
+    Args:
+        pos, vel: float [..., W, A, 2] px, px/s; scene_idx: long [W].
+
+    Returns:
+        float [..., W, A, 2] in 1/px (``F_env = k_env * out``).
+    """
+    if cfg.env_reduce != "mean" or pos.device.type == "meta":
+        pts, m = lookup(grid, scene_idx, pos)
+        return environment_direction(pos, vel, pts, m, cfg)
+    shape = pos.shape
+    with torch.no_grad():
+        flat = _cell_ids(grid, scene_idx, pos).expand(shape[:-1]).reshape(-1)  # [R]
+        n = grid.counts[flat]  # [R]
+        row = torch.repeat_interleave(torch.arange(flat.numel(), device=pos.device), n)  # [P]
+        start = torch.cumsum(n, 0) - n
+        k = torch.arange(row.numel(), device=pos.device) - start[row]
+        q = grid.points.reshape(-1, grid.K, 2)[flat[row], k]  # [P, 2]
+        p_r, v_r = pos.detach().reshape(-1, 2)[row], vel.detach().expand(shape).reshape(-1, 2)[row]
+        inside = in_obstacle_box(p_r, v_r, q.unsqueeze(-2), torch.ones_like(row, dtype=torch.bool).unsqueeze(-1),
+                                 cfg)[:, 0]
+        w = inside.to(pos.dtype)
+        R = flat.numel()
+        sums = torch.zeros(R, 2, dtype=pos.dtype, device=pos.device).index_add_(0, row, q * w[:, None])
+        count = torch.zeros(R, dtype=pos.dtype, device=pos.device).index_add_(0, row, w)
+        centroid = (sums / count.clamp_min(1)[:, None]).reshape(shape)
+        count = count.reshape(*shape[:-1], 1)
+    diff = pos - centroid
+    out = diff / diff.square().sum(-1, keepdim=True).clamp_min(max(cfg.env_min_dist ** 2, cfg.eps))
+    return torch.where(count > 0, out, torch.zeros_like(out))
 
 
 def lookup(grid: ObstacleGrid, scene_idx: Tensor, pos: Tensor) -> tuple[Tensor, Tensor]:

@@ -51,7 +51,7 @@ from bnsp_pyro import physics
 from bnsp_pyro.data.batch import DT, F_FUT, H_OBS, SceneWindows
 from bnsp_pyro.nets import (CollisionNetwork, CollisionNetConfig, CVAEConfig, GoalNetConfig, GoalNetwork, ResidualCVAE,
                             RowPacking)
-from bnsp_pyro.obstacles import ObstacleGrid, lookup
+from bnsp_pyro.obstacles import ObstacleGrid, environment_direction_at
 from models import sites as S
 
 
@@ -352,8 +352,7 @@ class BNSP(nn.Module):
                     nmask = torch.zeros(idx.shape, dtype=torch.bool, device=dev)
                     k_col, f_col = torch.zeros(idx.shape, device=dev), torch.zeros_like(p)
                 if cfg.use_environment:
-                    pts, pmask = lookup(batch.grid, batch.scene_idx, p)
-                    f_env = _k_env_b(k_env) * physics.environment_direction(p, v, pts, pmask, pc)
+                    f_env = _k_env_b(k_env) * environment_direction_at(batch.grid, batch.scene_idx, p, v, pc)
                 else:
                     f_env = torch.zeros_like(p)
                 force = physics.clamp_force(f_goal + f_col + f_env, pc.max_force)

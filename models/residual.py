@@ -22,7 +22,7 @@ import torch
 from bnsp_pyro import physics
 from bnsp_pyro.nets import apply_masked
 from bnsp_pyro.data.batch import H_OBS, SceneWindows
-from bnsp_pyro.obstacles import ObstacleGrid, lookup
+from bnsp_pyro.obstacles import ObstacleGrid, environment_direction_at
 from models import sites as S
 from models.bnsp import BNSP, true_goals
 
@@ -84,8 +84,7 @@ def teacher_forced(bnsp: BNSP, win: SceneWindows, grid: ObstacleGrid) -> Residua
             force = force + (mc[..., None] * physics.collision_directions(p, idx, nmask, pc.r_col)
                              * nmask[..., None]).sum(-2)
         if cfg.use_environment:
-            pts, pm = lookup(grid, win.scene_idx, p)
-            force = force + bnsp.mu_env * physics.environment_direction(p, v, pts, pm, pc)
+            force = force + bnsp.mu_env * environment_direction_at(grid, win.scene_idx, p, v, pc)
         force = physics.clamp_force(force, pc.max_force)
         _, _, p_bar = physics.step(p, v, force, pc.dt)
         p_bars.append(torch.where(valid[..., None], p_bar, torch.zeros_like(p_bar)))

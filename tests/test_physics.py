@@ -300,3 +300,27 @@ def test_no_stray_cpu_tensors_on_another_device():
     f = total_force(torch.empty(3, 4, 6, device=d), g, torch.empty(idx.shape, device=d), c, 65.0, e)
     p, v, pb = step(pos, vel, f, CFG.dt, torch.empty_like(pos))
     assert p.device.type == d and p.dtype == torch.float32 and idx.shape == (3, 4, 6, 5)
+
+
+def test_sparse_environment_direction_equals_the_dense_lookup():
+    """``environment_direction_at`` (real candidates only) = ``environment_direction`` on ``lookup``'s
+    padded candidate lists: values and gradients, on a scene with obstacles, agents moving every way."""
+    from bnsp_pyro.obstacles import build_obstacle_grid, environment_direction_at, lookup
+
+    g = torch.Generator().manual_seed(3)
+    wall = torch.stack([torch.linspace(0, 300, 61), torch.full((61,), 150.0)], -1)  # a wall at y = 150
+    pillar = torch.tensor([[80.0, 60.0], [84.0, 60.0], [80.0, 64.0], [84.0, 64.0]])
+    grid = build_obstacle_grid([torch.cat([wall, pillar]).numpy(), np.zeros((0, 2))], CFG)
+    pos = (torch.rand(4, 2, 7, 2, generator=g) * 300).requires_grad_()  # [K, W, A, 2]
+    vel = torch.randn(4, 2, 7, 2, generator=g) * 40
+    vel[0, 0, 0] = 0.0  # standing: no force
+    vel[0, 0, 1, 0] = 0.0  # moving along one axis only
+    scene_idx = torch.tensor([0, 1])  # the second scene has no obstacles
+    pts, m = lookup(grid, scene_idx, pos)
+    dense = environment_direction(pos, vel, pts, m, CFG)
+    sparse = environment_direction_at(grid, scene_idx, pos, vel, CFG)
+    assert (dense.abs().sum(-1) > 0).sum() >= 3 and not sparse[:, 1].any()
+    torch.testing.assert_close(sparse, dense, rtol=1e-6, atol=1e-9)
+    gd = torch.autograd.grad(dense.square().sum(), pos)[0]
+    gs = torch.autograd.grad(sparse.square().sum(), pos)[0]
+    torch.testing.assert_close(gs, gd, rtol=1e-6, atol=1e-12)
