@@ -244,3 +244,21 @@ def test_paired_verdict_needs_a_change_beyond_the_noise():
     assert common.verdict(same) == "no measurable change"
     assert common.verdict(common.paired(a, a - 1 + g.normal(0, 0.1, 400))) == "better"
     assert common.verdict(common.paired(a, a + 1 + g.normal(0, 0.1, 400))) == "worse"
+
+
+def test_paired_comparisons_refuse_files_of_other_agents(tmp_path):
+    from bnsp_pyro.predictions import save_predictions
+
+    def write(name, ids):
+        n = len(ids)
+        path = tmp_path / name
+        save_predictions(path, pred=np.zeros((n, 2, 12, 2), np.float32), obs=np.zeros((n, 8, 2), np.float32),
+                         gt=np.zeros((n, 12, 2), np.float32), scene=["s"] * n, frame=np.arange(n), agent_id=np.asarray(ids),
+                         meta={"units": "px", "K": 2, "goals": "model", "neighbours": "predicted",
+                               "selection": "best-of-k", "run_id": name})
+        return path
+
+    a, b, c = write("a.npz", [1, 2, 3]), write("b.npz", [1, 2, 3]), write("c.npz", [1, 3, 2])
+    common.check_same_agents(a, b)
+    with pytest.raises(DataError, match="c.npz"):
+        common.check_same_agents(a, b, c)

@@ -302,6 +302,7 @@ def _json_default(x):
 
 
 # ---------------------------------------------------------------------------------------------- plots
+LEGEND_HEADROOM = 1.35  # bar charts: the y range is stretched by this factor to leave the legend room above the bars
 def grouped_bars(ax, groups: list[str], series: dict[str, list[float]], ylabel: str, title: str,
                  paper: dict[str, list[float]] | None = None):
     """Bars of several series side by side per group; ``paper`` series are drawn hatched."""
@@ -317,7 +318,8 @@ def grouped_bars(ax, groups: list[str], series: dict[str, list[float]], ylabel: 
     ax.set_xticklabels(groups, rotation=15, ha="right")
     ax.set_ylabel(ylabel)
     ax.set_title(title)
-    ax.legend(fontsize=7)
+    ax.set_ylim(top=ax.get_ylim()[1] * LEGEND_HEADROOM)
+    ax.legend(fontsize=7, loc="upper right")
 
 
 def curves(ax, x, series: dict[str, list[float]], xlabel: str, ylabel: str, title: str):
@@ -415,6 +417,10 @@ def write_summary(out: Path = RESULTS_DIR) -> Path:
         res = json.loads(path.read_text())
         lines += [f"## {TITLES[name]} ([table]({name}.md), [plot]({name}.png))", "", *provenance_lines(res), ""]
         lines += [f"- {c}" for c in res.get("claims", [])] + [""]
+    others = sorted(d.name for d in out.iterdir() if d.is_dir() and any(d.glob("*.json")))
+    if others:
+        lines += ["Results of other budgets (same commands with `--budget NAME --out <this folder>/NAME`): "
+                  + ", ".join(f"[{d}]({d}/README.md)" for d in others), ""]
     path = out / "README.md"
     path.write_text("\n".join(lines))
     print(f"wrote {path}")
@@ -450,3 +456,16 @@ def verdict(change: dict, want_lower: bool = True) -> str:
 
 def change_text(change: dict, unit: str) -> str:
     return f"{change['diff']:+.3f} {unit} +- {change['se']:.3f} (paired SE)"
+
+
+def check_same_agents(*paths: Path) -> None:
+    """Raise DataError unless every ``predictions.npz`` holds the same agents in the same order (paired tests)."""
+    from bnsp_pyro.predictions import load_predictions
+
+    keys = []
+    for path in paths:
+        p = load_predictions(path)
+        keys.append((list(map(str, p.scene)), np.asarray(p.frame).tolist(), np.asarray(p.agent_id).tolist()))
+    for path, k in zip(paths[1:], keys[1:]):
+        if k != keys[0]:
+            raise DataError(f"{path}: holds other agents than {paths[0]}; the paired comparison needs the same test windows")

@@ -47,6 +47,7 @@ def paired_changes(rows: list[dict]) -> dict:
     order in every run's predictions.npz)."""
     from bnsp_pyro.predictions import load_predictions
 
+    common.check_same_agents(*[r["file"] for r in rows])
     per = {}
     for r in rows:
         p = load_predictions(r["file"])
