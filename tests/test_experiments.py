@@ -262,3 +262,33 @@ def test_paired_comparisons_refuse_files_of_other_agents(tmp_path):
     common.check_same_agents(a, b)
     with pytest.raises(DataError, match="c.npz"):
         common.check_same_agents(a, b, c)
+
+
+def test_simulation_command_end_to_end_on_a_tiny_run(real_data, tmp_path):
+    """``python -m benchmarks.experiments.simulation --run DIR``: a 2-step svi run on a simulated crowd drives
+    a 4-second simulation on coupa_0; the command writes its JSON, markdown, plot, GIF and summary."""
+    import json
+
+    from bnsp_pyro.data.synthetic import SyntheticConfig, simulate_record
+    from inference import svi
+
+    for split, (seed, seconds) in {"train": (1, 24.0), "val": (2, 12.0), "test": (3, 12.0)}.items():
+        rec = simulate_record(SyntheticConfig(seed=seed, duration_s=seconds))
+        (tmp_path / "crowd" / split).mkdir(parents=True)
+        rows = np.column_stack([rec.frame, rec.agent_id, rec.xy_px / SyntheticConfig.px_per_m])
+        np.savetxt(tmp_path / "crowd" / split / "plaza.txt", rows, fmt=["%d", "%d", "%.4f", "%.4f"])
+    cfg = tmp_path / "tiny.json"
+    cfg.write_text(json.dumps({"phase0_steps": 4, "phase0_batch_size": 32, "batch_size": 4, "val_windows": 4,
+                               "val_samples": 1, "test_samples": 2, "eval_every": 2, "checkpoint_every": 2,
+                               "test_extras": False}))
+    svi.main(["--data", str(tmp_path / "crowd"), "--config", str(cfg), "--phase1-steps", "2", "--phase2-steps", "2",
+              "--out", str(tmp_path / "run"), "--no-progress"])
+    out = tmp_path / "results"
+    res = sim.main(["--run", str(tmp_path / "run"), "--hnp", "4,8", "--seeds", "1", "--duration", "4",
+                    "--budget", "smoke", "--out", str(out), "--no-progress"])
+    assert [r["hnp"] for r in res["table"]] == [4, 8] and len(res["claims"]) == 5
+    for name in ("simulation.json", "simulation.md", "simulation.png", "simulation.gif", "README.md"):
+        assert (out / name).stat().st_size > 0, name
+    md = (out / "simulation.md").read_text()
+    assert "| 8 |" in md and "budget `smoke`" in md and "## Against the paper" in md
+    assert math.isnan(res["table"][0]["bnsp"]["rate_per_interval"][2])  # 8-16 s lies beyond a 4-second run

@@ -188,7 +188,7 @@ def main(argv=None) -> dict:
            "eth_ucy_to_sdd": a, "sdd_to_eth_ucy": {"scenes": scenes, "average": avg, "accuracy_json": acc},
            "test_windows_sdd": len(sdd_test), "test_windows_per_eth_ucy_scene": per,
            "runs": {"sdd": str(run_sdd), "eth_ucy_all": str(run_eth)},
-           "train_wall_s": {"sdd": wall_sdd, "eth_ucy_all": wall_eth},
+           "train_wall_s": {"sdd": wall_sdd, "eth_ucy_all": wall_eth}, "runs_wall_s": wall_sdd + wall_eth,
            "paper_cross": PAPER_CROSS, "paper_in_domain": PAPER_IN_DOMAIN}
     # Same SDD test windows in both runs, so their predictions.npz rows are the same agents in the same order.
     common.check_same_agents(run_sdd / "predictions.npz", run_eth / "predictions.npz")

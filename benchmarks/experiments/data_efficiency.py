@@ -129,6 +129,7 @@ def main(argv=None) -> dict:
         print(f"  {100 * f:g}%: {common.pair(sc)} px (ultra-sampling ORACLE {common.pair(sc['ultra_oracle'])})", flush=True)
     test_w = len(common.load_experiment_split(rows[0]["spec"], "test"))
     res = {**common.provenance("data_efficiency", args.budget, argv, t0), "rows": rows, "test_windows": test_w,
+           "runs_wall_s": sum(r["wall_s"] for r in rows),
            "paper": {k: {str(f): v for f, v in d.items()} for k, d in PAPER.items()}}
     res["paired_changes"] = paired_changes(rows)
     res["claims"] = claims(rows, res["paired_changes"])

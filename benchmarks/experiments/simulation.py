@@ -357,6 +357,12 @@ def stability(pos: torch.Tensor, present: torch.Tensor, m: SceneMap) -> dict:
             "max_present": int(present.sum(-1).max())}
 
 
+def _nanmean(xs) -> float:
+    """Mean over the finite values (NaN if none: an interval beyond the simulated time has no pairs)."""
+    xs = np.asarray(xs, float)
+    return float(xs[np.isfinite(xs)].mean()) if np.isfinite(xs).any() else float("nan")
+
+
 def simulate(m: SceneMap, cfg: SimConfig, model, intervals=PAPER_INTERVALS_S, progress: bool = False) -> dict:
     t0 = time.time()
     simulator = Simulator(m, cfg, model)
@@ -368,7 +374,7 @@ def simulate(m: SceneMap, cfg: SimConfig, model, intervals=PAPER_INTERVALS_S, pr
            "intervals": [interval_collisions(out["pos"], out["present"], m.radius, a, b) for a, b in intervals],
            **stability(out["pos"], out["present"], m), "seconds": time.time() - t0,
            "mean_k_col_loc": float(np.mean(simulator.k_col_used)) if simulator.k_col_used else None}
-    res["mean_rate"] = float(np.nanmean([r["rate"] for r in res["intervals"]]))
+    res["mean_rate"] = _nanmean([r["rate"] for r in res["intervals"]])
     res["mean_collisions"] = float(np.mean([r["collisions"] for r in res["intervals"]]))
     return res, out
 
@@ -497,11 +503,12 @@ def parse_args(argv=None):
     return args
 
 
-def sdd_model_run(budget: str, seed: int, runs: Path, progress: bool) -> Path:
-    """The budget's SDD model (trained once and shared with cross_scene, ablations and data_efficiency)."""
+def sdd_model_run(budget: str, seed: int, runs: Path, progress: bool) -> tuple[Path, float]:
+    """The budget's SDD model (trained once and shared with cross_scene, ablations and data_efficiency) and
+    its training + test wall seconds."""
     spec = common.exp_spec("sdd", "sdd", test_windows=common.BUDGETS[budget]["test_windows"], seed=seed)
-    run, _, _ = common.train_or_reuse(spec, budget, seed, runs, progress=progress)
-    return run
+    run, _, wall = common.train_or_reuse(spec, budget, seed, runs, progress=progress)
+    return run, wall
 
 
 @cli_errors
@@ -509,7 +516,8 @@ def main(argv=None) -> dict:
     args = parse_args(argv)
     t0 = time.time()
     torch.set_num_threads(1)
-    run = Path(args.run) if args.run else sdd_model_run(args.budget, args.seed, Path(args.runs), not args.no_progress)
+    run, wall = ((Path(args.run), None) if args.run else
+                 sdd_model_run(args.budget, args.seed, Path(args.runs), not args.no_progress))
     _, model, _ = common.load_trained(run)
     base = SimConfig(scene=args.scene, duration_s=args.duration, residual=not args.no_residual)
     with common.stage(f"map of {args.scene}"):
@@ -525,9 +533,9 @@ def main(argv=None) -> dict:
                 reps.append(r)
                 if name == "bnsp" and hnp == max(args.hnp) and s == 0:
                     keep = out
-            row[name] = {"mean_rate": float(np.nanmean([r["mean_rate"] for r in reps])),
+            row[name] = {"mean_rate": _nanmean([r["mean_rate"] for r in reps]),
                          "mean_collisions": float(np.mean([r["mean_collisions"] for r in reps])),
-                         "rate_per_interval": [float(np.nanmean([r["intervals"][i]["rate"] for r in reps]))
+                         "rate_per_interval": [_nanmean([r["intervals"][i]["rate"] for r in reps])
                                                for i in range(len(PAPER_INTERVALS_S))],
                          "collisions_per_interval": [float(np.mean([r["intervals"][i]["collisions"] for r in reps]))
                                                      for i in range(len(PAPER_INTERVALS_S))],
@@ -560,7 +568,8 @@ def main(argv=None) -> dict:
                            "constant velocity": [r["cv"]["mean_collisions"] for r in table],
                            "BNSP, k_col from the prior (diagnostic)": [r["bnsp_prior_k_col"]["mean_collisions"] for r in table]},
                   "number of agents (HNP)", "collisions (mean of 3 intervals)", f"number of collisions, {args.scene}")
-    res = {**common.provenance("simulation", args.budget, argv, t0), "model_run": str(run), "scene": args.scene,
+    res = {**common.provenance("simulation", args.budget, argv, t0), "model_run": str(run), "runs_wall_s": wall,
+           "scene": args.scene,
            "map": "SDD semantic mask, walkable = classes 1, 2", "steps": int(round(args.duration / DT)),
            "seeds": args.seeds, "radius": m.radius, "config": asdict(base), "table": table, "runs": runs_out,
            "animation": str(gif.relative_to(common.REPO_ROOT) if gif.is_relative_to(common.REPO_ROOT) else gif),
