@@ -36,6 +36,7 @@ from bnsp_pyro.data.windows import make_windows
 from bnsp_pyro.obstacles import grid_for_scenes
 from inference.config import TrainConfig
 from inference.fit import Checkpoint, PhaseSpec, fit
+from inference.svi import phase1_lr_overrides
 from models import sites as S
 from models.bnsp import BNSP, rollout_batch, sample_posterior_predictive
 
@@ -68,7 +69,7 @@ def k_goal_means(tr, num_steps: int) -> torch.Tensor:
 
 def fit_recovery(steps: int = 400, batch_size: int = 16, seed: int = 0, out: Path | None = None,
                  val_windows: int = 32, eval_every: int | None = None, progress: bool = True, log=print,
-                 sim=RECOVERY, tc: TrainConfig = TrainConfig(), final_lr_ratio: float = 1.0) -> dict:
+                 sim=RECOVERY, tc: TrainConfig = TrainConfig(lr_goal_offset=0.01), final_lr_ratio: float = 1.0) -> dict:
     """Train phase 1 on the recovery crowd and return the criteria and the learned quantities."""
     t0 = time.time()
     pyro.set_rng_seed(seed)
@@ -100,7 +101,7 @@ def fit_recovery(steps: int = 400, batch_size: int = 16, seed: int = 0, out: Pat
                      validate, steps, alternate_every=tc.alternate_every, eval_every=eval_every or max(steps // 8, 1),
                      checkpoint_every=max(steps // 4, 1), patience=10 ** 6, select_best=False,
                      final_lr_ratio=final_lr_ratio,
-                     lr_overrides={"env_loc": tc.lr_env, "log_sigma_env": tc.lr_env})
+                     lr_overrides=phase1_lr_overrides(model, tc))
     st = fit(model, spec, ckpt, model.train_only, log=log, progress=progress)
     model.train_only()
     return {**summarise(model, train, rec_tr, grid_tr, sim.k_env), "steps": st["step"], "best_step": st["best_step"],

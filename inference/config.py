@@ -34,6 +34,9 @@ class TrainConfig:
     lr_phase2: float = 1e-3
     lr_env: float = 0.05            # q(k_env)'s two scalars (mu_env in prior sds, log sigma_env): at lr_phase1 they
                                     # could move 0.2 prior sd in 200 steps, i.e. never leave the prior
+    lr_goal_offset: float | None = None  # own rate for the Goal Network's output bias, i.e. a global shift of every
+                                    # k_goal mean (in prior sds); None = lr_phase1. At lr_phase1 that shift moves
+                                    # ~0.03 in 200 steps; benchmarks/recovery.py uses 0.01 (recovers k_goal)
     alternate_every: int = 1        # Algorithm 1: alternate goal net <-> collision net + env every N steps
     eval_every: int = 25
     checkpoint_every: int = 25

@@ -91,6 +91,15 @@ def run_dir(args, cfg: TrainConfig) -> Path:
     return runs / f"{exp}-{datetime.now().strftime('%Y%m%d-%H%M%S')}"
 
 
+def phase1_lr_overrides(model: BNSP, cfg: TrainConfig) -> dict:
+    """Parameters of phase 1 with their own learning rate: q(k_env)'s two scalars (``lr_env``) and, if
+    ``lr_goal_offset`` is set, the Goal Network's output bias (the global offset of the k_goal means)."""
+    over = {"env_loc": cfg.lr_env, "log_sigma_env": cfg.lr_env}
+    if cfg.lr_goal_offset is not None:
+        over[f"goal_net.dec.{len(model.goal_net.dec) - 1}.bias"] = cfg.lr_goal_offset
+    return over
+
+
 def _batcher(windows, grid, cfg: TrainConfig, device, build):
     """``batches(step)``: a seeded permutation per epoch, so resuming at step s replays the same order."""
     n = len(windows)
@@ -188,7 +197,7 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
     p1 = PhaseSpec("phase1", model.model, model.guide, [("goal",), ("collision_env",)], cfg.lr_phase1,
                    _batcher(train_w, grids["train"], cfg, device, build1), val_phase1, cfg.phase1_steps,
                    alternate_every=cfg.alternate_every,
-                   lr_overrides={"env_loc": cfg.lr_env, "log_sigma_env": cfg.lr_env}, **fit_kw)
+                   lr_overrides=phase1_lr_overrides(model, cfg), **fit_kw)
     log(f"phase 1: {cfg.phase1_steps} SVI steps, batch {cfg.batch_size} windows; model selection on validation "
         f"ADE given the true endpoints ({ORACLE}, validation split only)")
     st1 = fit(model, p1, ckpt, model.train_only, log=log, progress=progress)

@@ -201,7 +201,12 @@ def rollout_batch(win: SceneWindows, grid: ObstacleGrid, goal=None, observe_futu
     if goal is None:
         goal, goal_steps = true_goals(win)
     fut = win.pos[:, :, H:] if observe_future else None
-    fmask = (win.mask[:, :, H:] & win.rolled[..., None]) if observe_future else None
+    # The likelihood covers agents whose current state is known: annotated at the last two observed frames.
+    # An agent first seen at the last one starts with a made-up velocity (0, from the filled history); it
+    # is rolled out as everyone's neighbour, but its future is no evidence about the coefficients (on the
+    # recovery crowd those ~5% of agents alone pulled the learned k_goal from 0.9 to 1.1).
+    known = win.mask[:, :, H - 2] & win.mask[:, :, H - 1] & win.rolled
+    fmask = (win.mask[:, :, H:] & known[..., None]) if observe_future else None
     nf = nfm = None
     if ground_truth_neighbours:
         nf, nfm = win.pos[:, :, H:], win.mask[:, :, H:]

@@ -421,10 +421,9 @@ def test_recovery_moves_the_coefficients_from_the_priors_towards_the_truth(recov
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason=(
-    "known gap (issue 3): on the recovery crowd the learned k_goal stays near its prior (1.0-1.15 against "
-    "the simulated 0.85; it swings by +-0.3 between evaluations, and moving the prior to 0.6 moves it to "
-    "~0.97: optimiser noise plus the per-agent-step prior) and q(k_env) passes the truth 110 and keeps "
-    "rising (120 after 400 steps). Strict: it fails once both criteria hold."))
+    "known gap (issue 3): both criteria hold after 400 steps (`python -m benchmarks.recovery --steps 400`: "
+    "q(k_env) = N(101, 8.7) holds 110, k_goal 0.93 vs 0.85) but not yet after this test's 150 (q(k_env) "
+    "still near 80, k_goal ~1.1: both are still moving). Strict: it fails once both criteria hold here."))
 def test_recovery_criteria_of_the_issue(recovery):
     """The issue's criteria: 90% interval of q(k_env) holds the truth; mean learned k_goal within 15%."""
     assert recovery["k_env_in_interval90"], recovery["q_k_env"]
