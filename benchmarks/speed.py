@@ -387,7 +387,31 @@ def analyse(res: dict) -> dict:
         fwd2 = t["scored_agents_per_step"] * 12 * (f["cvae_decode_per_agent_step"] + f["cvae_encode_per_residual"])
         t["phase2"]["floor_s"] = 3 * fwd2 / rate
         t["phase2"]["ratio_to_floor"] = t["phase2"]["step_s"] / t["phase2"]["floor_s"]
+    res["targets"] = targets(res)
     return res
+
+
+DEFAULT_BATCH = 16  # TrainConfig.batch_size
+
+
+def targets(res: dict) -> list[dict]:
+    """The issue's speed targets, each with the measured value and whether it holds."""
+    p = res["predictive"]["configs"]
+    out = [
+        {"target": "full predictive pass within 2.5x of its floor", "value": p["full"]["ratio_to_floor"],
+         "holds": p["full"]["ratio_to_floor"] <= 2.5},
+        {"target": "forces (no residual) >= 10x the reference full-force pass (230 traj/s)",
+         "value": p["forces"]["traj_per_s"] / REFERENCE["predictive_forces_traj_per_s"],
+         "holds": p["forces"]["traj_per_s"] >= 10 * REFERENCE["predictive_forces_traj_per_s"]},
+        {"target": "goal network only > the reference's 3,800 traj/s", "value": p["goal_only"]["traj_per_s"],
+         "holds": p["goal_only"]["traj_per_s"] > REFERENCE["predictive_goal_only_traj_per_s"]},
+    ]
+    train = [t for t in res["training"] if t["batch_size"] == DEFAULT_BATCH and "floor_s" in t["phase1"]]
+    if train:
+        r = train[0]["phase1"]["ratio_to_floor"]
+        out.append({"target": f"phase-1 training (batch {DEFAULT_BATCH}) within 4x of its floor", "value": r,
+                    "holds": r <= 4.0})
+    return out
 
 
 def markdown(res: dict) -> str:
@@ -443,7 +467,10 @@ def markdown(res: dict) -> str:
     for r in res["scaling"]["by_agents"] + res["scaling"]["by_neighbours"]:
         lines.append(f"| {r['agents']} | {r['max_neighbours']} | {r['pairs_per_agent_step']:.1f} | {r['step_s'] * 1e3:.1f} | "
                      f"{r['agent_steps_per_s']:.0f} |")
-    lines += ["", "![scaling](speed.png)", ""]
+    lines += ["", "![scaling](speed.png)", "", "## The issue's targets", "", "| target | measured | holds |", "|---|---|---|"]
+    for t in res["targets"]:
+        lines.append(f"| {t['target']} | {t['value']:.2f} | {'yes' if t['holds'] else '**no**'} |")
+    lines.append("")
     return "\n".join(lines)
 
 

@@ -37,3 +37,35 @@ def test_markdown_states_protocol_average_and_oracles():
     assert "**0.220/0.350**" in md and "ORACLE goals" in md
     partial = markdown({**res, "rows": {"zara1": rows["zara1"]}})
     assert "not computed: eth, hotel, univ, zara2 not run" in partial
+
+
+def test_speed_flop_model_counts_the_paper_networks_by_hand():
+    from benchmarks.speed import flop_model, predictive_flops
+    from models.bnsp import BNSPConfig
+
+    f = flop_model(BNSPConfig())
+    lstm = 4 * 256 * (64 + 256)  # LSTMCell(64 -> 256) multiply-adds
+    gn = 4 * 64 + lstm + 256 * 16 + (2 * 64 + 64 * 256 + 256 * 16) + (32 * 512 + 512 * 256 + 256 * 512 + 512 * 2)
+    assert f["goal_net_per_agent_step"] == 2 * gn == 2 * 632_192
+    assert f["collision_net_per_pair_step"] == 2 * ((4 * 64 + 64 * 256 + 256 * 16) + (32 * 512 + 512 * 256 + 256 * 512 + 512 * 2))
+    assert f["cvae_decode_per_agent_step"] == 2 * ((18 * 512 + 512 * 256 + 256 * 16) + (32 * 1024 + 1024 * 512 + 512 * 1024 + 1024 * 2))
+    # A pass is per-agent work x agents plus per-pair work x pairs; goal-only has no collision part.
+    goal = predictive_flops(f, "goal_only", 10, 0.0, 12)
+    assert goal == 10 * (12 * f["goal_net_per_agent_step"] + f["warmup_goal_per_agent"])
+    forces = predictive_flops(f, "forces", 10, 7.0, 12)
+    assert forces == goal + 10 * (12 * f["collision_net_per_agent_step"] + f["warmup_collision_per_agent"]) \
+        + 7.0 * f["collision_net_per_pair_step"]
+    assert predictive_flops(f, "full", 10, 7.0, 12) == forces + 10 * 12 * f["cvae_decode_per_agent_step"]
+
+
+def test_speed_dense_crowd_gives_every_agent_many_neighbours():
+    import torch
+
+    from benchmarks.speed import dense_crowd
+    from bnsp_pyro.physics import PhysicsConfig, neighbours
+
+    win = dense_crowd(200)
+    assert win.pos.shape == (1, 200, 20, 2) and bool(win.scored.all())
+    p, v = win.pos[:, :, 7], (win.pos[:, :, 7] - win.pos[:, :, 6]) / 0.4
+    _, mask = neighbours(p, v, win.rolled, PhysicsConfig())
+    assert float(mask.sum(-1).float().mean()) > 10 and torch.isfinite(win.pos).all()
