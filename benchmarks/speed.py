@@ -9,7 +9,8 @@
   multiply-add = 2 flops): per predicted agent-step the Goal Network (embed, LSTM, feature, goal encoder,
   decoder), the Collision Network's agent part (embed, LSTM, feature) plus its encoder+decoder per *real*
   neighbour pair, and the CVAE decoder (E4 + D6) with the residual; per rolled-out agent the history
-  warm-up of both LSTMs. The pair count is measured on the data (an untimed counting pass). The floor
+  warm-up of both LSTMs (the Collision Network's once per agent: it sees only the history, the same in
+  every sample; the Goal Network's per sample, since it sees the sample's goal). The pair count is measured on the data (an untimed counting pass). The floor
   time is ``flops / matmul rate``; every timing comes with ``time / floor``. Training's floor counts
   forward + backward as 3x the forward's flops.
 * **predictive**: sampling the whole test split of ``--data`` (every rolled-out agent, K = 20, 12
@@ -94,17 +95,19 @@ def flop_model(cfg) -> dict:
     return f
 
 
-def predictive_flops(f: dict, config: str, agent_samples: int, pair_steps: float, steps: int) -> float:
-    """Flops of a predictive pass: ``agent_samples`` = rolled agents x K, ``pair_steps`` = real
+def predictive_flops(f: dict, config: str, agent_samples: int, pair_steps: float, steps: int,
+                     samples: int = K) -> float:
+    """Flops of a predictive pass: ``agent_samples`` = rolled agents x ``samples``, ``pair_steps`` = real
     (agent, neighbour, step, sample) pairs."""
     per_agent = f["goal_net_per_agent_step"] * steps + f["warmup_goal_per_agent"]
     if config in ("full", "forces"):
-        per_agent += f["collision_net_per_agent_step"] * steps + f["warmup_collision_per_agent"]
+        per_agent += f["collision_net_per_agent_step"] * steps
     if config == "full":
         per_agent += f["cvae_decode_per_agent_step"] * steps
     total = agent_samples * per_agent
     if config in ("full", "forces"):
-        total += pair_steps * f["collision_net_per_pair_step"]
+        # the Collision Network's warm-up sees only the history: once per agent, not per sample
+        total += pair_steps * f["collision_net_per_pair_step"] + agent_samples / samples * f["warmup_collision_per_agent"]
     return float(total)
 
 

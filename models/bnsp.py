@@ -305,13 +305,17 @@ class BNSP(nn.Module):
             rows = RowPacking(batch.valid)
             pk_goal = rows.pack(goal.expand(*shape, W, A, 2))
             hg = self.goal_net.init_hidden((*shape, rows.rows), dev)
-            hc = self.col_net.init_hidden((*shape, rows.rows), dev)
+            # The Collision Network's warm-up sees only the observed velocities, the same in every sample:
+            # it runs once, without the sample dims (the Goal Network's sees each sample's goal).
+            hc = self.col_net.init_hidden((rows.rows,), dev)
             # Warm the LSTMs up on the observed history (true states up to t_h - 1).
             for k in range(1, hist.shape[-2] - 1):
                 pk, vk = rows.pack(hist[..., k, :]), rows.pack((hist[..., k, :] - hist[..., k - 1, :]) / pc.dt)
                 hg = self.goal_net.advance(pk, vk, pk_goal, hg)
                 if cfg.use_collision:
-                    hc = self.col_net.advance(vk, hc)
+                    vk0 = rows.pack((batch.hist[..., k, :] - batch.hist[..., k - 1, :]) / pc.dt)  # [rows, 2]
+                    hc = self.col_net.advance(vk0, hc)
+            hc = tuple(x.expand(*shape, *x.shape) for x in hc)
             k_env = pyro.sample(S.K_ENV, dist.Normal(self.mu_env, self.sigma_env))
         else:
             k_env = pyro.sample(S.K_ENV, dist.Normal(torch.tensor(pr.k_env_mean, device=dev),

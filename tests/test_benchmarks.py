@@ -52,10 +52,10 @@ def test_speed_flop_model_counts_the_paper_networks_by_hand():
     # A pass is per-agent work x agents plus per-pair work x pairs; goal-only has no collision part.
     goal = predictive_flops(f, "goal_only", 10, 0.0, 12)
     assert goal == 10 * (12 * f["goal_net_per_agent_step"] + f["warmup_goal_per_agent"])
-    forces = predictive_flops(f, "forces", 10, 7.0, 12)
-    assert forces == goal + 10 * (12 * f["collision_net_per_agent_step"] + f["warmup_collision_per_agent"]) \
-        + 7.0 * f["collision_net_per_pair_step"]
-    assert predictive_flops(f, "full", 10, 7.0, 12) == forces + 10 * 12 * f["cvae_decode_per_agent_step"]
+    forces = predictive_flops(f, "forces", 10, 7.0, 12, samples=5)
+    assert forces == goal + 10 * 12 * f["collision_net_per_agent_step"] + 10 / 5 * f["warmup_collision_per_agent"] \
+        + 7.0 * f["collision_net_per_pair_step"]  # 10 agent-samples of 2 agents x 5 samples
+    assert predictive_flops(f, "full", 10, 7.0, 12, samples=5) == forces + 10 * 12 * f["cvae_decode_per_agent_step"]
 
 
 def test_speed_dense_crowd_gives_every_agent_many_neighbours():
