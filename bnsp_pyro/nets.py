@@ -62,11 +62,12 @@ def apply_masked(fn, mask: Tensor, *xs: Tensor, out_dim: int) -> Tensor:
     if mask.device.type == "meta":  # no data-dependent shapes there: dense path, same result
         y = fn(*[x.expand(*mask.shape, x.shape[-1]) for x in xs])
         return torch.where(mask[..., None], y, torch.zeros_like(y))
-    sel = mask.reshape(-1)
-    rows = [x.expand(*mask.shape, x.shape[-1]).reshape(-1, x.shape[-1])[sel] for x in xs]
+    sel = mask.reshape(-1).nonzero().squeeze(-1)
+    # Boolean indexing of the broadcast views picks the rows without materialising the expanded inputs.
+    rows = [x.expand(*mask.shape, x.shape[-1])[mask] for x in xs]
     y = fn(*rows)
-    out = torch.zeros(sel.shape[0], out_dim, dtype=y.dtype, device=y.device)
-    return out.index_put((sel.nonzero().squeeze(-1),), y).reshape(*mask.shape, out_dim)
+    out = torch.zeros(mask.numel(), out_dim, dtype=y.dtype, device=y.device)
+    return out.index_put((sel,), y).reshape(*mask.shape, out_dim)
 
 
 class RowPacking:
