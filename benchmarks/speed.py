@@ -540,6 +540,9 @@ def main(argv=None) -> dict:
     load0 = os.getloadavg()[0]
     common = ["--budget", args.budget, "--data", args.data, "--seed", str(args.seed)]
     log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
+    if load0 > 0.5:
+        log(f"[speed] warning: load average {load0:.2f} before starting: other jobs share the cores, timings will be "
+            "slow (with more threads than idle cores, much slower)")
     log(f"[speed] matmul rate at {args.threads} thread(s) ...")
     gflops = _subprocess(["--worker", "matmul", *common], args.threads)["gflops"]
     log(f"[speed] {gflops:.0f} GFLOP/s; predictive pass on {args.data} test (budget {args.budget}) ...")
