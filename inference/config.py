@@ -64,8 +64,7 @@ def _build(cls, d: dict, where: str):
         raise DataError(f"{where}: unknown {cls.__name__} keys {sorted(unknown)}")
     kw = {}
     for k, v in d.items():
-        f = names[k]
-        default = getattr(cls(), k) if not isinstance(f.default_factory, type(dataclasses.MISSING)) or True else None
+        default = getattr(cls(), k)  # every field has a default
         if dataclasses.is_dataclass(default):
             kw[k] = _build(type(default), v, where)
         elif isinstance(default, tuple):
