@@ -45,6 +45,8 @@ import warnings
 from datetime import datetime, timezone
 from pathlib import Path
 
+from benchmarks.provenance import git_commit
+
 REPO = Path(__file__).resolve().parent.parent
 RESULTS = REPO / "benchmarks" / "results"
 K = 20
@@ -343,16 +345,6 @@ def work_scaling(agents: list[int], caps: list[int], seed: int) -> dict:
 
 
 # ------------------------------------------------------------------------------------------ driver
-def _git_commit() -> str:
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True, check=True)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO,
-                               capture_output=True, text=True).stdout.strip()
-        return out.stdout.strip() + ("-dirty" if dirty else "")
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
 def _subprocess(args: list[str], threads: int) -> dict:
     env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
     cmd = [sys.executable, "-m", "benchmarks.speed", "--threads", str(threads), *args]
@@ -554,7 +546,7 @@ def main(argv=None) -> dict:
     log("[speed] rollout-step scaling ...")
     scaling = _subprocess(["--worker", "scaling", *common], args.threads)
     res = {
-        "benchmark": "speed", "commit": _git_commit(), "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "benchmark": "speed", "commit": git_commit(), "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "command": "python -m benchmarks.speed " + " ".join(argv if argv is not None else sys.argv[1:]),
         "budget": args.budget,
         "machine": {"nproc": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),

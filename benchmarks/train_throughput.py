@@ -36,6 +36,8 @@ import warnings
 from datetime import datetime, timezone
 from pathlib import Path
 
+from benchmarks.provenance import git_commit
+
 RESULTS = Path(__file__).resolve().parent / "results" / "train_throughput.json"
 REPO = Path(__file__).resolve().parent.parent
 DEFAULT_DATA = ("synthetic", "eth_ucy:zara1")
@@ -130,16 +132,6 @@ def worker(data: str, batch_size: int, steps: int, threads: int, seed: int) -> d
     }
 
 
-def _git_commit() -> str:
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True, check=True)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO,
-                               capture_output=True, text=True).stdout.strip()
-        return out.stdout.strip() + ("-dirty" if dirty else "")
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
 def _table(rows: list[dict]) -> str:
     head = (f"{'data':16s} {'batch':>5s} {'agents':>7s} | {'p1 s/step':>9s} {'p1 rolled/s':>11s} "
             f"{'p1 scored/s':>11s} | {'p2 s/step':>9s} {'p2 rolled/s':>11s} {'p2 scored/s':>11s} | "
@@ -190,7 +182,7 @@ def main(argv=None) -> dict:
 
     result = {
         "benchmark": "train_throughput",
-        "commit": _git_commit(),
+        "commit": git_commit(),
         "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "command": "python -m benchmarks.train_throughput " + " ".join(argv if argv is not None else sys.argv[1:]),
         "machine": {"nproc": os.cpu_count(), "platform": platform.platform(), "processor": platform.processor(),

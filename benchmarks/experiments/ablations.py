@@ -204,7 +204,7 @@ def main(argv=None) -> dict:
     print(f"ablations on {windows.summary()}", flush=True)
     rows, per_agent = run_variants(model, cfg, windows, goal_fn, args.seed, not args.no_progress)
     changes = paired_changes(per_agent)
-    res = {**common.provenance("ablations", args.budget, argv, t0), "model_run": str(run), "runs_wall_s": wall,
+    res = {**common.provenance("ablations", args.budget, argv, t0), "model_run": common.repo_relative(run), "runs_wall_s": wall,
            "test_windows": len(windows), "agents": windows.num_scored, "rows": rows, "paired_changes": changes,
            "paper": PAPER}
     res["claims"] = claims(rows, changes)

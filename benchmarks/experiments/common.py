@@ -50,6 +50,7 @@ from bnsp_pyro.data import load_split  # noqa: E402
 from bnsp_pyro.data.batch import SceneWindows  # noqa: E402
 from bnsp_pyro.data.paths import REPO_ROOT  # noqa: E402
 from bnsp_pyro.errors import DataError  # noqa: E402
+from benchmarks.provenance import from_repo, repo_relative  # noqa: E402,F401  (re-exported)
 
 RESULTS_DIR = REPO_ROOT / "benchmarks" / "results" / "experiments"
 RUNS_DIR = REPO_ROOT / "runs" / "experiments"
@@ -222,8 +223,9 @@ def load_trained(run: Path):
 
 # ---------------------------------------------------------------------------------------------- provenance
 def commit() -> str:
-    proc = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=str(REPO_ROOT))
-    return proc.stdout.strip()
+    from benchmarks.provenance import git_commit
+
+    return git_commit(short=True).removesuffix("-dirty")  # modified files are listed by provenance()
 
 
 OWN_PATHS = ("benchmarks/experiments", "benchmarks/results/experiments", "tests/test_experiments.py", "Makefile")
@@ -387,7 +389,7 @@ def score_npz(path: Path) -> dict:
     from bnsp_pyro.predictions import load_predictions
 
     p = load_predictions(path)
-    return {**score_arrays(p.pred, p.gt), "units": p.meta.get("units"), "file": str(path)}
+    return {**score_arrays(p.pred, p.gt), "units": p.meta.get("units"), "file": repo_relative(path)}
 
 
 def cv_baseline(windows: SceneWindows) -> dict:

@@ -58,7 +58,7 @@ def forecast_run(run: Path, windows, progress: bool, out_npz: Path, label: str) 
             "split": "test", "dt": 0.4, "collision_radius": float(windows.scenes[0].collision_radius)}
     save_predictions(out_npz, **arrays, meta=meta)
     return {**common.score_arrays(arrays["pred"].numpy(), arrays["gt"].numpy()), "units": meta["units"],
-            "file": str(out_npz)}
+            "file": common.repo_relative(out_npz)}
 
 
 def _pred_gt(path: Path):
@@ -187,7 +187,7 @@ def main(argv=None) -> dict:
     res = {**common.provenance("cross_scene", budget, argv, t0),
            "eth_ucy_to_sdd": a, "sdd_to_eth_ucy": {"scenes": scenes, "average": avg, "accuracy_json": acc},
            "test_windows_sdd": len(sdd_test), "test_windows_per_eth_ucy_scene": per,
-           "runs": {"sdd": str(run_sdd), "eth_ucy_all": str(run_eth)},
+           "runs": {"sdd": common.repo_relative(run_sdd), "eth_ucy_all": common.repo_relative(run_eth)},
            "train_wall_s": {"sdd": wall_sdd, "eth_ucy_all": wall_eth}, "runs_wall_s": wall_sdd + wall_eth,
            "paper_cross": PAPER_CROSS, "paper_in_domain": PAPER_IN_DOMAIN}
     # Same SDD test windows in both runs, so their predictions.npz rows are the same agents in the same order.

@@ -18,6 +18,7 @@ from pathlib import Path
 
 from bnsp_pyro.errors import DataError, cli_errors
 from benchmarks.experiments import common
+from benchmarks.provenance import from_repo
 
 PAPER_FRACTIONS = (0.25, 0.5, 1.0)
 # Paper Table 8 (SDD, ultra-sampling, px): fraction -> (ADE, FDE).
@@ -47,10 +48,10 @@ def paired_changes(rows: list[dict]) -> dict:
     order in every run's predictions.npz)."""
     from bnsp_pyro.predictions import load_predictions
 
-    common.check_same_agents(*[r["file"] for r in rows])
+    common.check_same_agents(*[from_repo(r["file"]) for r in rows])
     per = {}
     for r in rows:
-        p = load_predictions(r["file"])
+        p = load_predictions(from_repo(r["file"]))
         per[r["fraction"]] = common.per_agent_ade(p.pred, p.gt)
     ref = max(per)
     out = {}
@@ -125,7 +126,7 @@ def main(argv=None) -> dict:
                                                     progress=not args.no_progress)
         sc = common.score_npz(run / "predictions.npz")
         n_train = len(common.load_experiment_split(spec, "train"))
-        rows.append({"fraction": f, "spec": spec, "run": str(run), "train_windows": n_train, "wall_s": wall, **sc})
+        rows.append({"fraction": f, "spec": spec, "run": common.repo_relative(run), "train_windows": n_train, "wall_s": wall, **sc})
         print(f"  {100 * f:g}%: {common.pair(sc)} px (ultra-sampling ORACLE {common.pair(sc['ultra_oracle'])})", flush=True)
     test_w = len(common.load_experiment_split(rows[0]["spec"], "test"))
     res = {**common.provenance("data_efficiency", args.budget, argv, t0), "rows": rows, "test_windows": test_w,

@@ -568,7 +568,7 @@ def main(argv=None) -> dict:
                            "constant velocity": [r["cv"]["mean_collisions"] for r in table],
                            "BNSP, k_col from the prior (diagnostic)": [r["bnsp_prior_k_col"]["mean_collisions"] for r in table]},
                   "number of agents (HNP)", "collisions (mean of 3 intervals)", f"number of collisions, {args.scene}")
-    res = {**common.provenance("simulation", args.budget, argv, t0), "model_run": str(run), "runs_wall_s": wall,
+    res = {**common.provenance("simulation", args.budget, argv, t0), "model_run": common.repo_relative(run), "runs_wall_s": wall,
            "scene": args.scene,
            "map": "SDD semantic mask, walkable = classes 1, 2", "steps": int(round(args.duration / DT)),
            "seeds": args.seeds, "radius": m.radius, "config": asdict(base), "table": table, "runs": runs_out,
