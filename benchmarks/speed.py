@@ -219,9 +219,14 @@ def work_predictive(data: str, stride: int, repeats: int, seed: int) -> dict:
 
 
 def work_training(data: str, batch_size: int, steps: int, seed: int) -> dict:
+    """Phase-1 and phase-2 SVI step times at global batch ``batch_size``. Under ``torchrun`` (``RANK`` set)
+    each process takes its shard of the same global batches and the gradients are averaged by DDP
+    (:mod:`inference.distributed`); rank 0 reports (its step times include the gradient all-reduce)."""
     import pyro
     import torch
     from pyro.infer import SVI, Trace_ELBO
+
+    from inference import distributed
 
     from bnsp_pyro.data import load_split
     from bnsp_pyro.obstacles import grid_for_scenes
@@ -230,15 +235,27 @@ def work_training(data: str, batch_size: int, steps: int, seed: int) -> dict:
     from models.residual import residual_guide, residual_model, teacher_forced
 
     warnings.filterwarnings("ignore", message=".*requires_grad=False.*")
+    info = distributed.init("cpu") if "RANK" in os.environ else None
     tc = TrainConfig()
     win = load_split(data, "train")
     grid = grid_for_scenes(win.scenes, tc.model.physics)
     pyro.set_rng_seed(seed)
     model = BNSP(tc.model)
     perm = torch.randperm(len(win), generator=torch.Generator().manual_seed(seed)).repeat(1 + (steps + 1) * batch_size // len(win))
-    batches = [win.index(perm[k * batch_size:(k + 1) * batch_size]) for k in range(steps + 1)]
+    global_idx = [perm[k * batch_size:(k + 1) * batch_size] for k in range(steps + 1)]
+    batches = [win.index(i) for i in global_idx]  # global batches: the counts (and floors) are global
+    local = batches if info is None else [win.index(distributed.shard(i)) for i in global_idx]
     rss0 = _maxrss_mib()
-    out = {"data": data, "batch_size": batch_size, "steps": steps}
+    out = {"data": data, "batch_size": batch_size, "steps": steps,
+           "processes": 1 if info is None else info.world, "threads_per_process": torch.get_num_threads()}
+
+    def make_svi(m, g, lr, groups):
+        optim = pyro.optim.ClippedAdam({"lr": lr, "clip_norm": 10.0})
+        if info is None:
+            return SVI(m, g, optim, loss=Trace_ELBO())
+        model.train_only(*groups)  # DDP registers every parameter this phase trains
+        elbo = Trace_ELBO()
+        return SVI(m, g, optim, loss=elbo.loss, loss_and_grads=distributed.ddp_loss_and_grads(model, m, g, elbo))
 
     def run(svi, items, groups, counter=None):
         times = []
@@ -253,22 +270,21 @@ def work_training(data: str, batch_size: int, steps: int, seed: int) -> dict:
         return times[1:]  # the first step warms up
 
     pyro.clear_param_store()
-    svi1 = SVI(model.model, model.guide, pyro.optim.ClippedAdam({"lr": tc.lr_phase1, "clip_norm": 10.0}), loss=Trace_ELBO())
-    items = [rollout_batch(b, grid, num_windows=len(win)) for b in batches]
+    svi1 = make_svi(model.model, model.guide, tc.lr_phase1, ("goal", "collision_env"))
     with PairCounter() as pc:  # the guide and teacher forcing count; one extra untimed forward of the guide
         import pyro.poutine as poutine
-        for it in items[1:]:
-            poutine.trace(model.guide).get_trace(it)
+        for b in batches[1:]:
+            poutine.trace(model.guide).get_trace(rollout_batch(b, grid, num_windows=len(win)))
+    items = [rollout_batch(b, grid, num_windows=len(win)) for b in local]
     t1 = run(svi1, items, [("goal",), ("collision_env",)])
     rss1 = _maxrss_mib()
     rolled = sum(int(b.rolled.sum()) for b in batches[1:])
     scored = sum(int(b.scored.sum()) for b in batches[1:])
     slots = sum(b.rolled.numel() for b in batches[1:])
-    res = [teacher_forced(model, b, grid) for b in batches]
-    model.train_only("cvae")
+    res = [teacher_forced(model, b, grid) for b in local]
     pyro.clear_param_store()
-    svi2 = SVI(lambda d: residual_model(model, d), lambda d: residual_guide(model, d),
-               pyro.optim.ClippedAdam({"lr": tc.lr_phase2, "clip_norm": 10.0}), loss=Trace_ELBO())
+    svi2 = make_svi(lambda d: residual_model(model, d), lambda d: residual_guide(model, d), tc.lr_phase2, ("cvae",))
+    model.train_only("cvae")
     t2 = run(svi2, res, None)
     out.update({
         "rolled_agents_per_step": rolled / steps, "scored_agents_per_step": scored / steps,
@@ -355,6 +371,18 @@ def _subprocess(args: list[str], threads: int) -> dict:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
+def _ddp_subprocess(args: list[str], procs: int) -> dict:
+    """A worker under ``torchrun --standalone --nproc_per_node procs``, one torch thread per process."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", str(procs),
+           "-m", "benchmarks.speed", "--threads", "1", *args]
+    proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=WORKER_TIMEOUT_S)
+    if proc.returncode != 0:
+        last = (proc.stderr.strip().splitlines() or ["(no output)"])[-1]
+        raise RuntimeError(f"worker {' '.join(args)} under torchrun failed: {last}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
 def analyse(res: dict) -> dict:
     """Attach floors and ratios (time / floor) to the raw timings."""
     rate = res["matmul_gflops"] * 1e9
@@ -401,10 +429,13 @@ def targets(res: dict) -> list[dict]:
         {"target": "goal network only > the reference's 3,800 traj/s", "value": p["goal_only"]["traj_per_s"],
          "holds": p["goal_only"]["traj_per_s"] > REFERENCE["predictive_goal_only_traj_per_s"]},
     ]
-    train = [t for t in res["training"] if t["batch_size"] == DEFAULT_BATCH and "floor_s" in t["phase1"]]
-    if train:
-        r = train[0]["phase1"]["ratio_to_floor"]
-        out.append({"target": f"phase-1 training (batch {DEFAULT_BATCH}) within 4x of its floor", "value": r,
+    for t in res["training"]:
+        if t["batch_size"] != DEFAULT_BATCH or "floor_s" not in t["phase1"]:
+            continue
+        how = (f"{t.get('threads_per_process', res['machine']['threads'])} thread(s)" if t.get("processes", 1) == 1
+               else f"data-parallel, {t['processes']} processes x {t['threads_per_process']} thread")
+        r = t["phase1"]["ratio_to_floor"]
+        out.append({"target": f"phase-1 training (batch {DEFAULT_BATCH}, {how}) within 4x of its floor", "value": r,
                     "holds": r <= 4.0})
     return out
 
@@ -447,16 +478,20 @@ def markdown(res: dict) -> str:
               "is against the reference full-force pass, which has no residual).",
               f"Peak resident memory of the predictive worker: {p['maxrss_mib']['peak']:.0f} MiB.", "",
               "## Training (agent-windows per second; floor = 3 x forward flops / matmul rate)", "",
-              "| data | batch | rolled agents/step | phase 1 s/step | phase 1 rolled agents/s | time / floor | "
-              "phase 2 s/step | phase 2 scored agents/s | time / floor | peak MiB |",
-              "|---|---|---|---|---|---|---|---|---|---|"]
+              "| data | batch | processes x threads | rolled agents/step | phase 1 s/step | phase 1 rolled agents/s | "
+              "time / floor | phase 2 s/step | phase 2 scored agents/s | time / floor | peak MiB (one process) |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for t in res["training"]:
-        lines.append(f"| {t['data']} | {t['batch_size']} | {t['rolled_agents_per_step']:.0f} | {t['phase1']['step_s']:.3f} | "
+        pt = f"{t.get('processes', 1)} x {t.get('threads_per_process', m['threads'])}"
+        lines.append(f"| {t['data']} | {t['batch_size']} | {pt} | {t['rolled_agents_per_step']:.0f} | {t['phase1']['step_s']:.3f} | "
                      f"{t['phase1']['rolled_agents_per_s']:.0f} | {t['phase1']['ratio_to_floor']:.2f} | "
                      f"{t['phase2']['step_s']:.3f} | {t['phase2']['scored_agents_per_s']:.0f} | "
                      f"{t['phase2']['ratio_to_floor']:.2f} | {t['maxrss_mib']['peak']:.0f} |")
     lines += ["", f"Reference code training: {REFERENCE['train_goal_agent_windows_per_s']:.0f} (goal network) and "
-              f"{REFERENCE['train_forces_agent_windows_per_s']:.0f} (forces) agent-windows/s.", "",
+              f"{REFERENCE['train_forces_agent_windows_per_s']:.0f} (forces) agent-windows/s. A `2 x 1` row is "
+              "data-parallel training (`torchrun --nproc_per_node 2 -m inference.svi --distributed`: each process one "
+              "torch thread and half of each global batch, gradients averaged by DDP over gloo); its floor is the same "
+              "global batch's flops over the same matrix-multiply rate as every other row.", "",
               "## One rollout step (full model, K = 1), dense crowd", "",
               "| agents | neighbour cap | real pairs per agent | ms per step | agent-steps/s |", "|---|---|---|---|---|"]
     for r in res["scaling"]["by_agents"] + res["scaling"]["by_neighbours"]:
@@ -507,6 +542,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--data", default="eth_ucy:zara1", help="data spec of the predictive and training figures")
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="torch threads (default: all cores)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--ddp-procs", type=int, default=None,
+                    help="also time data-parallel training at batch 16 with this many 1-thread processes under "
+                         "torchrun (default: --threads when it is > 1; 0 = off)")
     ap.add_argument("--out", type=Path, default=RESULTS, help="folder for speed.json, speed.md, speed.png")
     ap.add_argument("--worker", choices=["predictive", "training", "scaling", "matmul"], help=argparse.SUPPRESS)
     ap.add_argument("--arg", type=int, default=0, help=argparse.SUPPRESS)
@@ -523,7 +561,8 @@ def main(argv=None) -> dict:
              "predictive": lambda: work_predictive(args.data, b["stride"], b["repeats"], args.seed),
              "training": lambda: work_training(args.data, args.arg, b["train_steps"], args.seed),
              "scaling": lambda: work_scaling(list(b["agents"]), [1, 5, 10, 25], args.seed)}[args.worker]()
-        print(json.dumps(r))
+        if os.environ.get("RANK", "0") == "0":  # under torchrun, rank 0 reports
+            print(json.dumps(r))
         return r
 
     from models.bnsp import BNSPConfig
@@ -543,6 +582,11 @@ def main(argv=None) -> dict:
     for bs in b["batch_sizes"]:
         log(f"[speed] training, batch {bs} ...")
         training.append(_subprocess(["--worker", "training", "--arg", str(bs), *common], args.threads))
+    procs = (args.threads if args.threads > 1 else 0) if args.ddp_procs is None else args.ddp_procs
+    if procs > 1:
+        bs = DEFAULT_BATCH if DEFAULT_BATCH in b["batch_sizes"] else b["batch_sizes"][0]
+        log(f"[speed] training, batch {bs}, data-parallel: {procs} processes x 1 thread (torchrun, gloo) ...")
+        training.append(_ddp_subprocess(["--worker", "training", "--arg", str(bs), *common], procs))
     log("[speed] rollout-step scaling ...")
     scaling = _subprocess(["--worker", "scaling", *common], args.threads)
     res = {

@@ -397,7 +397,7 @@ def test_checkpoint_round_trip_and_interrupted_save(tmp_path, monkeypatch):
 
 
 # ---------------------------------------------------------------------------------------- recovery
-RECOVERY_STEPS = 150
+RECOVERY_STEPS = 400  # the criteria hold here (benchmarks/results/recovery); ~3 min on one core
 
 
 @pytest.fixture(scope="module")
@@ -409,7 +409,7 @@ def recovery():
     return fit_recovery(steps=RECOVERY_STEPS, batch_size=16, seed=0, progress=False, log=lambda *a: None)
 
 
-@pytest.mark.slow  # ~90 s on one busy core
+@pytest.mark.slow  # the fixture trains ~3 min on one core
 def test_recovery_moves_the_coefficients_from_the_priors_towards_the_truth(recovery):
     res = recovery
     assert res["steps"] == RECOVERY_STEPS
@@ -420,10 +420,6 @@ def test_recovery_moves_the_coefficients_from_the_priors_towards_the_truth(recov
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=(
-    "known gap (issue 3): both criteria hold after 400 steps (`python -m benchmarks.recovery --steps 400`: "
-    "q(k_env) = N(101, 8.7) holds 110, k_goal 0.93 vs 0.85) but not yet after this test's 150 (q(k_env) "
-    "still near 80, k_goal ~1.1: both are still moving). Strict: it fails once both criteria hold here."))
 def test_recovery_criteria_of_the_issue(recovery):
     """The issue's criteria: 90% interval of q(k_env) holds the truth; mean learned k_goal within 15%."""
     assert recovery["k_env_in_interval90"], recovery["q_k_env"]
