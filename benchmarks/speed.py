@@ -451,7 +451,8 @@ def markdown(res: dict) -> str:
         f"{m['loadavg_start']:.2f} at start and {m['loadavg_end']:.2f} at the end (other jobs on the machine "
         "make every timing slower, not faster).",
         f"Matrix-multiply rate at {m['threads']} thread(s): **{res['matmul_gflops']:.0f} GFLOP/s** (float32, "
-        "2048^3, best of 5). Floors are flops / this rate.", "",
+        f"2048^3, best of 5, measured at the start and at the end: {res['matmul_gflops_start_end'][0]:.0f} and "
+        f"{res['matmul_gflops_start_end'][1]:.0f}; the larger is used). Floors are flops / this rate.", "",
         "## Flops the model needs (from the config's layer dims; 1 multiply-add = 2 flops)", "",
         "| part | MFLOP |", "|---|---|",
     ]
@@ -589,6 +590,8 @@ def main(argv=None) -> dict:
         training.append(_ddp_subprocess(["--worker", "training", "--arg", str(bs), *common], procs))
     log("[speed] rollout-step scaling ...")
     scaling = _subprocess(["--worker", "scaling", *common], args.threads)
+    gflops_end = _subprocess(["--worker", "matmul", *common], args.threads)["gflops"]
+    log(f"[speed] matmul rate again at the end: {gflops_end:.0f} GFLOP/s (floors use the larger of the two)")
     res = {
         "benchmark": "speed", "commit": git_commit(), "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "command": "python -m benchmarks.speed " + " ".join(argv if argv is not None else sys.argv[1:]),
@@ -596,7 +599,7 @@ def main(argv=None) -> dict:
         "machine": {"nproc": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
                     "torch": torch.__version__, "threads": args.threads, "loadavg_start": load0,
                     "loadavg_end": os.getloadavg()[0]},
-        "matmul_gflops": gflops, "flops": flop_model(BNSPConfig()), "reference_code_quoted": REFERENCE,
+        "matmul_gflops": max(gflops, gflops_end), "matmul_gflops_start_end": [gflops, gflops_end], "flops": flop_model(BNSPConfig()), "reference_code_quoted": REFERENCE,
         "predictive": pred, "training": training, "scaling": scaling, "wall_s": time.perf_counter() - t0,
     }
     res = analyse(res)
