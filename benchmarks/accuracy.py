@@ -51,6 +51,9 @@ PAPER = {"eth": (0.25, 0.25), "hotel": (0.09, 0.11), "univ": (0.20, 0.38), "zara
 PAPER_NSP = {"eth": (0.25, 0.24), "hotel": (0.09, 0.13), "univ": (0.21, 0.38), "zara1": (0.16, 0.27),
              "zara2": (0.12, 0.20), "avg": (0.17, 0.24), "sdd": (6.52, 10.61), "sdd_nsp": (6.52, 10.61)}
 YNET_SDD = (7.85, 11.85)
+# Paper Table 4 (ultra-sampling: 20 destinations, a per-step pick among the sampled positions), BNSP-SFM.
+PAPER_ULTRA = {"eth": (0.05, 0.04), "hotel": (0.03, 0.02), "univ": (0.03, 0.03), "zara1": (0.02, 0.02),
+               "zara2": (0.02, 0.02), "avg": (0.03, 0.03), "sdd": (1.52, 1.37)}
 PAPER_COLLISION = {"eth": 0.0, "hotel": 0.0, "univ": 0.0148, "zara1": 0.0, "zara2": 0.0066, "sdd": 0.0040}
 BUDGETS = {
     "default": {},
@@ -70,6 +73,10 @@ def parse_args(argv=None):
     ap.add_argument("--reuse", action="store_true", help="score existing finished runs instead of retraining them")
     ap.add_argument("--test-extras", action="store_true",
                     help="also forecast with phase 1 only and with ORACLE goals (two more test passes)")
+    ap.add_argument("--oracle-rows", default="",
+                    help="comma list of scenes also forecast under the paper's ORACLE evaluation settings (ground-truth "
+                         "neighbour futures, with best-of-20 and with the per-step pick nearest the truth): two more "
+                         "test passes each, shown apart and labelled ORACLE")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     scenes = [s.strip() for s in args.scenes.split(",") if s.strip()]
@@ -79,6 +86,10 @@ def parse_args(argv=None):
     if args.jobs < 1:
         raise DataError("--jobs must be >= 1")
     args.scenes = scenes
+    args.oracle_rows = [s.strip() for s in args.oracle_rows.split(",") if s.strip()]
+    bad = [s for s in args.oracle_rows if s not in scenes]
+    if bad:
+        raise DataError(f"--oracle-rows: {bad} not among --scenes")
     return args
 
 
@@ -151,6 +162,27 @@ def predict_nsp(runs: Path) -> Path:
     return out / "predictions.npz"
 
 
+ORACLE_SETTINGS = {  # name -> inference.predict flags; both read the neighbours' true futures (ORACLE)
+    "gt_neighbours_best_of_20": ["--neighbours", "ground-truth", "--selection", "best-of-k"],
+    "gt_neighbours_per_step_oracle": ["--neighbours", "ground-truth", "--selection", "per-step-oracle"],
+}
+
+
+def predict_oracle(runs: Path, scene: str, name: str) -> Path:
+    """One ORACLE evaluation setting (:data:`ORACLE_SETTINGS`) of a finished run, model goals, K = 20."""
+    out = runs / scene / f"oracle_{name}"
+    if (out / "predictions.npz").exists():
+        return out / "predictions.npz"
+    cmd = [sys.executable, "-m", "inference.predict", "--run", str(runs / scene), *ORACLE_SETTINGS[name],
+           "--num-samples", "20", "--out", str(out), "--no-posterior", "--no-progress"]
+    print(f"[{scene}] ORACLE setting {name}: {' '.join(cmd[1:])}", flush=True)
+    log = runs / f"{scene}_oracle_{name}.log"
+    proc = _launch(cmd, log)
+    if proc.wait() != 0:
+        raise DataError(f"[{scene}] inference.predict ({name}) failed; see {log}")
+    return out / "predictions.npz"
+
+
 def baselines(spec: str, seed: int, run: Path | None = None) -> dict:
     """Constant velocity (K = 1), sampled constant velocity (K = 20) and, given the run, its goal sampler's
     goals joined by straight lines: the identical 20 goals of every agent that the run's BNSP forecast
@@ -196,6 +228,8 @@ def collect(args, runs: Path, walls: dict) -> dict:
                "paper_collision": PAPER_COLLISION.get(scene), "train_wall_s": walls.get(scene, metrics.get("wall_time_s")),
                "test_residual": metrics.get("test_residual"), "k_env_posterior": metrics.get("k_env_posterior"),
                "run": str(run)}
+        if scene in args.oracle_rows:
+            row["oracle_settings (ORACLE)"] = {n: score_file(predict_oracle(runs, scene, n)) for n in ORACLE_SETTINGS}
         row["goal_line"] = row["baselines"]["goal-line"]
         row["goal_line_independent_draws"] = test.get("goal sampler + straight line")
         rows[scene] = row
@@ -279,6 +313,21 @@ def markdown(res: dict) -> str:
                   f"| sdd:nsp, Y-net goals, no neighbours | **{_pair(r['bnsp'], 2)}** | 6.46/10.49 | 6.52/10.61 | 7.85/11.85 |"]
     if "sdd" in rows:
         lines += ["", f"SDD (a) with our own goals against Y-net's 7.85/11.85 px: {_pair(rows['sdd']['bnsp'], 2)} px."]
+    orc = [(s, r) for s, r in rows.items() if r.get("oracle_settings (ORACLE)")]
+    if orc:
+        lines += ["", "**ORACLE evaluation settings** (for comparison with the paper's protocol only; not forecasts): the "
+                  "same models and model goals, but every neighbour follows its TRUE future (`--neighbours "
+                  "ground-truth`), scored best-of-20, and with the per-step pick of the sample nearest the truth "
+                  "(`--selection per-step-oracle`, the paper's Table 4 \"ultra-sampling\"). Checkpoints are still "
+                  "selected on validation.", "",
+                  "| scene | default protocol | ORACLE: true neighbour futures, best-of-20 | ORACLE: true neighbours + "
+                  "per-step pick | paper Table 3 (standard) | paper Table 4 (ultra-sampling) |", "|---|---|---|---|---|---|"]
+        for s, r in orc:
+            o = r["oracle_settings (ORACLE)"]
+            d = 2 if r["units"] == "px" else 3
+            lines.append(f"| {s} | {_pair(r['bnsp'], d)} | {_pair(o['gt_neighbours_best_of_20'], d)} | "
+                         f"{_pair(o['gt_neighbours_per_step_oracle'], d)} | {_pair(r['paper'], 2)} | "
+                         f"{_pair(PAPER_ULTRA.get(s), 2)} |")
     extra = [(s, r) for s, r in rows.items() if r.get("oracle_goals (ORACLE)")]
     if extra:
         lines += ["", "For analysis only, the same models given the TRUE endpoint as their goal (ORACLE goals):", "",

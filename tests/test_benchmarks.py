@@ -69,3 +69,24 @@ def test_speed_dense_crowd_gives_every_agent_many_neighbours():
     p, v = win.pos[:, :, 7], (win.pos[:, :, 7] - win.pos[:, :, 6]) / 0.4
     _, mask = neighbours(p, v, win.rolled, PhysicsConfig())
     assert float(mask.sum(-1).float().mean()) > 10 and torch.isfinite(win.pos).all()
+
+
+def test_markdown_oracle_settings_table_is_labelled_and_apart():
+    row = _row("zara1", 0.2, 0.35)
+    row["oracle_settings (ORACLE)"] = {"gt_neighbours_best_of_20": {"ade": 0.19, "fde": 0.34},
+                                       "gt_neighbours_per_step_oracle": {"ade": 0.05, "fde": 0.06}}
+    md = markdown({"rows": {"zara1": row}, "eth_ucy_average": None, "commit": "abc1234", "budget": "quick",
+                   "command": "x", "machine": "test", "wall_time_s": 60.0})
+    table = md[md.index("**ORACLE evaluation settings**"):]
+    assert "TRUE future" in table and "per-step-oracle" in table
+    assert "| zara1 | 0.200/0.350 | 0.190/0.340 | 0.050/0.060 | 0.16/0.27 | 0.02/0.02 |" in table
+
+
+def test_oracle_rows_must_name_requested_scenes():
+    from benchmarks.accuracy import parse_args
+    from bnsp_pyro.errors import DataError
+    import pytest
+
+    assert parse_args(["--scenes", "zara1,eth", "--oracle-rows", "eth"]).oracle_rows == ["eth"]
+    with pytest.raises(DataError, match="--oracle-rows"):
+        parse_args(["--scenes", "zara1", "--oracle-rows", "eth"])
