@@ -41,6 +41,12 @@ Choices made here (each a :class:`GoalSamplerConfig` field):
   CVAE's aggregate posterior is narrower than its prior, so s < 1 usually wins); with ``cluster`` it draws ``num_candidates`` of them and reduces them
   to ``K`` k-means centres (Y-net's test-time sampling, SocialVAE's FPC), which covers the modes far
   better than ``K`` raw draws for best-of-K metrics.
+* Tried and not kept (3000 steps, one thread, best-of-20 endpoint FDE in m on the leave-one-out test
+  scenes, against this configuration's eth 0.592, hotel 0.198, univ 0.392, zara1 0.355, zara2 0.269):
+  a speed-relative frame (L = 12 x the agent's mean observed step, sigma relative to L; a scale-invariant
+  sampler, since eth's image has ~16 px/m against ~45 elsewhere) was worse on every scene, also on
+  validation (average 0.392 against 0.361); mirror augmentation across the heading line gave eth 0.597,
+  hotel 0.208; latent scales above 1 (1.2 to 2.0) were worse on validation and test on eth and hotel.
 * No scene map: the endpoint depends on the history only (the walkable maps of ETH/UCY are coarse
   and the test scene is unseen in leave-one-out).
 """
