@@ -275,7 +275,7 @@ def markdown(res: dict) -> str:
              f"- commit `{res['commit']}`, budget `{res['budget']}`, command `{res['command']}`",
              f"- machine: {res['machine']}; this invocation {res['wall_time_s'] / 60:.1f} min; training + test of the "
              f"experiments {sum((r.get('train_wall_s') or 0) for r in rows.values()) / 60:.0f} min in all (last column; "
-             "one torch thread each, up to three experiments sharing the 2 cores, so they are not clean timings; "
+             "one torch thread each, experiments run concurrently (`--jobs`) and beside other work on the same cores, so they are not clean timings; "
              "with `--reuse` the column is the run's own `metrics.json` wall time, which after a `--resume` "
              "counts only the resumed part)",
              "- protocol (default): goals from our goal sampler (history only), neighbours predicted (all visible "
