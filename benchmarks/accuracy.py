@@ -40,6 +40,7 @@ import numpy as np
 import torch
 
 from bnsp_pyro.data.paths import REPO_ROOT
+from benchmarks.provenance import repo_relative
 from bnsp_pyro.errors import DataError, cli_errors
 
 SPECS = {"eth": "eth_ucy:eth", "hotel": "eth_ucy:hotel", "univ": "eth_ucy:univ", "zara1": "eth_ucy:zara1",
@@ -211,7 +212,7 @@ def score_file(path: Path) -> dict:
     r = evaluate_predictions(load_predictions(path))
     keys = ("agents", "ade", "fde", "ade_mean", "fde_mean", "collision", "collision_gt", "cov50", "cov80", "cov95", "nll_kde")
     return {**{k: r["all"][k] for k in keys},
-            "K": r["K"], "units": r["units"], "labels": r["labels"], "file": str(path)}
+            "K": r["K"], "units": r["units"], "labels": r["labels"], "file": repo_relative(path)}
 
 
 def collect(args, runs: Path, walls: dict) -> dict:
@@ -227,7 +228,7 @@ def collect(args, runs: Path, walls: dict) -> dict:
                "baselines": baselines(SPECS[scene], args.seed, run), "paper": PAPER.get(scene), "paper_nsp_sfm": PAPER_NSP.get(scene),
                "paper_collision": PAPER_COLLISION.get(scene), "train_wall_s": walls.get(scene, metrics.get("wall_time_s")),
                "test_residual": metrics.get("test_residual"), "k_env_posterior": metrics.get("k_env_posterior"),
-               "run": str(run)}
+               "run": repo_relative(run)}
         if scene in args.oracle_rows:
             row["oracle_settings (ORACLE)"] = {n: score_file(predict_oracle(runs, scene, n)) for n in ORACLE_SETTINGS}
         row["goal_line"] = row["baselines"]["goal-line"]
@@ -239,7 +240,7 @@ def collect(args, runs: Path, walls: dict) -> dict:
             nsp = score_file(predict_nsp(runs))
             rows["sdd_nsp"] = {"scene": "sdd_nsp", "data": "sdd:nsp", "units": nsp["units"], "bnsp": nsp,
                                "goals": "ynet (precomputed Y-net goals)", "neighbours": "none (the NSP files carry no ids)",
-                               "paper": PAPER["sdd_nsp"], "paper_nsp_sfm": PAPER_NSP["sdd_nsp"], "run": str(run)}
+                               "paper": PAPER["sdd_nsp"], "paper_nsp_sfm": PAPER_NSP["sdd_nsp"], "run": repo_relative(run)}
             print(f"[sdd_nsp] BNSP with Y-net goals, no neighbours {nsp['ade']:.2f}/{nsp['fde']:.2f} px", flush=True)
     done = [s for s in ETH_UCY if s in rows]
     avg = None
