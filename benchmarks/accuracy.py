@@ -1,7 +1,7 @@
 """The accuracy benchmark: ETH/UCY leave-one-out and SDD, best-of-20, our default protocol.
 
 ``python -m benchmarks.accuracy [--scenes eth,hotel,univ,zara1,zara2,sdd] [--budget default|quick|smoke]
-[--jobs N] [--runs DIR] [--out DIR] [--reuse]`` (``make bench-accuracy``).
+[--jobs N] [--runs DIR] [--out DIR] [--reuse] [--oracle-rows SCENES]`` (``make bench-accuracy``).
 
 Per experiment it trains ``python -m inference.svi`` (phase 0 goal sampler, phases 1-2, selection on the
 validation split only) into ``--runs/<scene>`` and scores the test split under the **default protocol**:
@@ -21,7 +21,10 @@ outside check reads). Collision rate: the fraction of scored agent pairs of a wi
 (0.2 m / 7.5 px) overlap, averaged over samples (paper Table 6 setting). Budgets: ``default`` is
 :class:`inference.config.TrainConfig` as shipped; ``quick`` and ``smoke`` shorten training (and are
 labelled). Each experiment runs in its own process (``OMP_NUM_THREADS=1``); ``--jobs 2`` runs two at
-once on a 2-core machine. Writes ``--out/accuracy.json`` and ``--out/accuracy.md``.
+once on a 2-core machine. ``--oracle-rows`` also forecasts the named scenes under the paper's ORACLE
+evaluation settings (every neighbour on its true future; best-of-20 and the per-step pick nearest the truth,
+its Table 4 "ultra-sampling"), shown in a separate table labelled ORACLE. Writes ``--out/accuracy.json`` and
+``--out/accuracy.md``.
 """
 from __future__ import annotations
 
