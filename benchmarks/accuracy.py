@@ -42,8 +42,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from bnsp_pyro.data.paths import REPO_ROOT
 from benchmarks.provenance import repo_relative
+from bnsp_pyro.data.paths import REPO_ROOT
 from bnsp_pyro.errors import DataError, cli_errors
 
 SPECS = {"eth": "eth_ucy:eth", "hotel": "eth_ucy:hotel", "univ": "eth_ucy:univ", "zara1": "eth_ucy:zara1",

@@ -226,10 +226,9 @@ def work_training(data: str, batch_size: int, steps: int, seed: int) -> dict:
     import torch
     from pyro.infer import SVI, Trace_ELBO
 
-    from inference import distributed
-
     from bnsp_pyro.data import load_split
     from bnsp_pyro.obstacles import grid_for_scenes
+    from inference import distributed
     from inference.config import TrainConfig
     from models.bnsp import BNSP, rollout_batch
     from models.residual import residual_guide, residual_model, teacher_forced
@@ -271,11 +270,13 @@ def work_training(data: str, batch_size: int, steps: int, seed: int) -> dict:
 
     pyro.clear_param_store()
     svi1 = make_svi(model.model, model.guide, tc.lr_phase1, ("goal", "collision_env"))
+    items = [rollout_batch(b, grid, num_windows=len(win)) for b in batches]
     with PairCounter() as pc:  # the guide and teacher forcing count; one extra untimed forward of the guide
         import pyro.poutine as poutine
-        for b in batches[1:]:
-            poutine.trace(model.guide).get_trace(rollout_batch(b, grid, num_windows=len(win)))
-    items = [rollout_batch(b, grid, num_windows=len(win)) for b in local]
+        for it in items[1:]:  # global batches: the pair count is global
+            poutine.trace(model.guide).get_trace(it)
+    if info is not None:  # this rank's shards
+        items = [rollout_batch(b, grid, num_windows=len(win)) for b in local]
     t1 = run(svi1, items, [("goal",), ("collision_env",)])
     rss1 = _maxrss_mib()
     rolled = sum(int(b.rolled.sum()) for b in batches[1:])
@@ -361,25 +362,20 @@ def work_scaling(agents: list[int], caps: list[int], seed: int) -> dict:
 
 
 # ------------------------------------------------------------------------------------------ driver
-def _subprocess(args: list[str], threads: int) -> dict:
+def _subprocess(args: list[str], threads: int, procs: int = 1) -> dict:
+    """A worker in its own process at ``threads`` torch threads; with ``procs > 1``, ``procs`` one-thread
+    processes under ``torchrun --standalone`` (rank 0 reports)."""
+    if procs > 1:
+        threads = 1
+        launch = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", str(procs)]
+    else:
+        launch = [sys.executable]
     env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
-    cmd = [sys.executable, "-m", "benchmarks.speed", "--threads", str(threads), *args]
+    cmd = [*launch, "-m", "benchmarks.speed", "--threads", str(threads), *args]
     proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=WORKER_TIMEOUT_S)
     if proc.returncode != 0:
         last = (proc.stderr.strip().splitlines() or ["(no output)"])[-1]
-        raise RuntimeError(f"worker {' '.join(args)} failed: {last}")
-    return json.loads(proc.stdout.strip().splitlines()[-1])
-
-
-def _ddp_subprocess(args: list[str], procs: int) -> dict:
-    """A worker under ``torchrun --standalone --nproc_per_node procs``, one torch thread per process."""
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", str(procs),
-           "-m", "benchmarks.speed", "--threads", "1", *args]
-    proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=WORKER_TIMEOUT_S)
-    if proc.returncode != 0:
-        last = (proc.stderr.strip().splitlines() or ["(no output)"])[-1]
-        raise RuntimeError(f"worker {' '.join(args)} under torchrun failed: {last}")
+        raise RuntimeError(f"worker {' '.join(args)} ({procs} process(es)) failed: {last}")
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
@@ -432,7 +428,7 @@ def targets(res: dict) -> list[dict]:
     for t in res["training"]:
         if t["batch_size"] != DEFAULT_BATCH or "floor_s" not in t["phase1"]:
             continue
-        how = (f"{t.get('threads_per_process', res['machine']['threads'])} thread(s)" if t.get("processes", 1) == 1
+        how = (f"{t['threads_per_process']} thread(s)" if t["processes"] == 1
                else f"data-parallel, {t['processes']} processes x {t['threads_per_process']} thread")
         r = t["phase1"]["ratio_to_floor"]
         out.append({"target": f"phase-1 training (batch {DEFAULT_BATCH}, {how}) within 4x of its floor", "value": r,
@@ -483,7 +479,7 @@ def markdown(res: dict) -> str:
               "time / floor | phase 2 s/step | phase 2 scored agents/s | time / floor | peak MiB (one process) |",
               "|---|---|---|---|---|---|---|---|---|---|---|"]
     for t in res["training"]:
-        pt = f"{t.get('processes', 1)} x {t.get('threads_per_process', m['threads'])}"
+        pt = f"{t['processes']} x {t['threads_per_process']}"
         lines.append(f"| {t['data']} | {t['batch_size']} | {pt} | {t['rolled_agents_per_step']:.0f} | {t['phase1']['step_s']:.3f} | "
                      f"{t['phase1']['rolled_agents_per_s']:.0f} | {t['phase1']['ratio_to_floor']:.2f} | "
                      f"{t['phase2']['step_s']:.3f} | {t['phase2']['scored_agents_per_s']:.0f} | "
@@ -587,7 +583,7 @@ def main(argv=None) -> dict:
     if procs > 1:
         bs = DEFAULT_BATCH if DEFAULT_BATCH in b["batch_sizes"] else b["batch_sizes"][0]
         log(f"[speed] training, batch {bs}, data-parallel: {procs} processes x 1 thread (torchrun, gloo) ...")
-        training.append(_ddp_subprocess(["--worker", "training", "--arg", str(bs), *common], procs))
+        training.append(_subprocess(["--worker", "training", "--arg", str(bs), *common], 1, procs))
     log("[speed] rollout-step scaling ...")
     scaling = _subprocess(["--worker", "scaling", *common], args.threads)
     gflops_end = _subprocess(["--worker", "matmul", *common], args.threads)["gflops"]
