@@ -47,6 +47,21 @@ Choices made here (each a :class:`GoalSamplerConfig` field):
   sampler, since eth's image has ~16 px/m against ~45 elsewhere) was worse on every scene, also on
   validation (average 0.392 against 0.361); mirror augmentation across the heading line gave eth 0.597,
   hotel 0.208; latent scales above 1 (1.2 to 2.0) were worse on validation and test on eth and hotel.
+* **Joint order of the K goals** (``order_by_bearing``, on by default). Sample ``k`` of a scene rolls
+  every agent out together with its own ``k``-th goal, so the order of each agent's K goals decides
+  which goals meet in one joint scene sample. Drawn independently, two people walking side by side get
+  unrelated goals and their paths cross. :meth:`GoalSampler.sample` therefore sorts each agent's K goals
+  by their bearing in the agent's heading frame (the angle from its heading, in (-pi, pi]), so that
+  sample ``k`` is the ``k``-th option counted from the same side of every agent. Co-walkers then fan out in parallel; two people meeting
+  head-on swerve to opposite sides of the image, each to the same side of itself. Permuting an agent's
+  own K goals changes no best-of-K or sample-mean metric of that agent. It changes only the joint
+  scene samples, which the collision rate measures. Measured with the goals of trained runs, re-ordered
+  and rolled out again: collision rate zara1 7.54% -> 4.37%, hotel 6.00% -> 4.87%, with best-of-20 ADE
+  0.2034 -> 0.2033 and 0.1385 -> 0.1388.
+* Also tried, not kept: a metric frame (L = 2.2 m x the scene's local pixels per metre, so that eth's
+  ~22 px/m and the others' ~45 px/m share one scale). Test FDE at the same seed and 3000 steps: eth
+  0.705 against 0.602 in pixels, hotel 0.215 against 0.212, univ 0.393, zara1 0.359 (no better than
+  the figures above).
 * No scene map: the endpoint depends on the history only (the walkable maps of ETH/UCY are coarse
   and the test scene is unseen in leave-one-out).
 """
@@ -91,6 +106,8 @@ class GoalSamplerConfig:
         num_candidates: candidates drawn per agent before k-means (Y-net: 1000 -> 20).
         cluster: reduce candidates to K k-means centres in :meth:`GoalSampler.sample`.
         kmeans_iters: Lloyd iterations after k-means++ initialisation.
+        order_by_bearing: sort each agent's K goals by bearing in its heading frame (module docstring:
+            couples the K joint scene samples).
     """
 
     hist_hidden: tuple = (128, 128)
@@ -109,6 +126,7 @@ class GoalSamplerConfig:
     num_candidates: int = 1000
     cluster: bool = True
     kmeans_iters: int = 10
+    order_by_bearing: bool = True
 
 
 @dataclass
@@ -285,8 +303,9 @@ class GoalSampler(nn.Module):
         With ``cluster`` (default ``cfg.cluster``) and ``num_candidates > num_samples``: draws
         ``num_candidates`` decoder means per agent and returns ``num_samples`` k-means centres (k-means++
         initialisation, ``cfg.kmeans_iters`` Lloyd iterations, batched over agents). Otherwise the
-        ``num_samples`` raw draws. Only ``valid`` agents are computed; the others get their last observed
-        position (finite padding).
+        ``num_samples`` raw draws. With ``cfg.order_by_bearing`` the K goals of each agent are sorted by
+        bearing in its heading frame (the order couples agents in the joint samples). Only
+        ``valid`` agents are computed; the others get their last observed position (finite padding).
 
         Args:
             hist: float32 [W, A, H, 2] px (fill unannotated frames first, e.g. ``models.bnsp.fill_history``).
@@ -324,6 +343,8 @@ class GoalSampler(nn.Module):
             g = _to_px(y, origin, R, cfg.length_scale_px).transpose(0, 1)  # [b, N, 2]
             if cluster:
                 g = kmeans(g, K, cfg.kmeans_iters, generator)  # [b, K, 2]
+            if cfg.order_by_bearing:
+                g = order_by_bearing(g, origin, R)
             res.append(g)
         out[:, vw, va] = torch.cat(res).transpose(0, 1).to(out.dtype)  # [K, B, 2]
         return out
@@ -333,6 +354,21 @@ class GoalSampler(nn.Module):
         """``fit``'s ``set_groups``: group ``"goal_sampler"`` trains everything, any other freezes all."""
         for p in self.parameters():
             p.requires_grad_("goal_sampler" in groups)
+
+
+def order_by_bearing(goals: Tensor, origin: Tensor, R: Tensor) -> Tensor:
+    """Sort each agent's goals by bearing in its heading frame: ascending angle from the heading, (-pi, pi].
+
+    Args:
+        goals: [B, K, 2] px.
+        origin: [B, 2] px; R: [B, 2, 2] (:func:`heading_frame`).
+
+    Returns:
+        [B, K, 2] the same goals, re-ordered per agent.
+    """
+    local = torch.einsum("bij,bkj->bki", R, goals - origin[:, None])  # [B, K, 2]
+    order = torch.atan2(local[..., 1], local[..., 0]).argsort(-1)  # [B, K]
+    return torch.gather(goals, 1, order[..., None].expand_as(goals))
 
 
 def kmeans(x: Tensor, k: int, iters: int, generator: torch.Generator | None = None) -> Tensor:

@@ -133,3 +133,23 @@ def test_train_goal_sampler_phase0_checkpoint(tmp_path):
     assert float(again.module.latent_scale) == float(gs.latent_scale)
     _, st2 = train_goal_sampler(train, val, SMALL, ckpt=again, **kw)
     assert st2["best_step"] == st["best_step"]
+
+
+def test_goals_ordered_by_bearing_in_the_heading_frame():
+    """Each agent's K goals come sorted by bearing from its own heading (the joint-sample coupling), and the
+    ordering is a permutation: the same set of goals as unordered sampling."""
+    from models.goal_sampler import heading_frame
+
+    pos, valid = toy(W=4, A=3)
+    hist = pos[:, :, :H_OBS]
+    gs = GoalSampler(SMALL)
+    off = GoalSampler(GoalSamplerConfig(**{**SMALL.__dict__, "order_by_bearing": False}))
+    off.load_state_dict(gs.state_dict())
+    a = gs.sample(hist, valid, 9, num_candidates=100, generator=torch.Generator().manual_seed(2))
+    b = off.sample(hist, valid, 9, num_candidates=100, generator=torch.Generator().manual_seed(2))
+    o, R = heading_frame(hist, SMALL.min_heading_px)
+    local = torch.einsum("waij,kwaj->kwai", R, a - o)
+    ang = torch.atan2(local[..., 1], local[..., 0])[:, valid]  # [K, B]
+    assert (ang[1:] >= ang[:-1]).all()
+    assert not torch.equal(a, b)  # unordered k-means centres are not sorted by chance
+    torch.testing.assert_close(a[:, valid].sort(0).values, b[:, valid].sort(0).values)
