@@ -283,8 +283,9 @@ def markdown(res: dict) -> str:
              "with `--reuse` the column is the run's own `metrics.json` wall time, which after a `--resume` "
              "counts only the resumed part)",
              "- protocol (default): goals from our goal sampler (history only), neighbours predicted (all visible "
-             "agents rolled out jointly), checkpoints selected on the validation split only, K = 20, all samples "
-             "kept (best-of-20). Numbers recomputed from each run's `predictions.npz` by `inference.evaluate`.",
+             "agents rolled out jointly; sample k of a scene gives each agent its k-th goal, each agent's K goals "
+             "ordered by bearing in its heading frame, `GoalSamplerConfig.order_by_bearing`), checkpoints selected "
+             "on the validation split only, K = 20, all samples kept (best-of-20). Numbers recomputed from each run's `predictions.npz` by `inference.evaluate`.",
              "- cov95: fraction of true positions inside the central 95% region of a Gaussian fitted to the K "
              "samples per step (calibrated = 0.95); NLL: KDE negative log-likelihood per position (nats, per unit^2).",
              "- paper: BNSP-SFM (NSP-SFM) from Tables 3 and 2; the authors score with ground-truth neighbour futures "
