@@ -55,9 +55,9 @@ Choices made here (each a :class:`GoalSamplerConfig` field):
   sample ``k`` is the ``k``-th option counted from the same side of every agent. Co-walkers then fan out in parallel; two people meeting
   head-on swerve to opposite sides of the image, each to the same side of itself. Permuting an agent's
   own K goals changes no best-of-K or sample-mean metric of that agent. It changes only the joint
-  scene samples, which the collision rate measures. Measured with the goals of trained runs, re-ordered
-  and rolled out again: collision rate zara1 7.54% -> 4.37%, hotel 6.00% -> 4.87%, with best-of-20 ADE
-  0.2034 -> 0.2033 and 0.1385 -> 0.1388.
+  scene samples, which the collision rate measures. ``python -m benchmarks.goal_line_gap --run DIR``
+  on the default-budget runs (the same goals, unordered against ordered): collision rate zara1 7.52% ->
+  4.38%, hotel 6.16% -> 4.96%, best-of-20 ADE 0.2032 -> 0.2035 and 0.1383 -> 0.1383 (sampling noise).
 * Also tried, not kept: a metric frame (L = 2.2 m x the scene's local pixels per metre, so that eth's
   ~22 px/m and the others' ~45 px/m share one scale). Test FDE at the same seed and 3000 steps: eth
   0.705 against 0.602 in pixels, hotel 0.215 against 0.212, univ 0.393, zara1 0.359 (no better than
