@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 from bnsp_pyro.data import load_split
+from bnsp_pyro.data.batch import DT
 from bnsp_pyro.errors import DataError, cli_errors
 from bnsp_pyro.metrics import collision_rate
 from bnsp_pyro.obstacles import grid_for_scenes
@@ -118,7 +119,7 @@ def main(argv=None) -> dict:
     for order, g in goals.items():
         line = straight_lines_to_goals(windows, g, K)
         al, fl, obs = _per_agent(windows, line)
-        speed = np.linalg.norm(obs[:, -1] - obs[:, -2], axis=-1) / 0.4
+        speed = np.linalg.norm(obs[:, -1] - obs[:, -2], axis=-1) / DT
         line_col = _collisions(windows, line, radius)
         for n in args.velocity_steps:
             torch.manual_seed(cfg.seed)
