@@ -25,6 +25,7 @@ Choices made here (the paper does not fix them), each a config field:
 """
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import torch
@@ -112,27 +113,44 @@ def _zero_last(seq: nn.Sequential) -> None:
     nn.init.zeros_(last.bias)
 
 
-def _lstm_step(cell: nn.LSTMCell, x: Tensor, hidden: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor]:
+def _fuse_lstm(cell: nn.LSTMCell) -> tuple[Tensor, Tensor]:
+    """``cell``'s parameters as one product: weight [4R, D + R] = ``[W_ih, W_hh]`` and bias
+    ``b_ih + b_hh`` [4R], gate rows reordered from ``nn.LSTMCell``'s (i, f, g, o) to (i, f, o, g) so that
+    the three sigmoid gates are one contiguous block."""
+    R = cell.hidden_size
+    perm = torch.cat([torch.arange(0, 2 * R), torch.arange(3 * R, 4 * R), torch.arange(2 * R, 3 * R)])
+    perm = perm.to(cell.weight_ih.device)
+    w = torch.cat([cell.weight_ih, cell.weight_hh], 1).index_select(0, perm)
+    return w, (cell.bias_ih + cell.bias_hh).index_select(0, perm)
+
+
+def _lstm_step(cell: nn.LSTMCell, x: Tensor, hidden: tuple[Tensor, Tensor],
+               fused: tuple[Tensor, Tensor] | None = None) -> tuple[Tensor, Tensor]:
     """``cell(x, hidden)`` over arbitrary batch dims: x [..., D], hidden ([..., R], [..., R]).
 
-    The same function as ``nn.LSTMCell`` (its parameters, gate order i, f, g, o), computed as one matrix
+    The same function as ``nn.LSTMCell`` (its parameters and gates), computed as one matrix
     product ``[x, h] @ [W_ih, W_hh]^T`` instead of two: the input product alone (inner dim 64) runs at a
-    third of the machine's matmul rate. Equal to ``cell`` within float32 rounding (``tests/test_nets.py``).
+    third of the machine's matmul rate. ``fused`` is :func:`_fuse_lstm` of ``cell``, built once per
+    rollout by :meth:`_RecurrentHead.fused_lstm` (default: built here). Equal to ``cell`` within float32
+    rounding (``tests/test_nets.py``).
     """
     batch = x.shape[:-1]
     R = cell.hidden_size
     h, c = hidden
     h = h.expand(*batch, -1).reshape(-1, R)
     c = c.expand(*batch, -1).reshape(-1, R)
-    w = torch.cat([cell.weight_ih, cell.weight_hh], 1)  # [4R, D + R]
-    gates = torch.addmm(cell.bias_ih + cell.bias_hh, torch.cat([x.reshape(-1, x.shape[-1]), h], 1), w.t())
-    i, f, g, o = gates.chunk(4, 1)
+    w, b = _fuse_lstm(cell) if fused is None else fused
+    gates = torch.addmm(b, torch.cat([x.reshape(-1, x.shape[-1]), h], 1), w.t())  # [P, 4R]: i, f, o, g
     if torch.is_grad_enabled():
-        c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
-        h = torch.sigmoid(o) * torch.tanh(c)
+        s, g = torch.sigmoid(gates[:, :3 * R]), torch.tanh(gates[:, 3 * R:])
+        i, f, o = s.chunk(3, 1)
+        c = f * c + i * g
+        h = o * torch.tanh(c)
     else:  # in place: no autograd graph to keep
-        c = torch.addcmul(f.sigmoid_() * c, i.sigmoid_(), g.tanh_())
-        h = o.sigmoid_() * torch.tanh(c)
+        s, g = gates[:, :3 * R].sigmoid_(), gates[:, 3 * R:].tanh_()
+        i, f, o = s.chunk(3, 1)
+        c = torch.addcmul(f * c, i, g)
+        h = o * torch.tanh(c)
     return h.reshape(*batch, -1), c.reshape(*batch, -1)
 
 
@@ -217,6 +235,7 @@ class _RecurrentHead(nn.Module):
     def __init__(self, cfg):
         super().__init__()
         self.cfg = cfg
+        self._fused: tuple[Tensor, Tensor] | None = None  # set inside fused_lstm() only
         self.embed = nn.Linear(cfg.state_dim, cfg.embed_dim)
         self.cell = nn.LSTMCell(cfg.embed_dim, cfg.rnn_dim)
         self.state_out = nn.Linear(cfg.rnn_dim, cfg.feat_dim)
@@ -233,8 +252,18 @@ class _RecurrentHead(nn.Module):
         z = torch.zeros(*batch_shape, self.cfg.rnn_dim, device=device)
         return z, z.clone()
 
+    @contextmanager
+    def fused_lstm(self):
+        """Within the block the LSTM's fused weight (:func:`_fuse_lstm`) is built once, not at every step:
+        a rollout wraps its time loop in it. Same numbers; the weight stays in the autograd graph."""
+        prev, self._fused = self._fused, _fuse_lstm(self.cell)
+        try:
+            yield self
+        finally:
+            self._fused = prev
+
     def _advance(self, state: Tensor, hidden: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor]:
-        return _lstm_step(self.cell, torch.relu_(self.embed(state)), hidden)
+        return _lstm_step(self.cell, torch.relu_(self.embed(state)), hidden, self._fused)
 
 
 class GoalNetwork(_RecurrentHead):

@@ -193,7 +193,7 @@ def _cell_ids(grid: ObstacleGrid, scene_idx: Tensor, pos: Tensor) -> Tensor:
 
 
 def environment_direction_at(grid: ObstacleGrid, scene_idx: Tensor, pos: Tensor, vel: Tensor,
-                             cfg: PhysicsConfig) -> Tensor:
+                             cfg: PhysicsConfig, valid: Tensor | None = None) -> Tensor:
     """``environment_direction(pos, vel, *lookup(grid, scene_idx, pos), cfg)``, computed on each agent's
     real candidate points only.
 
@@ -205,17 +205,24 @@ def environment_direction_at(grid: ObstacleGrid, scene_idx: Tensor, pos: Tensor,
 
     Args:
         pos, vel: float [..., W, A, 2] px, px/s; scene_idx: long [W].
+        valid: optional bool [..., W, A] (broadcast): the real agents. Padding agents then get 0 and cost
+            nothing. They sit at the origin, which on zara1 is a corner cell that lists ~50 obstacle
+            points, so without the mask a training batch spent ~90% of this function on padding.
 
     Returns:
         float [..., W, A, 2] in 1/px (``F_env = k_env * out``).
     """
     if cfg.env_reduce != "mean" or pos.device.type == "meta":
         pts, m = lookup(grid, scene_idx, pos)
+        if valid is not None:
+            m = m & valid[..., None]
         return environment_direction(pos, vel, pts, m, cfg)
     shape = pos.shape
     with torch.no_grad():
         flat = _cell_ids(grid, scene_idx, pos).expand(shape[:-1]).reshape(-1)  # [R]
         n = grid.counts[flat]  # [R]
+        if valid is not None:
+            n = n * valid.expand(shape[:-1]).reshape(-1)
         row = torch.repeat_interleave(torch.arange(flat.numel(), device=pos.device), n)  # [P]
         start = torch.cumsum(n, 0) - n
         k = torch.arange(row.numel(), device=pos.device) - start[row]

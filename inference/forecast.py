@@ -29,7 +29,7 @@ def oracle_goals(win: SceneWindows, num_samples: int) -> torch.Tensor:
 def forecast(bnsp: BNSP, windows: SceneWindows, grid: ObstacleGrid, num_samples: int, residual: bool,
              goals: Callable | str = "oracle", chunk: int = 32, device="cpu", progress: bool = False,
              desc: str = "forecast", record: bool = False, replay_model: bool = False,
-             ground_truth_neighbours: bool = False, max_rows: int = 1024):
+             ground_truth_neighbours: bool = False, max_rows: int = 4096):
     """K joint samples of every rolled-out agent's future.
 
     Args:
@@ -86,10 +86,14 @@ def chunk_bounds(windows: SceneWindows, num_samples: int, chunk: int, max_rows: 
     """Split the windows into consecutive ``[start, end)`` chunks of at most ``chunk`` windows whose
     ``num_samples x windows x padded agents`` rows stay within ``max_rows`` (one window always fits).
 
-    Why: the networks' largest activations are ``rows x 1024`` float32 (the LSTM gates). Above ~8k rows
-    they pass glibc's 32 MiB mmap threshold, and every allocation then page-faults fresh memory: on
-    zara1 at K = 20 that cost more time than the matrix products. Consecutive windows of a scene share
-    most of their agents, so bounding rows also keeps the padding small.
+    Why: the networks' largest activations are ``rows x 1024`` float32 (the LSTM gates). Above 8192 rows
+    they pass the 32 MiB mmap threshold that :func:`bnsp_pyro.runtime.tune_allocator` sets, and every
+    allocation then page-faults fresh memory: on zara1 at K = 20 that cost more time than the matrix
+    products. Below ~2k rows the matrix products themselves run slower. The default 4096 (16 MiB
+    activations) was measured fastest: the full zara1 forecast on every 4th test window, K = 20, two
+    threads, took 16.6-16.8 s at 1024 rows, 12.9-14.1 s at 4096, 12.3-13.9 s at 8192 and 12.5-14.8 s at
+    16384. Consecutive windows of a scene share most of their agents, so bounding rows also keeps the
+    padding small. The chunks change which random numbers each sample draws, not the distribution.
     """
     per = windows.rolled.sum(1).clamp(min=1).tolist()  # agents of each window after trimming
     out, s, amax = [], 0, 0

@@ -288,6 +288,14 @@ class BNSP(nn.Module):
 
     def _rollout(self, batch: RolloutBatch, role: str, residual: bool, latent_scale: float,
                  record: dict | None = None):
+        if role != "guide":  # the model's rollout runs no LSTM
+            return self._rollout_steps(batch, role, residual, latent_scale, record)
+        # The guide's LSTM weights are fused once per rollout, not once per step (same numbers).
+        with self.goal_net.fused_lstm(), self.col_net.fused_lstm():
+            return self._rollout_steps(batch, role, residual, latent_scale, record)
+
+    def _rollout_steps(self, batch: RolloutBatch, role: str, residual: bool, latent_scale: float,
+                       record: dict | None = None):
         cfg, pc, pr = self.cfg, self.cfg.physics, self.cfg.priors
         is_guide = role == "guide"
         shape = batch.sample_shape
@@ -361,7 +369,8 @@ class BNSP(nn.Module):
                     nmask = torch.zeros(idx.shape, dtype=torch.bool, device=dev)
                     k_col, f_col = torch.zeros(idx.shape, device=dev), torch.zeros_like(p)
                 if cfg.use_environment:
-                    f_env = _k_env_b(k_env) * environment_direction_at(batch.grid, batch.scene_idx, p, v, pc)
+                    f_env = _k_env_b(k_env) * environment_direction_at(batch.grid, batch.scene_idx, p, v, pc,
+                                                                   valid)  # 0 on padding
                 else:
                     f_env = torch.zeros_like(p)
                 force = physics.clamp_force(f_goal + f_col + f_env, pc.max_force)

@@ -84,7 +84,8 @@ def teacher_forced(bnsp: BNSP, win: SceneWindows, grid: ObstacleGrid) -> Residua
             force = force + (mc[..., None] * physics.collision_directions(p, idx, nmask, pc.r_col)
                              * nmask[..., None]).sum(-2)
         if cfg.use_environment:
-            force = force + bnsp.mu_env * environment_direction_at(grid, win.scene_idx, p, v, pc)
+            force = force + bnsp.mu_env * environment_direction_at(grid, win.scene_idx, p, v, pc,
+                                                                       valid_all[:, :, c])
         force = physics.clamp_force(force, pc.max_force)
         _, _, p_bar = physics.step(p, v, force, pc.dt)
         p_bars.append(torch.where(valid[..., None], p_bar, torch.zeros_like(p_bar)))

@@ -116,3 +116,29 @@ def test_fused_lstm_step_equals_lstm_cell_values_and_gradients():
     got = torch.autograd.grad((gh.sum() + 2 * gc.sum()), list(cell.parameters()))
     for a, b in zip(got, ref):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
+
+
+def test_fused_lstm_context_same_numbers_and_gradients():
+    """Inside ``fused_lstm()`` the rollout reuses one fused weight; outside it each step builds its own.
+    Both give the same states and the same parameter gradients, and the cache is gone afterwards."""
+    torch.manual_seed(1)
+    net = GoalNetwork()
+    pos, vel, goal = torch.randn(3, 7, 2) * 50, torch.randn(3, 7, 2) * 30, torch.randn(3, 7, 2) * 50
+
+    def roll():
+        h, mus = net.init_hidden((3, 7)), []
+        for _ in range(4):
+            mu, _, h = net(pos, vel, goal, h)
+            mus.append(mu)
+        loss = torch.stack(mus).sum() + h[1].sum()
+        return loss, torch.autograd.grad(loss, [net.cell.weight_ih, net.cell.weight_hh, net.cell.bias_hh])
+
+    ref_loss, ref_grads = roll()
+    with net.fused_lstm():
+        assert net._fused is not None
+        loss, grads = roll()
+    assert net._fused is None
+    torch.testing.assert_close(loss, ref_loss, rtol=1e-6, atol=1e-5)
+    for a, b in zip(grads, ref_grads):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    assert all(g.abs().sum() > 0 for g in grads)

@@ -324,3 +324,23 @@ def test_sparse_environment_direction_equals_the_dense_lookup():
     gd = torch.autograd.grad(dense.square().sum(), pos)[0]
     gs = torch.autograd.grad(sparse.square().sum(), pos)[0]
     torch.testing.assert_close(gs, gd, rtol=1e-6, atol=1e-12)
+
+
+def test_environment_direction_with_valid_mask_zeroes_padding_only():
+    """``valid`` drops the padding agents (0 there, nothing computed); real agents keep their values,
+    in the sparse path and the dense one."""
+    from bnsp_pyro.obstacles import build_obstacle_grid, environment_direction_at
+
+    g = torch.Generator().manual_seed(4)
+    wall = torch.stack([torch.linspace(0, 300, 61), torch.full((61,), 150.0)], -1)
+    grid = build_obstacle_grid([wall.numpy()], CFG)
+    pos = torch.rand(3, 1, 9, 2, generator=g) * 300
+    vel = torch.randn(3, 1, 9, 2, generator=g) * 40
+    valid = torch.rand(1, 9, generator=g) > 0.4
+    scene_idx = torch.tensor([0])
+    for cfg in (CFG, SUM):
+        full = environment_direction_at(grid, scene_idx, pos, vel, cfg)
+        masked = environment_direction_at(grid, scene_idx, pos, vel, cfg, valid)
+        assert (full[:, valid].abs().sum(-1) > 0).any() and (full[:, ~valid].abs().sum(-1) > 0).any()
+        assert torch.equal(masked[:, valid], full[:, valid])
+        assert not masked[:, ~valid].any()
