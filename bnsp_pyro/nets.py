@@ -118,10 +118,11 @@ def _fuse_lstm(cell: nn.LSTMCell) -> tuple[Tensor, Tensor]:
     ``b_ih + b_hh`` [4R], gate rows reordered from ``nn.LSTMCell``'s (i, f, g, o) to (i, f, o, g) so that
     the three sigmoid gates are one contiguous block."""
     R = cell.hidden_size
-    perm = torch.cat([torch.arange(0, 2 * R), torch.arange(3 * R, 4 * R), torch.arange(2 * R, 3 * R)])
-    perm = perm.to(cell.weight_ih.device)
-    w = torch.cat([cell.weight_ih, cell.weight_hh], 1).index_select(0, perm)
-    return w, (cell.bias_ih + cell.bias_hh).index_select(0, perm)
+
+    def ifog(x: Tensor) -> Tensor:
+        return torch.cat([x[:2 * R], x[3 * R:], x[2 * R:3 * R]])
+
+    return ifog(torch.cat([cell.weight_ih, cell.weight_hh], 1)), ifog(cell.bias_ih + cell.bias_hh)
 
 
 def _lstm_step(cell: nn.LSTMCell, x: Tensor, hidden: tuple[Tensor, Tensor],

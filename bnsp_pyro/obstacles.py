@@ -206,8 +206,8 @@ def environment_direction_at(grid: ObstacleGrid, scene_idx: Tensor, pos: Tensor,
     Args:
         pos, vel: float [..., W, A, 2] px, px/s; scene_idx: long [W].
         valid: optional bool [..., W, A] (broadcast): the real agents. Padding agents then get 0 and cost
-            nothing. They sit at the origin, which on zara1 is a corner cell that lists ~50 obstacle
-            points, so without the mask a training batch spent ~90% of this function on padding.
+            nothing. They sit at the origin, an edge cell that on zara1 lists ~29 candidate points: in a
+            training batch of 16 windows, 14,896 of the 16,391 (agent, candidate) pairs were padding's.
 
     Returns:
         float [..., W, A, 2] in 1/px (``F_env = k_env * out``).
