@@ -81,6 +81,7 @@ from bnsp_pyro.data.batch import H_OBS, SceneWindows
 from bnsp_pyro.nets import mlp
 from models import sites as S
 
+REDUCERS = ("kmeans", "kmedians")
 GOAL_Z = "goal_z"  # per-agent latent of the goal CVAE (defined here, not in models.sites)
 _SAMPLE_CHUNK_ELEMS = 1 << 23  # candidates x agents per decoder / k-means block (bounds memory)
 
@@ -106,6 +107,10 @@ class GoalSamplerConfig:
         num_candidates: candidates drawn per agent before k-means (Y-net: 1000 -> 20).
         cluster: reduce candidates to K k-means centres in :meth:`GoalSampler.sample`.
         kmeans_iters: Lloyd iterations after k-means++ initialisation.
+        reducer: ``"kmeans"`` or ``"kmedians"`` (``kmeans_iters`` k-means iterations, then ``kmedians_iters``
+            k-medians ones: :func:`kmeans`); the initial value of the buffer ``use_kmedians``.
+        reducers: candidates for ``reducer``, selected on the validation split after training.
+        kmedians_iters: k-medians iterations of the ``"kmedians"`` reducer.
         order_by_bearing: sort each agent's K goals by bearing in its heading frame (module docstring:
             couples the K joint scene samples).
     """
@@ -126,7 +131,15 @@ class GoalSamplerConfig:
     num_candidates: int = 1000
     cluster: bool = True
     kmeans_iters: int = 10
+    reducer: str = "kmedians"
+    reducers: tuple = ("kmeans", "kmedians")
+    kmedians_iters: int = 10
     order_by_bearing: bool = True
+
+
+def _older_checkpoint(state, prefix, *args, **kwargs):
+    """Samplers saved before the k-medians reducer existed were selected with k-means: load them so."""
+    state.setdefault(prefix + "use_kmedians", torch.tensor(False))
 
 
 @dataclass
@@ -202,6 +215,15 @@ class GoalSampler(nn.Module):
         else:
             self.register_buffer("log_sigma_excess", log_s)
         self.register_buffer("latent_scale", torch.tensor(float(cfg.latent_scale)))  # set on val after training
+        if cfg.reducer not in REDUCERS:
+            raise ValueError(f"GoalSamplerConfig.reducer must be one of {REDUCERS}, got {cfg.reducer!r}")
+        self.register_buffer("use_kmedians", torch.tensor(cfg.reducer == "kmedians"))  # set on val after training
+        self._register_load_state_dict_pre_hook(_older_checkpoint)
+
+    @property
+    def reducer(self) -> str:
+        """The test-time reducer in use: ``"kmedians"`` or ``"kmeans"`` (the buffer ``use_kmedians``)."""
+        return "kmedians" if bool(self.use_kmedians) else "kmeans"
 
     # ------------------------------------------------------------------------------- networks
     @property
@@ -297,12 +319,13 @@ class GoalSampler(nn.Module):
     @torch.no_grad()
     def sample(self, hist: Tensor, valid: Tensor, num_samples: int, num_candidates: int | None = None,
                cluster: bool | None = None, generator: torch.Generator | None = None,
-               latent_scale: float | None = None) -> Tensor:
+               latent_scale: float | None = None, reducer: str | None = None) -> Tensor:
         """K goals per agent from the history alone.
 
         With ``cluster`` (default ``cfg.cluster``) and ``num_candidates > num_samples``: draws
         ``num_candidates`` decoder means per agent and returns ``num_samples`` k-means centres (k-means++
-        initialisation, ``cfg.kmeans_iters`` Lloyd iterations, batched over agents). Otherwise the
+        initialisation, ``cfg.kmeans_iters`` Lloyd iterations, then ``cfg.kmedians_iters`` k-medians ones
+        when the reducer is ``"kmedians"``; batched over agents). Otherwise the
         ``num_samples`` raw draws. With ``cfg.order_by_bearing`` the K goals of each agent are sorted by
         bearing in its heading frame (the order couples agents in the joint samples). Only
         ``valid`` agents are computed; the others get their last observed position (finite padding).
@@ -315,6 +338,7 @@ class GoalSampler(nn.Module):
             cluster: reduce with k-means (default ``cfg.cluster``).
             generator: torch.Generator for z and the k-means++ draws (same generator state -> same output).
             latent_scale: z ~ N(0, latent_scale^2 I) (default: the ``latent_scale`` buffer).
+            reducer: ``"kmeans"`` or ``"kmedians"`` (default: :attr:`reducer`, chosen on validation).
 
         Returns:
             float32 [K, W, A, 2] px.
@@ -326,6 +350,10 @@ class GoalSampler(nn.Module):
         scale = float(self.latent_scale) if latent_scale is None else latent_scale
         if not cluster or N <= K:
             cluster, N = False, K
+        reducer = self.reducer if reducer is None else reducer
+        if reducer not in REDUCERS:
+            raise ValueError(f"reducer must be one of {REDUCERS}, got {reducer!r}")
+        median_iters = cfg.kmedians_iters if reducer == "kmedians" else 0
         W, A = valid.shape
         out = hist[:, :, -1].unsqueeze(0).expand(K, W, A, 2).clone()  # [K, W, A, 2]
         vw, va = valid.nonzero(as_tuple=True)  # [B] each
@@ -342,7 +370,7 @@ class GoalSampler(nn.Module):
             y = self.decode(z, c, self.dec_c(c))  # [N, b, 2]
             g = _to_px(y, origin, R, cfg.length_scale_px).transpose(0, 1)  # [b, N, 2]
             if cluster:
-                g = kmeans(g, K, cfg.kmeans_iters, generator)  # [b, K, 2]
+                g = kmeans(g, K, cfg.kmeans_iters, generator, median_iters)  # [b, K, 2]
             if cfg.order_by_bearing:
                 g = order_by_bearing(g, origin, R)
             res.append(g)
@@ -371,35 +399,55 @@ def order_by_bearing(goals: Tensor, origin: Tensor, R: Tensor) -> Tensor:
     return torch.gather(goals, 1, order[..., None].expand_as(goals))
 
 
-def kmeans(x: Tensor, k: int, iters: int, generator: torch.Generator | None = None) -> Tensor:
-    """Batched k-means (k-means++ initialisation, then Lloyd iterations), no loop over the batch.
+def kmeans(x: Tensor, k: int, iters: int, generator: torch.Generator | None = None,
+           median_iters: int = 0, eps: float = 1e-3) -> Tensor:
+    """Batched k-means (k-means++ initialisation, then Lloyd iterations), optionally refined by k-medians;
+    no loop over the batch.
+
+    k-means places the centres to minimise the summed *squared* distance to the candidates. Best-of-K
+    endpoint FDE averages the plain distance to the nearest of the K goals, which k-medians minimises:
+    ``median_iters`` further iterations each assign every candidate to its nearest centre and move the
+    centre one Weiszfeld step towards its cluster's geometric median (weights 1 / distance; the summed
+    distance never increases).
 
     Args:
-        x: [B, N, 2] points (any last dim D works).
+        x: [B, N, D] points.
         k: clusters (k <= N).
-        iters: Lloyd iterations; an empty cluster keeps its previous centre.
+        iters: Lloyd (k-means) iterations; an empty cluster keeps its previous centre.
         generator: drives the k-means++ draws (deterministic given its state).
+        median_iters: k-medians iterations after the k-means ones (0 = plain k-means).
+        eps: distance floor of the Weiszfeld weights (units of x).
 
     Returns:
         [B, k, D] centres.
     """
     B, N, D = x.shape
-    idx = torch.randint(N, (B,), generator=generator, device=x.device)
-    centres = [x[torch.arange(B, device=x.device), idx]]  # k of [B, D]
-    d2 = (x - centres[0][:, None]).pow(2).sum(-1)  # [B, N] squared distance to the nearest centre
+    dev = x.device
+    mu = x.mean(1, keepdim=True)  # centred, so that |c|^2 - 2 x.c below keeps float32 precision
+    x = x - mu
+    rows = torch.arange(B, device=dev)
+    c = x[rows, torch.randint(N, (B,), generator=generator, device=dev)]  # [B, D]
+    centres = [c]
+    d2 = (x - c[:, None]).pow(2).sum(-1)  # [B, N] squared distance to the nearest centre
     for _ in range(1, k):  # k-means++: each next centre with probability ~ d2 (loop over k, not agents)
-        w = d2 + 1e-12  # all-equal candidates still give a valid distribution
-        idx = torch.multinomial(w, 1, generator=generator).squeeze(-1)  # [B]
-        c = x[torch.arange(B, device=x.device), idx]
+        cum = (d2 + 1e-12).cumsum(-1)  # all-equal candidates still give a valid distribution
+        u = torch.rand(B, 1, generator=generator, device=dev) * cum[:, -1:]
+        c = x[rows, torch.searchsorted(cum, u).squeeze(-1).clamp(max=N - 1)]  # inverse-CDF draw, [B, D]
         centres.append(c)
         d2 = torch.minimum(d2, (x - c[:, None]).pow(2).sum(-1))
     C = torch.stack(centres, 1)  # [B, k, D]
-    for _ in range(iters):
-        assign = torch.cdist(x, C).argmin(-1)  # [B, N]
-        count = x.new_zeros(B, k).scatter_add_(1, assign, x.new_ones(B, N))  # [B, k]
-        total = x.new_zeros(B, k, D).scatter_add_(1, assign[..., None].expand(B, N, D), x)  # [B, k, D]
-        C = torch.where(count[..., None] > 0, total / count.clamp(min=1)[..., None], C)
-    return C
+    for it in range(iters + median_iters):
+        # nearest centre: argmin_j |x - c_j|^2 = argmin_j (|c_j|^2 - 2 x.c_j), one batched product
+        assign = torch.baddbmm(C.pow(2).sum(-1)[:, None, :], x, C.transpose(1, 2), alpha=-2.0).argmin(-1)  # [B, N]
+        if it < iters:
+            w = x.new_ones(B, N)
+        else:
+            near = torch.gather(C, 1, assign[..., None].expand(B, N, D))  # [B, N, D]
+            w = 1.0 / (x - near).norm(dim=-1).clamp(min=eps)  # Weiszfeld weights
+        wsum = x.new_zeros(B, k).scatter_add_(1, assign, w)  # [B, k]
+        total = x.new_zeros(B, k, D).scatter_add_(1, assign[..., None].expand(B, N, D), x * w[..., None])
+        C = torch.where(wsum[..., None] > 0, total / wsum.clamp(min=1e-30)[..., None], C)
+    return C + mu
 
 
 # ----------------------------------------------------------------------------------- data and training
@@ -422,7 +470,7 @@ def observed_history(windows: SceneWindows) -> tuple[Tensor, Tensor]:
 @torch.no_grad()
 def endpoint_fde(sampler: GoalSampler, windows: SceneWindows, num_samples: int = 20,
                  num_candidates: int | None = None, generator: torch.Generator | None = None,
-                 latent_scale: float | None = None) -> dict:
+                 latent_scale: float | None = None, reducer: str | None = None) -> dict:
     """Best-of-K and sample-mean endpoint error of the scored agents, world units (m for ETH/UCY).
 
     Returns:
@@ -432,11 +480,20 @@ def endpoint_fde(sampler: GoalSampler, windows: SceneWindows, num_samples: int =
 
     hist, valid, _ = goal_batches(windows)
     px = sampler.sample(hist, valid, num_samples, num_candidates=num_candidates, generator=generator,
-                        latent_scale=latent_scale)  # [K, W, A, 2]
+                        latent_scale=latent_scale, reducer=reducer)  # [K, W, A, 2]
     world = model_to_world(windows, px, window_dim=1)  # [K, W, A, 2]
     gt = windows.world[:, :, -1].to(world.device)  # [W, A, 2]
     d = (world - gt).norm(dim=-1)[:, windows.scored.cpu()]  # [K, N]
     return {"fde": float(d.min(0).values.mean()), "fde_mean": float(d.mean(0).mean()), "num_agents": int(d.shape[1])}
+
+
+def validation_subset(val: SceneWindows, val_agents: int = 2000, seed: int = 0) -> SceneWindows:
+    """Phase 0's fixed validation subset: windows in a seeded random order, until they hold about
+    ``val_agents`` scored agents (the same subset for the same ``val`` and seed)."""
+    order = torch.randperm(len(val), generator=torch.Generator().manual_seed(seed))
+    cum = val.scored[order].sum(1).cumsum(0)
+    nsel = int((cum < val_agents).sum()) + 1
+    return val.index(order[:nsel].sort().values)
 
 
 def _pack_agents(hist: Tensor, valid: Tensor, goal: Tensor, per_row: int) -> GoalBatch:
@@ -457,12 +514,15 @@ def train_goal_sampler(train: SceneWindows, val: SceneWindows, cfg: GoalSamplerC
                        steps: int = 3000, batch_size: int = 512, lr: float = 1e-3, ckpt=None, seed: int = 0,
                        log: Callable = print, progress: bool = True, eval_every: int = 250, patience: int = 6,
                        val_agents: int = 2000, val_candidates: int = 200, checkpoint_every: int = 250,
-                       time_limit_s: float | None = None):
+                       time_limit_s: float | None = None, select_candidates: int | None = None):
     """Phase 0: fit the goal sampler with ``inference.fit.fit`` (PhaseSpec ``"phase0"``).
 
     Training batches are ``batch_size`` scored agents (packed 16 to a pseudo-window); validation is the
     best-of-20 endpoint FDE in world units on (a fixed subset of ``val_agents`` scored agents of) ``val``,
-    with ``val_candidates`` candidates reduced by k-means; early stopping on it.
+    with ``val_candidates`` candidates reduced by k-means; early stopping on it. Then, on the same subset,
+    ``latent_scale`` is chosen from ``cfg.latent_scales`` (k-means, ``val_candidates``) and the reducer
+    from ``cfg.reducers`` (``select_candidates`` candidates, default ``cfg.num_candidates``: the test-time
+    setting).
 
     Args:
         ckpt: an ``inference.fit.Checkpoint`` holding this sampler (resume); None -> a temporary one.
@@ -495,16 +555,11 @@ def train_goal_sampler(train: SceneWindows, val: SceneWindows, cfg: GoalSamplerC
         i = distributed.shard(perm[k * rows_per_batch:(k + 1) * rows_per_batch])
         return GoalBatch(data.hist[i], data.valid[i], data.goal[i], rows)
 
-    # A fixed validation subset: windows drawn once, until they hold about val_agents scored agents.
-    g = torch.Generator().manual_seed(seed)
-    order = torch.randperm(len(val), generator=g)
-    cum = val.scored[order].sum(1).cumsum(0)
-    nsel = int((cum < val_agents).sum()) + 1
-    val_sub = val.index(order[:nsel].sort().values)
+    val_sub = validation_subset(val, val_agents, seed)
     t_start = time.time()
 
     def validate() -> dict:
-        m = endpoint_fde(sampler, val_sub, 20, num_candidates=val_candidates,
+        m = endpoint_fde(sampler, val_sub, 20, num_candidates=val_candidates, reducer="kmeans",
                          generator=torch.Generator().manual_seed(seed))
         out = {"score": m["fde"], "val_fde20": m["fde"], "val_fde_mean": m["fde_mean"],
                "sigma_goal_px": float(sampler.sigma_goal)}
@@ -519,14 +574,23 @@ def train_goal_sampler(train: SceneWindows, val: SceneWindows, cfg: GoalSamplerC
     st = fit(sampler, spec, ckpt, sampler.train_only, log=log, progress=progress)
     sampler.train_only()
     # Sampling temperature, chosen on the validation split with the best parameters.
-    scores = {s: endpoint_fde(sampler, val_sub, 20, num_candidates=val_candidates, latent_scale=s,
+    scores = {s: endpoint_fde(sampler, val_sub, 20, num_candidates=val_candidates, latent_scale=s, reducer="kmeans",
                               generator=torch.Generator().manual_seed(seed))["fde"] for s in cfg.latent_scales}
     best = min(scores, key=scores.get)
     sampler.latent_scale.fill_(float(best))
     st["latent_scale_scores"] = scores
     log(f"[phase0] latent_scale {best} (val best-of-20 endpoint FDE by scale: "
         + ", ".join(f"{k}: {v:.4f}" for k, v in scores.items()) + ")")
-    ckpt.state["model"] = sampler.state_dict()  # the checkpoint keeps the chosen scale
+    # Then the reducer, at that scale and with the test-time number of candidates.
+    n_sel = cfg.num_candidates if select_candidates is None else select_candidates
+    red = {r: endpoint_fde(sampler, val_sub, 20, num_candidates=n_sel, reducer=r,
+                           generator=torch.Generator().manual_seed(seed))["fde"] for r in cfg.reducers}
+    chosen = min(red, key=red.get)
+    sampler.use_kmedians.fill_(chosen == "kmedians")
+    st["reducer_scores"] = red
+    log(f"[phase0] reducer {chosen} (val best-of-20 endpoint FDE, {n_sel} candidates: "
+        + ", ".join(f"{k}: {v:.4f}" for k, v in red.items()) + ")")
+    ckpt.state["model"] = sampler.state_dict()  # the checkpoint keeps the chosen scale and reducer
     from inference.fit import save_atomic
     save_atomic(ckpt.state, ckpt.path)
     if tmp is not None:
