@@ -41,6 +41,13 @@ Choices made here (each a :class:`GoalSamplerConfig` field):
   CVAE's aggregate posterior is narrower than its prior, so s < 1 usually wins); with ``cluster`` it draws ``num_candidates`` of them and reduces them
   to ``K`` k-means centres (Y-net's test-time sampling, SocialVAE's FPC), which covers the modes far
   better than ``K`` raw draws for best-of-K metrics.
+* **k-medians reducer** (``reducer``, ``reducers``): k-means places the K goals to minimise the summed
+  *squared* distance to the candidates; best-of-K FDE averages the plain distance, which k-medians
+  minimises (:func:`kmeans` with ``median_iters``: ``kmeans_iters`` k-means iterations, then
+  ``kmedians_iters`` Weiszfeld k-medians ones). :func:`train_goal_sampler` picks the reducer with the
+  smaller validation best-of-20 endpoint FDE at the test-time ``num_candidates`` (the buffer
+  ``use_kmedians``; samplers saved before it existed load as k-means). ``python -m benchmarks.goal_reducer``
+  measures both on trained runs (``benchmarks/results/goal_reducer.md``).
 * Tried and not kept (3000 steps, one thread, best-of-20 endpoint FDE in m on the leave-one-out test
   scenes, against this configuration's eth 0.592, hotel 0.198, univ 0.392, zara1 0.355, zara2 0.269):
   a speed-relative frame (L = 12 x the agent's mean observed step, sigma relative to L; a scale-invariant

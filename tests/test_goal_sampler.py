@@ -127,10 +127,15 @@ def test_train_goal_sampler_phase0_checkpoint(tmp_path):
     kw = dict(steps=6, batch_size=64, lr=1e-3, seed=0, log=lambda *a: None, progress=False, eval_every=3,
               val_agents=100, val_candidates=50)
     gs, st = train_goal_sampler(train, val, SMALL, ckpt=ckpt, **kw)
-    assert st["step"] == 6 and st["done"] and float(gs.latent_scale) in SMALL.latent_scales
+    assert st["step"] == 6 and st["done"]
+    assert min(abs(float(gs.latent_scale) - s) for s in SMALL.latent_scales) < 1e-6  # a float32 buffer
     assert (tmp_path / "ckpt.pt").exists() and not any(p.requires_grad for p in gs.parameters())
+    # The reducer is the one with the smaller validation score, and the checkpoint keeps it.
+    assert set(st["reducer_scores"]) == set(SMALL.reducers)
+    assert gs.reducer == min(st["reducer_scores"], key=st["reducer_scores"].get)
     again = Checkpoint(tmp_path / "ckpt.pt", GoalSampler(SMALL))  # resume: the phase is already done
     assert float(again.module.latent_scale) == float(gs.latent_scale)
+    assert again.module.reducer == gs.reducer
     _, st2 = train_goal_sampler(train, val, SMALL, ckpt=again, **kw)
     assert st2["best_step"] == st["best_step"]
 
@@ -153,3 +158,46 @@ def test_goals_ordered_by_bearing_in_the_heading_frame():
     assert (ang[1:] >= ang[:-1]).all()
     assert not torch.equal(a, b)  # unordered k-means centres are not sorted by chance
     torch.testing.assert_close(a[:, valid].sort(0).values, b[:, valid].sort(0).values)
+
+
+def test_kmedians_finds_the_geometric_median_and_lowers_the_summed_distance():
+    """k = 1 has known answers: k-means returns the mean, k-medians the geometric median. For k > 1 the
+    k-medians iterations never raise the summed distance to the nearest centre (what best-of-K FDE
+    averages) above k-means' own."""
+    x = torch.tensor([[[0.0, 0.0], [1.0, 0.0], [10.0, 0.0]]])  # collinear: the median is the middle point
+    torch.testing.assert_close(kmeans(x, 1, 5), torch.tensor([[[11 / 3, 0.0]]]))
+    torch.testing.assert_close(kmeans(x, 1, 5, median_iters=200), torch.tensor([[[1.0, 0.0]]]), atol=1e-2, rtol=0)
+    g = torch.Generator().manual_seed(0)
+    centres = torch.randn(8, 5, 2, generator=g) * 50
+    heavy = torch.distributions.StudentT(1.5).sample((8, 400, 2)) * 4  # long-tailed clusters
+    pts = centres[:, torch.randint(5, (400,), generator=g)] + heavy  # [8, 400, 2]
+
+    def summed(c):
+        return torch.cdist(pts, c).min(-1).values.sum(-1)  # [8]
+
+    km = kmeans(pts, 5, 10, torch.Generator().manual_seed(1))
+    kmed = kmeans(pts, 5, 10, torch.Generator().manual_seed(1), median_iters=10)
+    assert (summed(kmed) <= summed(km) + 1e-3).all() and (summed(kmed) < summed(km) - 1e-3).any()
+
+
+def test_reducer_buffer_saved_loaded_and_older_checkpoints_mean_kmeans():
+    pos, valid = toy(W=4, A=3)
+    hist = pos[:, :, :H_OBS]
+    gs = GoalSampler(SMALL)
+    assert gs.reducer == "kmedians"  # the config's initial reducer
+    gs.use_kmedians.fill_(False)
+    other = GoalSampler(SMALL)
+    other.load_state_dict(gs.state_dict())
+    assert other.reducer == "kmeans"
+    state = {k: v for k, v in gs.state_dict().items() if k != "use_kmedians"}  # saved before the reducer existed
+    old = GoalSampler(SMALL)
+    old.load_state_dict(state)
+    assert old.reducer == "kmeans"
+    gen = lambda: torch.Generator().manual_seed(4)  # noqa: E731
+    a = old.sample(hist, valid, 6, generator=gen())
+    torch.testing.assert_close(a, old.sample(hist, valid, 6, generator=gen(), reducer="kmeans"))
+    assert not torch.equal(a, old.sample(hist, valid, 6, generator=gen(), reducer="kmedians"))
+    with pytest.raises(ValueError, match="reducer"):
+        old.sample(hist, valid, 6, reducer="kmeans++")
+    with pytest.raises(ValueError, match="reducer"):
+        GoalSampler(GoalSamplerConfig(reducer="median"))
