@@ -90,3 +90,25 @@ def test_oracle_rows_must_name_requested_scenes():
     assert parse_args(["--scenes", "zara1,eth", "--oracle-rows", "eth"]).oracle_rows == ["eth"]
     with pytest.raises(DataError, match="--oracle-rows"):
         parse_args(["--scenes", "zara1", "--oracle-rows", "eth"])
+
+
+def test_goal_reducer_missing_run_exits_2_and_markdown_averages_the_selected_reducer(tmp_path):
+    from benchmarks.goal_reducer import markdown as reducer_md
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, "-m", "benchmarks.goal_reducer", "--runs", str(tmp_path), "--scenes", "eth"],
+                          capture_output=True, text=True, env=env)
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1 and "eth" in proc.stderr
+
+    def arm(ade, fde):
+        return {"bnsp_ade": ade, "bnsp_fde": fde, "line_ade": ade + 0.01, "goal_fde": fde,
+                "bnsp_collision": 0.05, "line_collision": 0.06}
+
+    res = {s: {"val_endpoint_fde": {"kmeans": 0.3, "kmedians": 0.3 + (0.01 if i % 2 else -0.01)},
+               "selected": "kmeans" if i % 2 else "kmedians",
+               "test": {"kmeans": arm(0.2, 0.4), "kmedians": arm(0.1, 0.3)}}
+           for i, s in enumerate(("eth", "hotel", "univ", "zara1", "zara2"))}
+    md = reducer_md(res, {"command": "x", "commit": "abc", "machine": "m", "wall_time_s": 60.0, "runs": "r"})
+    # k-medians chosen on eth, univ, zara2 (3 of 5): ADE (3 * 0.1 + 2 * 0.2) / 5 = 0.14, FDE 0.34.
+    assert "selected on validation: BNSP 0.1400/0.3400" in md
+    assert "k-means: BNSP 0.2000/0.4000" in md and "k-medians: BNSP 0.1000/0.3000" in md
