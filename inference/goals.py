@@ -17,7 +17,8 @@ def model_goals(sampler: GoalSampler, num_candidates: int | None = None, seed: i
 
     def fn(win, k):
         hist, rolled = observed_history(win)
-        return sampler.sample(hist, rolled, k, num_candidates=num_candidates, generator=gen)
+        dev = sampler.latent_scale.device
+        return sampler.sample(hist.to(dev), rolled.to(dev), k, num_candidates=num_candidates, generator=gen)
 
     return fn
 

@@ -144,6 +144,13 @@ class GoalSamplerConfig:
     order_by_bearing: bool = True
 
 
+def _random(fn, *args, generator: torch.Generator | None, device) -> Tensor:
+    """``fn(*args)`` (``torch.randn`` etc.) drawn on the generator's own device, then moved to ``device``:
+    a seeded CPU generator then gives the same numbers whatever device the sampler runs on (CUDA)."""
+    gdev = generator.device if generator is not None else torch.device(device)
+    return fn(*args, generator=generator, device=gdev).to(device)
+
+
 def _older_checkpoint(state, prefix, *args, **kwargs):
     """Samplers saved before the k-medians reducer existed were selected with k-means: load them so."""
     state.setdefault(prefix + "use_kmedians", torch.tensor(False))
@@ -373,7 +380,7 @@ class GoalSampler(nn.Module):
         for s in range(0, B, chunk):  # blocks of agents bound memory; each block is vectorised
             h = hist[vw[s:s + chunk], va[s:s + chunk]]  # [b, H, 2]
             c, origin, R = self.encode(h)
-            z = torch.randn(N, h.shape[0], cfg.z_dim, generator=generator, device=h.device) * scale  # [N, b, Z]
+            z = _random(torch.randn, (N, h.shape[0], cfg.z_dim), generator=generator, device=h.device) * scale  # [N, b, Z]
             y = self.decode(z, c, self.dec_c(c))  # [N, b, 2]
             g = _to_px(y, origin, R, cfg.length_scale_px).transpose(0, 1)  # [b, N, 2]
             if cluster:
@@ -433,12 +440,12 @@ def kmeans(x: Tensor, k: int, iters: int, generator: torch.Generator | None = No
     mu = x.mean(1, keepdim=True)  # centred, so that |c|^2 - 2 x.c below keeps float32 precision
     x = x - mu
     rows = torch.arange(B, device=dev)
-    c = x[rows, torch.randint(N, (B,), generator=generator, device=dev)]  # [B, D]
+    c = x[rows, _random(torch.randint, N, (B,), generator=generator, device=dev)]  # [B, D]
     centres = [c]
     d2 = (x - c[:, None]).pow(2).sum(-1)  # [B, N] squared distance to the nearest centre
     for _ in range(1, k):  # k-means++: each next centre with probability ~ d2 (loop over k, not agents)
         cum = (d2 + 1e-12).cumsum(-1)  # all-equal candidates still give a valid distribution
-        u = torch.rand(B, 1, generator=generator, device=dev) * cum[:, -1:]
+        u = _random(torch.rand, (B, 1), generator=generator, device=dev) * cum[:, -1:]
         c = x[rows, torch.searchsorted(cum, u).squeeze(-1).clamp(max=N - 1)]  # inverse-CDF draw, [B, D]
         centres.append(c)
         d2 = torch.minimum(d2, (x - c[:, None]).pow(2).sum(-1))
@@ -486,7 +493,8 @@ def endpoint_fde(sampler: GoalSampler, windows: SceneWindows, num_samples: int =
     from bnsp_pyro.predictions import model_to_world
 
     hist, valid, _ = goal_batches(windows)
-    px = sampler.sample(hist, valid, num_samples, num_candidates=num_candidates, generator=generator,
+    dev = sampler.latent_scale.device
+    px = sampler.sample(hist.to(dev), valid.to(dev), num_samples, num_candidates=num_candidates, generator=generator,
                         latent_scale=latent_scale, reducer=reducer)  # [K, W, A, 2]
     world = model_to_world(windows, px, window_dim=1)  # [K, W, A, 2]
     gt = windows.world[:, :, -1].to(world.device)  # [W, A, 2]
@@ -550,6 +558,7 @@ def train_goal_sampler(train: SceneWindows, val: SceneWindows, cfg: GoalSamplerC
     if ckpt is None:
         tmp = tempfile.TemporaryDirectory()
         ckpt = Checkpoint(Path(tmp.name) / "goal_sampler.pt", sampler)
+    dev = sampler.latent_scale.device  # batches go where the sampler is (--device cuda)
     per_row = 16
     data = _pack_agents(*goal_batches(train), per_row)
     rows = data.valid.shape[0]
@@ -560,7 +569,7 @@ def train_goal_sampler(train: SceneWindows, val: SceneWindows, cfg: GoalSamplerC
         epoch, k = divmod(step, per_epoch)
         perm = torch.randperm(rows, generator=torch.Generator().manual_seed(seed * 100003 + epoch))
         i = distributed.shard(perm[k * rows_per_batch:(k + 1) * rows_per_batch])
-        return GoalBatch(data.hist[i], data.valid[i], data.goal[i], rows)
+        return GoalBatch(data.hist[i].to(dev), data.valid[i].to(dev), data.goal[i].to(dev), rows)
 
     val_sub = validation_subset(val, val_agents, seed)
     t_start = time.time()

@@ -201,3 +201,24 @@ def test_reducer_buffer_saved_loaded_and_older_checkpoints_mean_kmeans():
         old.sample(hist, valid, 6, reducer="kmeans++")
     with pytest.raises(ValueError, match="reducer"):
         GoalSampler(GoalSamplerConfig(reducer="median"))
+
+
+def test_random_draws_use_the_generators_device_then_move():
+    """``--device cuda`` plumbing: CUDA refuses a CPU generator in ``torch.randn(..., device="cuda")``, so the
+    sampler draws on the generator's device and moves the numbers (checked here with the meta device and a
+    spy; the meta device itself accepts any generator). A seeded CPU generator gives the same numbers as
+    plain ``torch.randn``, and k-means on another device keeps its tensors there."""
+    from models.goal_sampler import _random
+
+    seen = []
+
+    def spy(*args, generator, device):
+        seen.append(torch.device(device))
+        return torch.randn(*args, generator=generator, device=device)
+
+    out = _random(spy, (3, 2), generator=torch.Generator().manual_seed(0), device="meta")
+    assert seen == [torch.device("cpu")] and out.device.type == "meta" and out.shape == (3, 2)
+    a = _random(torch.randn, (5,), generator=torch.Generator().manual_seed(1), device="cpu")
+    torch.testing.assert_close(a, torch.randn(5, generator=torch.Generator().manual_seed(1)))
+    c = kmeans(torch.randn(4, 50, 2).to("meta"), 3, 2, torch.Generator().manual_seed(0), median_iters=2)
+    assert c.device.type == "meta" and c.shape == (4, 3, 2)
