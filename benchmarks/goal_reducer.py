@@ -31,17 +31,16 @@ import torch
 
 from bnsp_pyro.data import load_split
 from bnsp_pyro.errors import DataError, cli_errors
-from bnsp_pyro.metrics import collision_rate
+from benchmarks.goal_line_gap import _collisions, _per_agent
 from bnsp_pyro.obstacles import grid_for_scenes
-from bnsp_pyro.predictions import from_windows
 
 REDUCERS = ("kmeans", "kmedians")
 
 
 def _best_of_k(windows, pred_world) -> tuple[float, float]:
-    a = from_windows(windows, pred_world, layout="KWA")
-    d = np.linalg.norm(np.asarray(a["pred"]) - np.asarray(a["gt"])[:, None], axis=-1)  # [N, K, F]
-    return float(d.mean(-1).min(1).mean()), float(d[..., -1].min(1).mean())
+    """Best-of-K ADE, FDE averaged over the scored agents."""
+    ade, fde, _ = _per_agent(windows, pred_world)
+    return float(ade.mean()), float(fde.mean())
 
 
 def scene_result(run: Path, log=print) -> dict:
@@ -64,21 +63,19 @@ def scene_result(run: Path, log=print) -> dict:
     grid = grid_for_scenes(test.scenes, cfg.model.physics)
     radius = float(test.scenes[0].collision_radius)
     K = cfg.test_samples
-    sc = test.scored
     rows = {}
     for r in REDUCERS:
         t = time.time()
         sampler.use_kmedians.fill_(r == "kmedians")
         goals = draw_goals(test, model_goals(sampler, seed=cfg.seed), K, chunk=cfg.eval_chunk)  # [K, W, A, 2] px
         t_goals = time.time() - t
-        gfde = _best_of_k(test, straight_lines_to_goals(test, goals, K))
+        line = straight_lines_to_goals(test, goals, K)
+        gfde = _best_of_k(test, line)  # the lines end at the goals: their FDE is the goals' own
         torch.manual_seed(cfg.seed)
         pred = forecast(model, test, grid, K, residual=True, goals=goals, chunk=cfg.eval_chunk)
-        line = straight_lines_to_goals(test, goals, K)
         b_ade, b_fde = _best_of_k(test, pred)
         rows[r] = {"bnsp_ade": b_ade, "bnsp_fde": b_fde, "line_ade": gfde[0], "goal_fde": gfde[1],
-                   "bnsp_collision": float(collision_rate(pred[:, :, :sc.shape[1]], sc, radius)["rate"]),
-                   "line_collision": float(collision_rate(line[:, :, :sc.shape[1]], sc, radius)["rate"]),
+                   "bnsp_collision": _collisions(test, pred, radius), "line_collision": _collisions(test, line, radius),
                    "goal_sampling_s": t_goals, "wall_s": time.time() - t}
         log(f"[{run.name}] test {r}: BNSP {b_ade:.4f}/{b_fde:.4f}, line {gfde[0]:.4f}/{gfde[1]:.4f}, "
             f"collisions {100 * rows[r]['bnsp_collision']:.2f}%, goals {t_goals:.0f} s, {rows[r]['wall_s']:.0f} s")

@@ -128,7 +128,7 @@ def test_train_goal_sampler_phase0_checkpoint(tmp_path):
               val_agents=100, val_candidates=50)
     gs, st = train_goal_sampler(train, val, SMALL, ckpt=ckpt, **kw)
     assert st["step"] == 6 and st["done"]
-    assert min(abs(float(gs.latent_scale) - s) for s in SMALL.latent_scales) < 1e-6  # a float32 buffer
+    assert (torch.tensor(SMALL.latent_scales) == gs.latent_scale).any()  # exact, in the buffer's float32
     assert (tmp_path / "ckpt.pt").exists() and not any(p.requires_grad for p in gs.parameters())
     # The reducer is the one with the smaller validation score, and the checkpoint keeps it.
     assert set(st["reducer_scores"]) == set(SMALL.reducers)
