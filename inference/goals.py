@@ -35,11 +35,12 @@ def load_goal_sampler(run: Path, cfg: GoalSamplerConfig, device="cpu") -> GoalSa
     return gs.to(device).eval()
 
 
-def goal_source(run: Path, device="cpu", seed: int = 0):
-    """The ``model`` goal source of a run directory."""
+def goal_source(run: Path, device="cpu", seed: int = 0, num_candidates: int | None = None):
+    """The ``model`` goal source of a run directory (``num_candidates``: candidates per agent before the
+    reducer; default the run's ``GoalSamplerConfig.num_candidates``)."""
     import json
 
     from inference.config import from_dict
 
     cfg = from_dict(json.loads((Path(run) / "config.json").read_text()))
-    return model_goals(load_goal_sampler(run, cfg.goal, device), seed=seed)
+    return model_goals(load_goal_sampler(run, cfg.goal, device), num_candidates=num_candidates, seed=seed)

@@ -63,6 +63,9 @@ def parse_args(argv=None):
     ap.add_argument("--split", default="test", choices=["val", "test"])
     ap.add_argument("--num-samples", type=int, default=20, help="K samples per agent (default 20)")
     ap.add_argument("--goals", default="model", choices=["model", "ynet", "oracle"])
+    ap.add_argument("--num-candidates", type=int, default=None,
+                    help="goal candidates per agent before they are reduced to K (goals model; default the run's "
+                         "GoalSamplerConfig.num_candidates, 1000): more cost more time and cover the endpoints better")
     ap.add_argument("--selection", default="best-of-k", choices=["best-of-k", "per-step-oracle"])
     ap.add_argument("--neighbours", default="predicted", choices=["predicted", "ground-truth"],
                     help="ground-truth: others follow their true future (the paper's setup; an ORACLE)")
@@ -81,6 +84,10 @@ def main(argv=None) -> dict:
     args = parse_args(argv)
     if args.num_samples < 1:
         raise DataError("--num-samples must be >= 1")
+    if args.num_candidates is not None and args.num_candidates < 1:
+        raise DataError("--num-candidates must be >= 1")
+    if args.num_candidates is not None and args.goals != "model":
+        raise DataError("--num-candidates applies to --goals model only")
     if args.device == "cuda" and not torch.cuda.is_available():
         raise DataError("--device cuda: no CUDA device is available on this machine")
     from bnsp_pyro.runtime import tune_allocator
@@ -98,7 +105,7 @@ def main(argv=None) -> dict:
     if args.goals == "model":
         from inference.goals import goal_source  # the run's goal sampler (phase 0)
 
-        goals = goal_source(run, args.device)
+        goals = goal_source(run, args.device, num_candidates=args.num_candidates)
     elif args.goals == "ynet":
         if spec != "sdd:nsp" or args.split != "test":
             raise DataError("--goals ynet exists only for --data sdd:nsp --split test (the NSP SDD test set)")
@@ -128,6 +135,8 @@ def main(argv=None) -> dict:
             "neighbours": args.neighbours, "selection": args.selection, "run_id": run.name, "data": spec,
             "split": args.split, "residual": not args.no_residual, "samples_drawn": args.num_samples,
             "collision_radius": float(windows.scenes[0].collision_radius), "seed": args.seed}
+    if args.goals == "model":
+        meta["goal_candidates"] = int(args.num_candidates or cfg.goal.num_candidates)
     arrays["pred"] = pred_np
     npz = save_predictions(out / "predictions.npz", **arrays, meta=meta)
     m = score(windows, pred) if args.selection == "best-of-k" else None

@@ -184,6 +184,29 @@ def test_user_csv_with_header_and_homography(tmp_path):
     assert len(te) == 24 - 19 and int(te.frames.min()) >= 5 * 96
 
 
+def test_windows_do_not_span_a_gap_in_user_frames(tmp_path):
+    # 60 frames at step 10 with frame 300 missing: 59 unique frames, 40 Social-GAN windows; 11 of them lie
+    # in frames 0..290 and 10 in 310..590, the other 19 would treat the 20-frame gap as one 0.4 s step.
+    frames = [f for f in range(0, 600, 10) if f != 300]
+    tr = tracks_from_arrays("gap", np.repeat(frames, 2), np.tile([1, 2], len(frames)),
+                            np.stack([np.repeat(frames, 2) / 100.0, np.tile([0.0, 1.0], len(frames))], 1))
+    info = SceneInfo("gap", Scale(40.0))
+    assert len(make_windows(tr, info)) == 40  # the protocol ETH/UCY keep
+    w = make_windows(tr, info, contiguous=True)
+    assert len(w) == 21
+    assert ((w.frames[:, -1] - w.frames[:, 0]) == 190).all()
+    # through the user-file loader (a folder with train/ val/ test/ so that no time split cuts the file)
+    for split in ("train", "val", "test"):
+        (tmp_path / split).mkdir()
+        _write(tmp_path / split, "".join(f"{f} {a} {f / 100:.2f} {a}\n" for f in frames for a in (1, 2)),
+               f"s_{split}.txt")
+    assert len(load_split(str(tmp_path), "test")) == 21
+    short = [f for f in range(0, 300, 10) if f != 150]  # 29 frames: no gap-free 20-frame stretch
+    p = _write(tmp_path, "".join(f"{f} {a} {f / 100:.2f} {a}\n" for f in short for a in (1, 2)), "short.txt")
+    with pytest.raises(DataError, match=r"do not span gaps: 1 gap\(s\) in the frame ids of short.txt"):
+        load_split(str(p), "train")
+
+
 def test_user_folder(tmp_path):
     for split in ("train", "val", "test"):
         (tmp_path / split).mkdir()

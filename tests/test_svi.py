@@ -203,6 +203,35 @@ def test_predict_oracle_and_per_step_oracle_are_labelled(cli_run, tmp_path, caps
     assert "ORACLE" in capsys.readouterr().out
 
 
+def test_predict_num_candidates_reaches_the_goal_sampler(cli_run, tmp_path, monkeypatch, capsys):
+    from models.goal_sampler import GoalSampler
+    from inference.predict import main as predict_main
+
+    _, run = cli_run
+    seen = []
+    orig = GoalSampler.sample
+
+    def spy(self, *a, num_candidates=None, **kw):
+        seen.append(num_candidates)
+        return orig(self, *a, num_candidates=num_candidates, **kw)
+
+    monkeypatch.setattr(GoalSampler, "sample", spy)
+    predict_main(["--run", str(run), "--num-samples", "3", "--num-candidates", "40", "--out", str(tmp_path / "a"),
+                  "--no-progress", "--no-posterior"])
+    assert seen and set(seen) == {40}
+    assert load_predictions(tmp_path / "a" / "predictions.npz").meta["goal_candidates"] == 40
+    seen.clear()
+    predict_main(["--run", str(run), "--num-samples", "3", "--out", str(tmp_path / "b"), "--no-progress",
+                  "--no-posterior"])
+    assert set(seen) == {None}  # the run's own GoalSamplerConfig.num_candidates
+    cfg = json.loads((run / "config.json").read_text())
+    assert load_predictions(tmp_path / "b" / "predictions.npz").meta["goal_candidates"] == cfg["goal"]["num_candidates"]
+    for bad, says in ((["--num-candidates", "0"], ">= 1"), (["--num-candidates", "50", "--goals", "oracle"], "model")):
+        with pytest.raises(SystemExit) as e:
+            predict_main(["--run", str(run), "--out", str(tmp_path / "c"), "--no-progress", *bad])
+        assert e.value.code == 2 and says in capsys.readouterr().err
+
+
 def test_predict_bad_run_dir_one_line(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "inference.predict", "--run", str(tmp_path / "nope")],
                           capture_output=True, text=True, env=ENV)

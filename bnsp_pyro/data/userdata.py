@@ -10,7 +10,9 @@ as the gcd of frame differences unless declared). Optional sidecars next to a fi
 Without a homography the model frame is ``px_per_unit * world`` (default 40 px per metre, close to the
 ETH/UCY cameras, so the paper's pixel hyperparameters keep their meaning; 1 for pixel data).
 A single file is split by time: the first 70% of its frames train, the next 10% validate, the last
-20% test.
+20% test. A window never spans a gap in the file's frames (a frame id missing between two present
+ones, at the file's frame step): the steps inside a window are 0.4 s each, so windows across a gap
+are left out (``make_windows(contiguous=True)``; ETH/UCY keep the Social-GAN rule instead).
 """
 from __future__ import annotations
 
@@ -83,17 +85,21 @@ def _time_slice(tracks: Tracks, split: str) -> Tracks:
 
 
 def _windows(files: list[Path], opts: dict, split: str | None) -> SceneWindows:
-    parts = []
+    parts, gaps = [], []
     for f in files:
         tracks = read_tracks(f, frame_step=opts.get("frame_step"), unit=opts.get("unit", "m"))
         if split is not None:
             tracks = _time_slice(tracks, split)
-        parts.append(make_windows(tracks, user_scene_info(f, opts)))
+        parts.append(make_windows(tracks, user_scene_info(f, opts), contiguous=True))
+        n_gaps = int((np.diff(np.unique(tracks.frame)) != tracks.frame_step).sum())
+        if n_gaps:
+            gaps.append(f"{n_gaps} gap(s) in the frame ids of {f.name} at its frame step {tracks.frame_step}")
     out = SceneWindows.concat(parts) if any(len(p) for p in parts) else parts[0]
     if len(out) == 0:
         where = ", ".join(str(f) for f in files)
         raise DataError(f"{where}: no 20-frame window with at least two agents present throughout"
-                        + (f" in the {split} part" if split else ""))
+                        + (f" in the {split} part" if split else "")
+                        + (f" (windows do not span gaps: {'; '.join(gaps)})" if gaps else ""))
     return out
 
 

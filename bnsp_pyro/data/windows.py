@@ -17,13 +17,18 @@ from bnsp_pyro.data.tracks import Tracks
 
 
 def make_windows(tracks: Tracks, info: SceneInfo, min_scored: int = 2, T: int = T_WIN,
-                 H: int = H_OBS) -> SceneWindows:
+                 H: int = H_OBS, contiguous: bool = False) -> SceneWindows:
     """Cut one file's tracks into padded windows.
 
     Args:
         tracks: validated tracks of one file (world units).
         info: the scene's transform, obstacles and maps.
         min_scored: keep windows where at least this many agents are present in all ``T`` frames.
+        contiguous: keep only windows whose ``T`` frames follow each other at ``tracks.frame_step``
+            (no frame missing from the file inside the window). The Social-GAN protocol (False) takes
+            ``T`` consecutive *unique* frames, so a window across a gap in the file treats the gap as one
+            0.4 s step; ETH/UCY keep that rule (its files have such gaps, and the test counts of DESIGN
+            section 3 follow it), a user's own files do not (:mod:`bnsp_pyro.data.userdata`).
 
     Returns:
         :class:`SceneWindows` with ``W`` windows (possibly 0).
@@ -43,7 +48,10 @@ def make_windows(tracks: Tracks, info: SceneInfo, min_scored: int = 2, T: int = 
     # full[s, a]: agent a present in all T frames starting at s (sliding-window sum over frames).
     csum = np.concatenate([np.zeros((1, n_agents), np.int64), np.cumsum(present, 0)])
     full = (csum[T:T + n_starts] - csum[:n_starts]) == T  # [n_starts, n_agents]
-    keep = np.flatnonzero(full.sum(1) >= min_scored)  # [W] window starts
+    ok_start = full.sum(1) >= min_scored
+    if contiguous:  # the window's last frame is exactly T - 1 steps after its first
+        ok_start &= (uniq[T - 1:] - uniq[:n_starts]) == (T - 1) * tracks.frame_step
+    keep = np.flatnonzero(ok_start)  # [W] window starts
     W = keep.size
     if W == 0:
         return _empty(info, T)
