@@ -326,3 +326,26 @@ def test_real_data_slice_train_predict_evaluate_and_recompute(real_data, tmp_pat
     row = res["files"][0]["all"]
     assert row["ade"] == pytest.approx(float(mine["ade"])) and row["fde"] == pytest.approx(float(mine["fde"]))
     assert 0 <= row["cov95"] <= 1 and np.isfinite(row["nll_kde"])
+
+
+def test_goal_candidates_benchmark(cli_run, tmp_path):
+    """``benchmarks.goal_candidates``: per count, the reducer is the validation argmin, and every test number is
+    finite; bad counts and missing runs are one-line errors."""
+    from benchmarks.goal_candidates import main as cand_main
+
+    _, run = cli_run
+    res = cand_main(["--runs", str(run.parent), "--scenes", run.name, "--candidates", "30,60", "--out", str(tmp_path)])
+    counts = res[run.name]["counts"]
+    assert set(counts) == {"30", "60"}
+    for c in counts.values():
+        assert c["reducer"] == min(c["val_endpoint_fde"], key=c["val_endpoint_fde"].get)
+        assert all(np.isfinite(c[k]) for k in ("bnsp_ade", "bnsp_fde", "line_ade", "goal_fde"))
+        assert 0 <= c["bnsp_collision"] <= 1
+    md = (tmp_path / "goal_candidates.md").read_text()
+    assert f"| {run.name} | 30 |" in md and f"| {run.name} | 60 |" in md
+    assert json.loads((tmp_path / "goal_candidates.json").read_text())["scenes"][run.name]["counts"].keys() == counts.keys()
+    for argv, says in ((["--runs", str(run.parent), "--scenes", run.name, "--candidates", "10"], "exceed"),
+                       (["--runs", str(tmp_path), "--scenes", "eth"], "eth")):
+        proc = subprocess.run([sys.executable, "-m", "benchmarks.goal_candidates", *argv], capture_output=True,
+                              text=True, env=ENV)
+        assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1 and says in proc.stderr
