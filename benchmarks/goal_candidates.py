@@ -19,18 +19,13 @@ Writes ``OUT/goal_candidates.json`` and ``OUT/goal_candidates.md`` (default OUT 
 """
 from __future__ import annotations
 
-import argparse
-import json
-import os
-import platform
-import sys
 import time
 from pathlib import Path
 
 import torch
 
 from benchmarks.goal_line_gap import _collisions
-from benchmarks.goal_reducer import REDUCERS, _best_of_k
+from benchmarks.goal_reducer import REDUCERS, _best_of_k, run_parser, run_scenes
 from bnsp_pyro.data import load_split
 from bnsp_pyro.errors import DataError, cli_errors
 from bnsp_pyro.obstacles import grid_for_scenes
@@ -95,13 +90,8 @@ def markdown(results: dict, meta: dict) -> str:
 
 
 def parse_args(argv=None):
-    ap = argparse.ArgumentParser(prog="python -m benchmarks.goal_candidates", description=__doc__.split("\n")[0])
-    ap.add_argument("--runs", required=True, help="folder of finished benchmarks.accuracy runs (DIR/<scene>)")
-    ap.add_argument("--scenes", default="eth,hotel,zara1,zara2")
+    ap = run_parser("goal_candidates", __doc__, "eth,hotel,zara1,zara2")
     ap.add_argument("--candidates", default="1000,3000", help="comma list of candidate counts (each > 20)")
-    ap.add_argument("--out", default="benchmarks/results", help="folder for goal_candidates.{json,md}")
-    ap.add_argument("--threads", type=int, default=1, help="torch threads per scene process")
-    ap.add_argument("--jobs", type=int, default=1, help="scenes evaluated in parallel processes")
     args = ap.parse_args(argv)
     try:
         args.candidates = [int(v) for v in args.candidates.split(",") if v.strip()]
@@ -115,33 +105,9 @@ def parse_args(argv=None):
 
 @cli_errors
 def main(argv=None) -> dict:
-    from benchmarks.provenance import git_commit, repo_relative
-
     args = parse_args(argv)
-    torch.set_num_threads(args.threads)
-    runs = Path(args.runs)
-    for s in args.scenes:
-        if not (runs / s / "goal_sampler.pt").exists():
-            raise DataError(f"{runs / s}: no finished run with a goal sampler (run python -m benchmarks.accuracy)")
-    t0 = time.time()
-    if args.jobs > 1:
-        from concurrent.futures import ProcessPoolExecutor
-
-        with ProcessPoolExecutor(args.jobs, initializer=torch.set_num_threads, initargs=(args.threads,)) as ex:
-            futures = {s: ex.submit(scene_result, runs / s, args.candidates) for s in args.scenes}
-            results = {s: f.result() for s, f in futures.items()}
-    else:
-        results = {s: scene_result(runs / s, args.candidates) for s in args.scenes}
-    meta = {"commit": git_commit(), "runs": repo_relative(runs), "scenes": args.scenes, "wall_time_s": time.time() - t0,
-            "command": "python -m benchmarks.goal_candidates " + " ".join(argv if argv is not None else sys.argv[1:]),
-            "machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}, "
-                       f"torch {torch.__version__}, {args.threads} thread(s)"}
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "goal_candidates.json").write_text(json.dumps({"meta": meta, "scenes": results}, indent=1))
-    (out / "goal_candidates.md").write_text(markdown(results, meta))
-    print(f"wrote {out / 'goal_candidates.json'}, {out / 'goal_candidates.md'}")
-    return results
+    return run_scenes("goal_candidates", scene_result, Path(args.runs), args.scenes, args, argv, markdown,
+                      args.candidates)
 
 
 if __name__ == "__main__":

@@ -109,27 +109,32 @@ def markdown(results: dict, meta: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def parse_args(argv=None):
-    ap = argparse.ArgumentParser(prog="python -m benchmarks.goal_reducer", description=__doc__.split("\n")[0])
+def run_parser(name: str, doc: str, scenes: str) -> argparse.ArgumentParser:
+    """The options the trained-run benchmarks share: ``--runs --scenes --out --threads --jobs``."""
+    ap = argparse.ArgumentParser(prog=f"python -m benchmarks.{name}", description=doc.split("\n")[0])
     ap.add_argument("--runs", required=True, help="folder of finished benchmarks.accuracy runs (DIR/<scene>)")
-    ap.add_argument("--scenes", default="eth,hotel,univ,zara1,zara2,sdd")
-    ap.add_argument("--out", default="benchmarks/results", help="folder for goal_reducer.{json,md}")
+    ap.add_argument("--scenes", default=scenes)
+    ap.add_argument("--out", default="benchmarks/results", help=f"folder for {name}.{{json,md}}")
     ap.add_argument("--threads", type=int, default=1, help="torch threads per scene process")
     ap.add_argument("--jobs", type=int, default=1, help="scenes evaluated in parallel processes")
+    return ap
+
+
+def parse_args(argv=None):
+    ap = run_parser("goal_reducer", __doc__, "eth,hotel,univ,zara1,zara2,sdd")
     return ap.parse_args(argv)
 
 
-@cli_errors
-def main(argv=None) -> dict:
+def run_scenes(name: str, scene_result, runs: Path, scenes: list[str], args, argv, markdown, *extra) -> dict:
+    """The shared body of the trained-run benchmarks (``goal_reducer``, ``goal_candidates``): check that every
+    run exists, call ``scene_result(runs / scene, *extra)`` per scene (``--jobs`` processes of ``--threads``
+    threads each), then write ``OUT/<name>.json`` (meta + scenes) and ``OUT/<name>.md`` (``markdown``)."""
     import os
     import platform
 
     from benchmarks.provenance import git_commit, repo_relative
 
-    args = parse_args(argv)
     torch.set_num_threads(args.threads)
-    runs = Path(args.runs)
-    scenes = [s.strip() for s in args.scenes.split(",") if s.strip()]
     for s in scenes:
         if not (runs / s / "goal_sampler.pt").exists():
             raise DataError(f"{runs / s}: no finished run with a goal sampler (run python -m benchmarks.accuracy)")
@@ -138,20 +143,27 @@ def main(argv=None) -> dict:
         from concurrent.futures import ProcessPoolExecutor
 
         with ProcessPoolExecutor(args.jobs, initializer=torch.set_num_threads, initargs=(args.threads,)) as ex:
-            futures = {s: ex.submit(scene_result, runs / s) for s in scenes}
+            futures = {s: ex.submit(scene_result, runs / s, *extra) for s in scenes}
             results = {s: f.result() for s, f in futures.items()}
     else:
-        results = {s: scene_result(runs / s) for s in scenes}
+        results = {s: scene_result(runs / s, *extra) for s in scenes}
     meta = {"commit": git_commit(), "runs": repo_relative(runs), "scenes": scenes, "wall_time_s": time.time() - t0,
-            "command": "python -m benchmarks.goal_reducer " + " ".join(argv if argv is not None else sys.argv[1:]),
+            "command": f"python -m benchmarks.{name} " + " ".join(argv if argv is not None else sys.argv[1:]),
             "machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}, "
                        f"torch {torch.__version__}, {args.threads} thread(s)"}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "goal_reducer.json").write_text(json.dumps({"meta": meta, "scenes": results}, indent=1))
-    (out / "goal_reducer.md").write_text(markdown(results, meta))
-    print(f"wrote {out / 'goal_reducer.json'}, {out / 'goal_reducer.md'}")
+    (out / f"{name}.json").write_text(json.dumps({"meta": meta, "scenes": results}, indent=1))
+    (out / f"{name}.md").write_text(markdown(results, meta))
+    print(f"wrote {out / (name + '.json')}, {out / (name + '.md')}")
     return results
+
+
+@cli_errors
+def main(argv=None) -> dict:
+    args = parse_args(argv)
+    scenes = [s.strip() for s in args.scenes.split(",") if s.strip()]
+    return run_scenes("goal_reducer", scene_result, Path(args.runs), scenes, args, argv, markdown)
 
 
 if __name__ == "__main__":
