@@ -25,10 +25,9 @@ from pathlib import Path
 import torch
 
 from benchmarks.goal_line_gap import _collisions
-from benchmarks.goal_reducer import REDUCERS, _best_of_k, run_parser, run_scenes
+from benchmarks.goal_reducer import REDUCERS, _best_of_k, run_parser, run_scenes, scoring_setup
 from bnsp_pyro.data import load_split
 from bnsp_pyro.errors import DataError, cli_errors
-from bnsp_pyro.obstacles import grid_for_scenes
 
 
 def scene_result(run: Path, counts: list[int], log=print) -> dict:
@@ -42,10 +41,7 @@ def scene_result(run: Path, counts: list[int], log=print) -> dict:
     cfg, model = load_run(run)
     sampler = load_goal_sampler(run, cfg.goal)
     val = validation_subset(load_split(cfg.data, "val"), 2000, cfg.seed)
-    test = load_split(cfg.data, "test")
-    grid = grid_for_scenes(test.scenes, cfg.model.physics)
-    radius = float(test.scenes[0].collision_radius)
-    K = cfg.test_samples
+    test, grid, radius, K = scoring_setup(cfg)
     rows = {}
     for n in counts:
         sel = {r: endpoint_fde(sampler, val, K, num_candidates=n, reducer=r,

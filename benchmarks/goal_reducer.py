@@ -43,6 +43,12 @@ def _best_of_k(windows, pred_world) -> tuple[float, float]:
     return float(ade.mean()), float(fde.mean())
 
 
+def scoring_setup(cfg):
+    """(test windows, obstacle grid, collision radius, K) of a run's config: what every trained-run benchmark scores on."""
+    test = load_split(cfg.data, "test")
+    return test, grid_for_scenes(test.scenes, cfg.model.physics), float(test.scenes[0].collision_radius), cfg.test_samples
+
+
 def scene_result(run: Path, log=print) -> dict:
     from inference.forecast import draw_goals, forecast, straight_lines_to_goals
     from inference.goals import load_goal_sampler, model_goals
@@ -59,10 +65,7 @@ def scene_result(run: Path, log=print) -> dict:
     chosen = min(sel, key=sel.get)
     log(f"[{run.name}] validation ({val.num_scored} scored agents) best-of-20 endpoint FDE: "
         + ", ".join(f"{r} {v:.4f}" for r, v in sel.items()) + f" -> {chosen}")
-    test = load_split(cfg.data, "test")
-    grid = grid_for_scenes(test.scenes, cfg.model.physics)
-    radius = float(test.scenes[0].collision_radius)
-    K = cfg.test_samples
+    test, grid, radius, K = scoring_setup(cfg)
     rows = {}
     for r in REDUCERS:
         t = time.time()
