@@ -75,6 +75,10 @@ def _build(cls, d: dict, where: str):
 
 
 def from_dict(d: dict, where: str = "config") -> TrainConfig:
+    goal = d.get("goal") if isinstance(d, dict) else None
+    if isinstance(goal, dict) and "social_neighbours" not in goal:
+        # a run saved before the goal sampler's neighbour code existed: its sampler reads the history only
+        d = {**d, "goal": {**goal, "social_neighbours": 0}}
     return _build(TrainConfig, d, where)
 
 

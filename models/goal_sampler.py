@@ -4,7 +4,8 @@
 Per window and agent, given the observed history ``h = p^{0..H-1}`` (H = 8 positions, px)::
 
     frame            o = p^{H-1},  R = rotation taking the heading of h to +x,  L = length_scale_px
-    history code     c = E_h( R (h - o) / L )                                    (translation invariant)
+    neighbours       n_j = R (p_j^{H-2..H-1} - o) / L,  j = the M agents nearest to o at frame H-1
+    history code     c = E_h( R (h - o) / L ) + W_n max_j E_n(n_j)               (translation invariant)
     goal_z           z ~ Normal(0, I_Z)                                          [W, A, 1] x Z
     goal             p^T ~ Normal(o + L R^T D(z, c), sigma_goal)                 [W, A, 1] x 2, px
     guide            z ~ Normal(E_q(R (p^T - o) / L, c))        (the prior when p^T is not given)
@@ -32,6 +33,18 @@ Choices made here (each a :class:`GoalSamplerConfig` field):
   The validation split (held-out windows of the training scenes) always prefers ``rotate=False``: the
   absolute image-frame heading carries the training scenes' layout, which does not transfer to an
   unseen scene, so validation cannot make this choice and the default follows the test-scene evidence.
+* **Neighbours** (``social_neighbours`` M = 8, on by default): the last two observed positions of the M
+  agents nearest to the agent at its last observed frame (every agent visible there, as at prediction),
+  in the agent's heading frame, each through a small MLP ``E_n``, max-pooled (order-invariant; masked
+  where fewer than M are present) and added to the history code. Endpoints of people who walk together
+  or give way depend on the others. Measured with phase 0 alone (3000 steps, seed 0, 1 thread; a scratch
+  script calling :func:`train_goal_sampler` and :func:`endpoint_fde`), best-of-20 endpoint FDE in m,
+  validation (chosen reducer, 1000 candidates) / leave-one-out test, history only -> with neighbours:
+  eth 0.307 / 0.616 -> 0.308 / 0.582, zara1 0.326 / 0.373 -> 0.312 / 0.332, hotel validation
+  0.349 -> 0.332 and test 0.205 -> 0.190, zara2 validation 0.362 -> 0.354 and test 0.268 -> 0.263
+  (hotel and zara2 "history only": the goal-line FDE and validation score of the 2026-12-17 accuracy-table
+  runs, same seed and budget). Runs saved before this option existed load as history-only
+  (``inference.config.from_dict``).
 * ``sigma_goal`` is learned (``learn_sigma``, started at ``sigma_goal_px``, floored at
   ``sigma_min_px``): the ELBO then weighs reconstruction against the KL by the actual endpoint spread
   instead of a hand-set beta.
@@ -69,8 +82,10 @@ Choices made here (each a :class:`GoalSamplerConfig` field):
   ~22 px/m and the others' ~45 px/m share one scale). Test FDE at the same seed and 3000 steps: eth
   0.705 against 0.602 in pixels, hotel 0.215 against 0.212, univ 0.393, zara1 0.359 (no better than
   the figures above).
-* No scene map: the endpoint depends on the history only (the walkable maps of ETH/UCY are coarse
-  and the test scene is unseen in leave-one-out).
+* No scene map: the endpoint depends on the histories only. The walkable maps of ETH/UCY are coarse, and
+  the test scene is unseen in leave-one-out. On eth's test split 18% of the true endpoints (and 12% of
+  the last observed positions) fall on cells the oracle map marks unwalkable, so filtering candidates by
+  the map would discard right answers.
 """
 from __future__ import annotations
 
@@ -91,6 +106,7 @@ from models import sites as S
 REDUCERS = ("kmeans", "kmedians")
 GOAL_Z = "goal_z"  # per-agent latent of the goal CVAE (defined here, not in models.sites)
 _SAMPLE_CHUNK_ELEMS = 1 << 23  # candidates x agents per decoder / k-means block (bounds memory)
+_NBR_CHUNK_WINDOWS = 256  # windows per neighbour-search block
 
 
 @dataclass(frozen=True)
@@ -120,6 +136,9 @@ class GoalSamplerConfig:
         kmedians_iters: k-medians iterations of the ``"kmedians"`` reducer.
         order_by_bearing: sort each agent's K goals by bearing in its heading frame (module docstring:
             couples the K joint scene samples).
+        social_neighbours: M, the nearest other agents (at the last observed frame) whose last two
+            observed positions enter the history code (0 = history only; module docstring).
+        nbr_hidden: per-neighbour encoder hidden layers (input 4 normalised offsets).
     """
 
     hist_hidden: tuple = (128, 128)
@@ -142,6 +161,8 @@ class GoalSamplerConfig:
     reducers: tuple = ("kmeans", "kmedians")
     kmedians_iters: int = 10
     order_by_bearing: bool = True
+    social_neighbours: int = 8
+    nbr_hidden: tuple = (64, 64)
 
 
 def _random(fn, *args, generator: torch.Generator | None, device) -> Tensor:
@@ -165,12 +186,53 @@ class GoalBatch:
         valid: bool [W, A] agents used (scored agents for training).
         goal: float32 [W, A, 2] true endpoint p^T, or None (then ``goal`` is sampled).
         num_windows: total windows of the data set (subsampling scale of the windows plate).
+        nbr: float32 [W, A, M, 2, 2] px, or None: :func:`neighbour_offsets` (with ``social_neighbours``;
+            None -> computed from ``hist`` with the ``valid`` agents as the neighbours).
+        nbr_mask: bool [W, A, M] neighbour slot in use.
     """
 
     hist: Tensor
     valid: Tensor
     goal: Tensor | None = None
     num_windows: int | None = None
+    nbr: Tensor | None = None
+    nbr_mask: Tensor | None = None
+
+
+def neighbour_offsets(hist: Tensor, present: Tensor, m: int) -> tuple[Tensor, Tensor]:
+    """The ``m`` agents of the same window nearest to each agent at the last observed frame, as
+    offsets from the agent's own last observed position (vectorised over windows and agents).
+
+    Args:
+        hist: float32 [W, A, H, 2] px, complete (gaps filled) for ``present`` agents.
+        present: bool [W, A] agents that can be neighbours (observed at the last frame).
+        m: neighbour slots M.
+
+    Returns:
+        (off float32 [W, A, M, 2, 2] px: neighbour j's positions at frames H-2 and H-1 minus agent i's
+        position at H-1 (0 in unused slots), mask bool [W, A, M]: slot holds a present agent other than i).
+    """
+    W, A = present.shape
+    if W > _NBR_CHUNK_WINDOWS:  # bound the [W, A, A] distance block
+        parts = [neighbour_offsets(hist[i:i + _NBR_CHUNK_WINDOWS], present[i:i + _NBR_CHUNK_WINDOWS], m)
+                 for i in range(0, W, _NBR_CHUNK_WINDOWS)]
+        return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
+    last = hist[:, :, -1]  # [W, A, 2]
+    d = (last[:, None, :, :] - last[:, :, None, :]).norm(dim=-1)  # [W, A(i), A(j)]
+    ok = present[:, None, :] & present[:, :, None] & ~torch.eye(A, dtype=torch.bool, device=hist.device)
+    d = d.masked_fill(~ok, float("inf"))
+    k = min(m, max(A - 1, 0))
+    off = hist.new_zeros(W, A, m, 2, 2)
+    mask = torch.zeros(W, A, m, dtype=torch.bool, device=hist.device)
+    if k == 0:
+        return off, mask
+    dist_k, idx = d.topk(k, dim=-1, largest=False)  # [W, A, k]
+    two = hist[:, :, -2:]  # [W, A, 2, 2]
+    nb = torch.gather(two[:, None].expand(W, A, A, 2, 2), 2, idx[..., None, None].expand(W, A, k, 2, 2))
+    used = torch.isfinite(dist_k)
+    off[:, :, :k] = torch.where(used[..., None, None], nb - last[:, :, None, None, :], off.new_zeros(()))
+    mask[:, :, :k] = used
+    return off, mask
 
 
 def heading_frame(hist: Tensor, min_step: float, rotate: bool = True) -> tuple[Tensor, Tensor]:
@@ -223,6 +285,10 @@ class GoalSampler(nn.Module):
         self.dec_z = nn.Linear(cfg.z_dim, h0)
         self.dec_c = nn.Linear(cfg.feat_dim, h0, bias=False)
         self.dec = mlp(tuple(cfg.dec_hidden) + (2,))
+        if cfg.social_neighbours > 0:
+            # c = E_h(h) + W_n maxpool_j E_n(R (p_j^{H-2..H-1} - o) / L): the pool is order-invariant
+            self.nbr_enc = mlp((4, *cfg.nbr_hidden))
+            self.nbr_out = nn.Linear(cfg.nbr_hidden[-1], cfg.feat_dim)
         log_s = torch.tensor(math.log(max(cfg.sigma_goal_px - cfg.sigma_min_px, 1e-3)))
         if cfg.learn_sigma:
             self.log_sigma_excess = nn.Parameter(log_s)
@@ -245,11 +311,15 @@ class GoalSampler(nn.Module):
         """Likelihood scale of ``goal``, px (0-d)."""
         return self.cfg.sigma_min_px + self.log_sigma_excess.exp()
 
-    def encode(self, hist: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def encode(self, hist: Tensor, nbr: Tensor | None = None,
+               nbr_mask: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
         """History code and frame.
 
         Args:
             hist: [..., H, 2] px.
+            nbr: [..., M, 2, 2] px neighbour offsets (:func:`neighbour_offsets`); needed with
+                ``social_neighbours``, ignored without.
+            nbr_mask: bool [..., M].
 
         Returns:
             (c [..., feat_dim], origin [..., 2] px, R [..., 2, 2]).
@@ -257,7 +327,16 @@ class GoalSampler(nn.Module):
         cfg = self.cfg
         origin, R = heading_frame(hist, cfg.min_heading_px, cfg.rotate)
         local = _to_local(hist[..., :-1, :], origin, R, cfg.length_scale_px)  # [..., H-1, 2]
-        return self.hist_enc(local.flatten(-2)), origin, R
+        c = self.hist_enc(local.flatten(-2))
+        if cfg.social_neighbours > 0:
+            if nbr is None or nbr_mask is None:
+                raise ValueError("GoalSampler.encode: social_neighbours > 0 needs the neighbour offsets")
+            loc = torch.einsum("...ij,...mtj->...mti", R, nbr) / cfg.length_scale_px  # [..., M, 2, 2]
+            e = self.nbr_enc(loc.flatten(-2))  # [..., M, n]
+            e = e.masked_fill(~nbr_mask[..., None], float("-inf")).amax(-2)  # [..., n]
+            e = torch.where(nbr_mask.any(-1, keepdim=True), e, torch.zeros_like(e))  # no neighbour -> 0
+            c = c + self.nbr_out(e)
+        return c, origin, R
 
     def decode(self, z: Tensor, c: Tensor, c_proj: Tensor | None = None) -> Tensor:
         """Normalised endpoint D(z, c): z [..., Z], c [..., feat] (broadcast) -> [..., 2]."""
@@ -272,9 +351,12 @@ class GoalSampler(nn.Module):
         return loc, torch.nn.functional.softplus(log_scale) + 1e-4
 
     # ------------------------------------------------------------------------------- Pyro
-    @staticmethod
-    def _batch(hist, valid, goal, num_windows) -> GoalBatch:
-        return hist if isinstance(hist, GoalBatch) else GoalBatch(hist, valid, goal, num_windows)
+    def _batch(self, hist, valid, goal, num_windows) -> GoalBatch:
+        b = hist if isinstance(hist, GoalBatch) else GoalBatch(hist, valid, goal, num_windows)
+        m = self.cfg.social_neighbours
+        if m > 0 and b.nbr is None:
+            b.nbr, b.nbr_mask = neighbour_offsets(b.hist, b.valid, m)
+        return b
 
     def _plates(self, b: GoalBatch):
         W, A = b.valid.shape
@@ -298,7 +380,7 @@ class GoalSampler(nn.Module):
         b = self._batch(hist, valid, goal, num_windows)
         pyro.module("goal_sampler", self)
         W, A = b.valid.shape
-        c, origin, R = self.encode(b.hist)  # [W, A, feat], [W, A, 2], [W, A, 2, 2]
+        c, origin, R = self.encode(b.hist, b.nbr, b.nbr_mask)  # [W, A, feat], [W, A, 2], [W, A, 2, 2]
         m = b.valid[..., None]  # [W, A, 1]
         zd = self.cfg.z_dim
         pw, pa = self._plates(b)
@@ -317,7 +399,7 @@ class GoalSampler(nn.Module):
         b = self._batch(hist, valid, goal, num_windows)
         pyro.module("goal_sampler", self)
         W, A = b.valid.shape
-        c, origin, R = self.encode(b.hist)
+        c, origin, R = self.encode(b.hist, b.nbr, b.nbr_mask)
         m = b.valid[..., None]
         pw, pa = self._plates(b)
         with pw, pa:
@@ -333,8 +415,10 @@ class GoalSampler(nn.Module):
     @torch.no_grad()
     def sample(self, hist: Tensor, valid: Tensor, num_samples: int, num_candidates: int | None = None,
                cluster: bool | None = None, generator: torch.Generator | None = None,
-               latent_scale: float | None = None, reducer: str | None = None) -> Tensor:
-        """K goals per agent from the history alone.
+               latent_scale: float | None = None, reducer: str | None = None,
+               present: Tensor | None = None) -> Tensor:
+        """K goals per agent from the history alone (its own, and with ``social_neighbours`` its
+        neighbours' last two observed positions).
 
         With ``cluster`` (default ``cfg.cluster``) and ``num_candidates > num_samples``: draws
         ``num_candidates`` decoder means per agent and returns ``num_samples`` k-means centres (k-means++
@@ -353,6 +437,7 @@ class GoalSampler(nn.Module):
             generator: torch.Generator for z and the k-means++ draws (same generator state -> same output).
             latent_scale: z ~ N(0, latent_scale^2 I) (default: the ``latent_scale`` buffer).
             reducer: ``"kmeans"`` or ``"kmedians"`` (default: :attr:`reducer`, chosen on validation).
+            present: bool [W, A] agents that count as neighbours (default ``valid``; complete in ``hist``).
 
         Returns:
             float32 [K, W, A, 2] px.
@@ -374,12 +459,16 @@ class GoalSampler(nn.Module):
         B = vw.numel()
         if B == 0:
             return out
+        nbr = nbr_mask = None
+        if cfg.social_neighbours > 0:
+            nbr, nbr_mask = neighbour_offsets(hist, valid if present is None else present, cfg.social_neighbours)
         width = max(cfg.dec_hidden)
         chunk = max(1, _SAMPLE_CHUNK_ELEMS // (N * max(width, 2 * K)))
         res = []
         for s in range(0, B, chunk):  # blocks of agents bound memory; each block is vectorised
-            h = hist[vw[s:s + chunk], va[s:s + chunk]]  # [b, H, 2]
-            c, origin, R = self.encode(h)
+            bw, ba = vw[s:s + chunk], va[s:s + chunk]
+            h = hist[bw, ba]  # [b, H, 2]
+            c, origin, R = self.encode(h, None if nbr is None else nbr[bw, ba], None if nbr is None else nbr_mask[bw, ba])
             z = _random(torch.randn, (N, h.shape[0], cfg.z_dim), generator=generator, device=h.device) * scale  # [N, b, Z]
             y = self.decode(z, c, self.dec_c(c))  # [N, b, 2]
             g = _to_px(y, origin, R, cfg.length_scale_px).transpose(0, 1)  # [b, N, 2]
@@ -492,10 +581,11 @@ def endpoint_fde(sampler: GoalSampler, windows: SceneWindows, num_samples: int =
     """
     from bnsp_pyro.predictions import model_to_world
 
-    hist, valid, _ = goal_batches(windows)
+    hist, rolled = observed_history(windows)  # the scored agents' histories are complete: as in training
     dev = sampler.latent_scale.device
-    px = sampler.sample(hist.to(dev), valid.to(dev), num_samples, num_candidates=num_candidates, generator=generator,
-                        latent_scale=latent_scale, reducer=reducer)  # [K, W, A, 2]
+    px = sampler.sample(hist.to(dev), windows.scored.to(dev), num_samples, num_candidates=num_candidates,
+                        generator=generator, latent_scale=latent_scale, reducer=reducer,
+                        present=rolled.to(dev))  # [K, W, A, 2]
     world = model_to_world(windows, px, window_dim=1)  # [K, W, A, 2]
     gt = windows.world[:, :, -1].to(world.device)  # [W, A, 2]
     d = (world - gt).norm(dim=-1)[:, windows.scored.cpu()]  # [K, N]
@@ -511,18 +601,22 @@ def validation_subset(val: SceneWindows, val_agents: int = 2000, seed: int = 0) 
     return val.index(order[:nsel].sort().values)
 
 
-def _pack_agents(hist: Tensor, valid: Tensor, goal: Tensor, per_row: int) -> GoalBatch:
-    """The valid agents, packed ``per_row`` to a pseudo-window (agents are independent in this model,
-    so the ELBO is unchanged and no compute goes to padding): hist [R, per_row, H, 2] etc."""
-    h, g = hist[valid], goal[valid]  # [N, H, 2], [N, 2]
-    n = h.shape[0]
+def _pack_agents(hist: Tensor, valid: Tensor, goal: Tensor, per_row: int,
+                 nbr: tuple[Tensor, Tensor] | None = None) -> GoalBatch:
+    """The valid agents, packed ``per_row`` to a pseudo-window (agents are independent given their
+    inputs, so the ELBO is unchanged and no compute goes to padding): hist [R, per_row, H, 2] etc.
+    ``nbr``: (:func:`neighbour_offsets` of the windows, its mask), packed alongside."""
+    n = int(valid.sum())
     rows = -(-n // per_row)
     pad = rows * per_row - n
+
+    def pack(x: Tensor) -> Tensor:
+        x = x[valid]
+        return torch.cat([x, x[:1].expand(pad, *x.shape[1:])]).reshape(rows, per_row, *x.shape[1:])
+
     v = torch.cat([torch.ones(n, dtype=torch.bool), torch.zeros(pad, dtype=torch.bool)])
-    h = torch.cat([h, h[:1].expand(pad, *h.shape[1:])])
-    g = torch.cat([g, g[:1].expand(pad, 2)])
-    return GoalBatch(h.reshape(rows, per_row, *h.shape[1:]), v.reshape(rows, per_row),
-                     g.reshape(rows, per_row, 2), rows)
+    return GoalBatch(pack(hist), v.reshape(rows, per_row), pack(goal), rows,
+                     None if nbr is None else pack(nbr[0]), None if nbr is None else pack(nbr[1]))
 
 
 def train_goal_sampler(train: SceneWindows, val: SceneWindows, cfg: GoalSamplerConfig = GoalSamplerConfig(),
@@ -560,7 +654,10 @@ def train_goal_sampler(train: SceneWindows, val: SceneWindows, cfg: GoalSamplerC
         ckpt = Checkpoint(Path(tmp.name) / "goal_sampler.pt", sampler)
     dev = sampler.latent_scale.device  # batches go where the sampler is (--device cuda)
     per_row = 16
-    data = _pack_agents(*goal_batches(train), per_row)
+    nbr = None
+    if cfg.social_neighbours > 0:  # neighbours: every agent observed at the last frame, as at prediction
+        nbr = neighbour_offsets(*observed_history(train), cfg.social_neighbours)
+    data = _pack_agents(*goal_batches(train), per_row, nbr)
     rows = data.valid.shape[0]
     rows_per_batch = max(1, batch_size // per_row)
     per_epoch = max(rows // rows_per_batch, 1)
@@ -569,7 +666,9 @@ def train_goal_sampler(train: SceneWindows, val: SceneWindows, cfg: GoalSamplerC
         epoch, k = divmod(step, per_epoch)
         perm = torch.randperm(rows, generator=torch.Generator().manual_seed(seed * 100003 + epoch))
         i = distributed.shard(perm[k * rows_per_batch:(k + 1) * rows_per_batch])
-        return GoalBatch(data.hist[i].to(dev), data.valid[i].to(dev), data.goal[i].to(dev), rows)
+        return GoalBatch(data.hist[i].to(dev), data.valid[i].to(dev), data.goal[i].to(dev), rows,
+                         None if data.nbr is None else data.nbr[i].to(dev),
+                         None if data.nbr is None else data.nbr_mask[i].to(dev))
 
     val_sub = validation_subset(val, val_agents, seed)
     t_start = time.time()

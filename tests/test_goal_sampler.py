@@ -222,3 +222,84 @@ def test_random_draws_use_the_generators_device_then_move():
     torch.testing.assert_close(a, torch.randn(5, generator=torch.Generator().manual_seed(1)))
     c = kmeans(torch.randn(4, 50, 2).to("meta"), 3, 2, torch.Generator().manual_seed(0), median_iters=2)
     assert c.device.type == "meta" and c.shape == (4, 3, 2)
+
+
+SOCIAL = GoalSamplerConfig(**{**SMALL.__dict__, "social_neighbours": 3, "nbr_hidden": (16,)})
+
+
+def test_neighbour_offsets_known_answer_absent_agents_and_chunks(monkeypatch):
+    """Agents on a line at x = 0, 1, 3, 10 (last frame; each moved +1 in x over the last step): agent 0's
+    nearest are 1, 2, 3 in that order; an agent that is not present is never a neighbour, nor is the agent
+    itself; unused slots are masked and zero. Blocks of windows give the same answer as one pass."""
+    import models.goal_sampler as mg
+
+    x = torch.tensor([0.0, 1.0, 3.0, 10.0])
+    hist = torch.zeros(1, 4, H_OBS, 2)
+    hist[..., 0] = x.view(1, 4, 1) + torch.arange(H_OBS).float() - (H_OBS - 1)  # ends at x at frame H-1
+    present = torch.tensor([[True, True, True, True]])
+    off, mask = mg.neighbour_offsets(hist, present, 3)
+    assert off.shape == (1, 4, 3, 2, 2) and mask.all()
+    torch.testing.assert_close(off[0, 0, :, 1, 0], torch.tensor([1.0, 3.0, 10.0]))  # at frame H-1
+    torch.testing.assert_close(off[0, 0, :, 0, 0], torch.tensor([0.0, 2.0, 9.0]))  # at frame H-2
+    torch.testing.assert_close(off[0, 3, :, 1, 0], torch.tensor([-7.0, -9.0, -10.0]))
+    present[0, 1] = False
+    off, mask = mg.neighbour_offsets(hist, present, 3)
+    assert mask[0, 0].tolist() == [True, True, False] and (off[0, 0, 2] == 0).all()
+    torch.testing.assert_close(off[0, 0, :2, 1, 0], torch.tensor([3.0, 10.0]))
+    assert not mask[0, 1].any()  # the absent agent's own slots too (it is not scored at prediction)
+    off5, mask5 = mg.neighbour_offsets(hist, present, 5)  # more slots than other agents
+    assert off5.shape == (1, 4, 5, 2, 2) and mask5.sum().item() == 3 * 2
+    pos, valid = toy(W=9, A=5)
+    full = mg.neighbour_offsets(pos[:, :, :H_OBS], valid, 3)
+    monkeypatch.setattr(mg, "_NBR_CHUNK_WINDOWS", 2)
+    blocks = mg.neighbour_offsets(pos[:, :, :H_OBS], valid, 3)
+    assert torch.equal(full[0], blocks[0]) and torch.equal(full[1], blocks[1])
+
+
+def test_social_sampler_is_rotation_equivariant_and_reads_only_present_neighbours():
+    """Rotating and shifting the whole scene rotates and shifts every agent's goals (the neighbour code is
+    taken in each agent's heading frame); permuting the agents permutes the goals; the goals depend on the
+    present neighbours and not on an absent agent's (padding) positions."""
+    torch.manual_seed(0)
+    pos, valid = toy(W=3, A=4, seed=1)
+    hist = pos[:, :, :H_OBS]
+    gs = GoalSampler(SOCIAL)
+    gen = lambda: torch.Generator().manual_seed(0)  # noqa: E731
+    a = gs.sample(hist, valid, 6, cluster=False, generator=gen())
+    th = torch.tensor(0.7)
+    Rm = torch.stack([torch.stack([th.cos(), -th.sin()]), torch.stack([th.sin(), th.cos()])])
+    shift = torch.tensor([50.0, -20.0])
+    b = gs.sample(hist @ Rm.T + shift, valid, 6, cluster=False, generator=gen())
+    torch.testing.assert_close(b[:, valid], (a @ Rm.T + shift)[:, valid], atol=1e-3, rtol=0)
+    perm = torch.tensor([2, 0, 3, 1])  # z = 0 (latent_scale 0): the decoder means, free of draw order
+    a0 = gs.sample(hist, valid, 1, cluster=False, latent_scale=0.0)
+    p0 = gs.sample(hist[:, perm], valid[:, perm], 1, cluster=False, latent_scale=0.0)
+    torch.testing.assert_close(p0, a0[:, :, perm], atol=1e-4, rtol=0)
+    w = int((valid.sum(1) >= 2).nonzero()[0])  # a window with two present agents i, j
+    i, j = valid[w].nonzero().squeeze(-1)[:2].tolist()
+    moved = hist.clone()
+    moved[w, j] += 40.0
+    c0 = gs.sample(moved, valid, 1, cluster=False, latent_scale=0.0)
+    assert (c0[0, w, i] - a0[0, w, i]).abs().max() > 1e-3  # i's goal moved with its neighbour
+    absent = (~valid).nonzero()[0].tolist()
+    ghost = hist.clone()
+    ghost[absent[0], absent[1]] = 1e4  # an absent agent's (padding) positions
+    torch.testing.assert_close(gs.sample(ghost, valid, 1, cluster=False, latent_scale=0.0)[:, valid],
+                               a0[:, valid])
+    with pytest.raises(ValueError, match="neighbour"):
+        gs.encode(hist)
+
+
+def test_social_sampler_trains_and_older_configs_mean_history_only(tmp_path):
+    from bnsp_pyro.data import load_split
+    from inference.config import from_dict, to_dict, TrainConfig
+    from models.goal_sampler import train_goal_sampler
+
+    win = load_split("synthetic", "val")
+    train, val = win.index(slice(0, 40)), win.index(slice(40, 60))
+    gs, st = train_goal_sampler(train, val, SOCIAL, steps=4, batch_size=64, seed=0, log=lambda *a: None,
+                                progress=False, eval_every=2, val_agents=100, val_candidates=50)
+    assert st["step"] == 4 and hasattr(gs, "nbr_enc")
+    d = to_dict(TrainConfig())
+    del d["goal"]["social_neighbours"]  # a run saved before the neighbour code existed
+    assert from_dict(d).goal.social_neighbours == 0
