@@ -1,10 +1,13 @@
-"""benchmarks/accuracy.py: argument errors and the markdown table (the training itself is the svi CLI,
-tested in test_svi.py; the full benchmark runs for hours)."""
+"""benchmarks/: argument errors and the markdown tables (the accuracy benchmark's training is the svi CLI,
+tested in test_svi.py; the full benchmark runs for hours), and the phase-0 goal ablation on the synthetic crowd."""
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
+
+import numpy as np
 
 from benchmarks.accuracy import PAPER, markdown
 
@@ -112,3 +115,28 @@ def test_goal_reducer_missing_run_exits_2_and_markdown_averages_the_selected_red
     # k-medians chosen on eth, univ, zara2 (3 of 5): ADE (3 * 0.1 + 2 * 0.2) / 5 = 0.14, FDE 0.34.
     assert "selected on validation: BNSP 0.1400/0.3400" in md
     assert "k-means: BNSP 0.2000/0.4000" in md and "k-medians: BNSP 0.1000/0.3000" in md
+
+
+def test_goal_ablation_trains_each_variant_and_scores_validation_and_test(tmp_path):
+    """``benchmarks.goal_ablation`` on the synthetic crowd: one row per scene and variant, the history-only
+    variant has no neighbour code, the validation score is the chosen reducer's, the test covers every scored
+    agent; the markdown holds both variants; bad names are one-line errors (exit 2)."""
+    from bnsp_pyro.data import load_split
+    from benchmarks.goal_ablation import main as ablation_main
+
+    rows = ablation_main(["--scenes", "synthetic", "--variants", "history,neighbours", "--steps", "4",
+                          "--out", str(tmp_path)])
+    assert [r["variant"] for r in rows] == ["history", "neighbours"]
+    assert rows[0]["overrides"] == {"social_neighbours": 0} and rows[1]["overrides"] == {}
+    n = load_split("synthetic", "test").num_scored
+    for r in rows:
+        assert r["test_agents"] == n and np.isfinite(r["val_fde20"]) and np.isfinite(r["test_fde20"])
+        assert r["test_fde20"] <= r["test_fde_mean"] and r["reducer"] in ("kmeans", "kmedians")
+    md = (tmp_path / "goal_ablation.md").read_text()
+    assert "| synthetic | " in md and "history: val / test" in md and "neighbours: val / test" in md
+    assert json.loads((tmp_path / "goal_ablation.json").read_text())["rows"][1]["variant"] == "neighbours"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    for argv, says in ((["--variants", "nope"], "nope"), (["--scenes", "mars"], "mars")):
+        proc = subprocess.run([sys.executable, "-m", "benchmarks.goal_ablation", *argv, "--out", str(tmp_path)],
+                              capture_output=True, text=True, env=env)
+        assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1 and says in proc.stderr
