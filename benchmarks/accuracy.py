@@ -5,7 +5,7 @@
 
 Per experiment it trains ``python -m inference.svi`` (phase 0 goal sampler, phases 1-2, selection on the
 validation split only) into ``--runs/<scene>`` and scores the test split under the **default protocol**:
-goals from our own goal sampler (history only), neighbours predicted (every visible agent rolled out
+goals from our own goal sampler (observed positions only), neighbours predicted (every visible agent rolled out
 jointly, never their true future), all K = 20 samples kept (best-of-20). Beside it: the same goals
 joined by straight lines ("goal line", the baseline the physics must beat: the identical 20 goals of
 every agent, redrawn with the run's seed and chunking), constant velocity, sampled
@@ -282,7 +282,8 @@ def markdown(res: dict) -> str:
              "one torch thread each, experiments run concurrently (`--jobs`) and beside other work on the same cores, so they are not clean timings; "
              "with `--reuse` the column is the run's own `metrics.json` wall time, which after a `--resume` "
              "counts only the resumed part)",
-             "- protocol (default): goals from our goal sampler (history only), neighbours predicted (all visible "
+             "- protocol (default): goals from our goal sampler (observed positions only: each agent's history and "
+             "its nearest neighbours' last two observed positions, `GoalSamplerConfig.social_neighbours`), neighbours predicted (all visible "
              "agents rolled out jointly; sample k of a scene gives each agent its k-th goal, each agent's K goals "
              "ordered by bearing in its heading frame, `GoalSamplerConfig.order_by_bearing`), checkpoints selected "
              "on the validation split only, K = 20, all samples kept (best-of-20). Numbers recomputed from each run's `predictions.npz` by `inference.evaluate`.",

@@ -10,11 +10,14 @@ same evaluation schedule), then scores it:
 * **validation** (what selection may use): best-of-20 endpoint FDE of the chosen latent scale and reducer
   at the test-time number of candidates, on phase 0's fixed validation subset (about 2000 scored agents);
 * **test**: best-of-20 and sample-mean endpoint FDE on every scored agent of the test split (the goals
-  alone, no rollout; a straight line to these goals has exactly this FDE).
+  alone, no rollout; a straight line to these goals has exactly this FDE), and the best-of-20 FDE by
+  crowding: the number of other agents within 10 collision radii (2 m; 75 px on SDD) at the last observed
+  frame (:data:`CROWD_BINS`), where the neighbour code matters most.
 
 Variants (:data:`VARIANTS`, each a set of ``GoalSamplerConfig`` fields over the shipped defaults):
 ``history`` (the endpoint from the agent's own history only), ``neighbours`` (the default: the history
-code also reads the 8 nearest agents' last two observed positions), ``neighbours16`` (16 of them).
+code also reads the 8 nearest agents' last two observed positions), ``neighbours4`` and ``neighbours16``
+(4 or 16 of them).
 Every process uses one torch thread. Writes ``OUT/goal_ablation.json`` and ``OUT/goal_ablation.md``
 (default OUT ``benchmarks/results``).
 """
@@ -34,10 +37,32 @@ import torch
 
 from bnsp_pyro.errors import DataError, cli_errors
 
-VARIANTS = {"history": {"social_neighbours": 0}, "neighbours": {}, "neighbours16": {"social_neighbours": 16}}
+VARIANTS = {"history": {"social_neighbours": 0}, "neighbours": {}, "neighbours4": {"social_neighbours": 4},
+            "neighbours16": {"social_neighbours": 16}}
 SPECS = {"eth": "eth_ucy:eth", "hotel": "eth_ucy:hotel", "univ": "eth_ucy:univ", "zara1": "eth_ucy:zara1",
          "zara2": "eth_ucy:zara2", "sdd": "sdd", "synthetic": "synthetic"}
 ETH_UCY = ("eth", "hotel", "univ", "zara1", "zara2")
+CROWD_BINS = ((0, 0), (1, 2), (3, 5), (6, None))  # other agents within 10 collision radii, inclusive bounds
+
+
+def crowding(windows) -> torch.Tensor:
+    """int64 [N]: per scored agent, the other agents visible at the last observed frame within 10 collision
+    radii (world units), vectorised over windows and agents."""
+    from bnsp_pyro.data.batch import H_OBS
+
+    p = windows.world[:, :, H_OBS - 1]  # [W, A, 2]
+    near = (p[:, :, None] - p[:, None]).norm(dim=-1) < 10 * windows.scenes[0].collision_radius  # [W, A, A]
+    near &= windows.rolled[:, None, :] & ~torch.eye(windows.num_agents, dtype=torch.bool)
+    return near.sum(-1)[windows.scored]
+
+
+def by_crowding(fde: torch.Tensor, crowd: torch.Tensor) -> list[dict]:
+    """Best-of-20 endpoint FDE per :data:`CROWD_BINS` bin (``agents`` 0 and ``fde`` None for an empty bin)."""
+    out = []
+    for lo, hi in CROWD_BINS:
+        sel = (crowd >= lo) & (crowd <= (hi if hi is not None else crowd.max()))
+        out.append({"others": [lo, hi], "agents": int(sel.sum()), "fde20": float(fde[sel].mean()) if sel.any() else None})
+    return out
 
 
 def parse_args(argv=None):
@@ -68,11 +93,12 @@ def one(scene: str, variant: str, steps: int, seed: int) -> dict:
                                      seed=seed, log=logs.append, progress=False, eval_every=max(steps // 6, 1),
                                      checkpoint_every=max(steps // 6, 1))
     train_s = time.time() - t0
-    m = endpoint_fde(sampler, test, 20, generator=torch.Generator().manual_seed(seed))
+    m = endpoint_fde(sampler, test, 20, generator=torch.Generator().manual_seed(seed), per_agent=True)
     res = {"scene": scene, "variant": variant, "overrides": VARIANTS[variant], "steps": steps,
            "best_step": int(st["best_step"]), "train_s": train_s, "latent_scale": float(sampler.latent_scale),
            "reducer": sampler.reducer, "val_fde20": float(st["reducer_scores"][sampler.reducer]),
            "test_fde20": m["fde"], "test_fde_mean": m["fde_mean"], "test_agents": m["num_agents"],
+           "by_crowding": by_crowding(m["fde_per_agent"], crowding(test)),
            "units": test.scenes[0].unit, "wall_s": time.time() - t0}
     print(f"[{scene} / {variant}] val {res['val_fde20']:.4f}, test {res['test_fde20']:.4f} "
           f"(mean {res['test_fde_mean']:.3f}) {res['units']}, {res['wall_s']:.0f} s", flush=True)
@@ -100,6 +126,16 @@ def markdown(rows: list[dict], meta: dict) -> str:
         lines.append("| ETH/UCY average | " + " | ".join(
             f"{np.mean([get[s, v]['val_fde20'] for s in eu]):.4f} / {np.mean([get[s, v]['test_fde20'] for s in eu]):.4f}"
             for v in variants) + " |")
+    bins = [f"{lo}" if lo == hi else (f"{lo}-{hi}" if hi is not None else f"{lo}+") for lo, hi in CROWD_BINS]
+    lines += ["", "Test best-of-20 endpoint FDE by crowding (other agents within 10 collision radii at the last "
+              "observed frame; agents in brackets):", "",
+              "| scene | variant | " + " | ".join(f"{b} others" for b in bins) + " |", "|---|---|" + "---|" * len(bins)]
+    for s in scenes:
+        for v in variants:
+            if (s, v) in get:
+                lines.append(f"| {s} | {v} | " + " | ".join(
+                    "" if c["fde20"] is None else f"{c['fde20']:.4f} ({c['agents']})" for c in get[s, v]["by_crowding"])
+                    + " |")
     return "\n".join(lines) + "\n"
 
 

@@ -573,11 +573,12 @@ def observed_history(windows: SceneWindows) -> tuple[Tensor, Tensor]:
 @torch.no_grad()
 def endpoint_fde(sampler: GoalSampler, windows: SceneWindows, num_samples: int = 20,
                  num_candidates: int | None = None, generator: torch.Generator | None = None,
-                 latent_scale: float | None = None, reducer: str | None = None) -> dict:
+                 latent_scale: float | None = None, reducer: str | None = None, per_agent: bool = False) -> dict:
     """Best-of-K and sample-mean endpoint error of the scored agents, world units (m for ETH/UCY).
 
     Returns:
-        dict ``fde`` (mean over agents of min over K), ``fde_mean`` (mean over K), ``num_agents``.
+        dict ``fde`` (mean over agents of min over K), ``fde_mean`` (mean over K), ``num_agents``; with
+        ``per_agent`` also ``fde_per_agent`` (float32 [N], the scored agents in ``windows.scored`` order).
     """
     from bnsp_pyro.predictions import model_to_world
 
@@ -589,7 +590,10 @@ def endpoint_fde(sampler: GoalSampler, windows: SceneWindows, num_samples: int =
     world = model_to_world(windows, px, window_dim=1)  # [K, W, A, 2]
     gt = windows.world[:, :, -1].to(world.device)  # [W, A, 2]
     d = (world - gt).norm(dim=-1)[:, windows.scored.cpu()]  # [K, N]
-    return {"fde": float(d.min(0).values.mean()), "fde_mean": float(d.mean(0).mean()), "num_agents": int(d.shape[1])}
+    out = {"fde": float(d.min(0).values.mean()), "fde_mean": float(d.mean(0).mean()), "num_agents": int(d.shape[1])}
+    if per_agent:
+        out["fde_per_agent"] = d.min(0).values
+    return out
 
 
 def validation_subset(val: SceneWindows, val_agents: int = 2000, seed: int = 0) -> SceneWindows:

@@ -8,6 +8,7 @@ import subprocess
 import sys
 
 import numpy as np
+import torch
 
 from benchmarks.accuracy import PAPER, markdown
 
@@ -117,6 +118,24 @@ def test_goal_reducer_missing_run_exits_2_and_markdown_averages_the_selected_red
     assert "k-means: BNSP 0.2000/0.4000" in md and "k-medians: BNSP 0.1000/0.3000" in md
 
 
+def test_crowding_counts_other_visible_agents_within_ten_collision_radii():
+    """Known answer: at the last observed frame agents 0-2 lie within 2 m (10 x 0.2 m) of each other, agent 3
+    is 5 m away, agent 4 is within 2 m of agent 0 but not visible (not rolled out); only scored agents are
+    counted, and an agent never counts itself."""
+    from types import SimpleNamespace
+
+    from bnsp_pyro.data.batch import H_OBS, T_WIN
+    from benchmarks.goal_ablation import crowding
+
+    world = torch.zeros(1, 5, T_WIN, 2)
+    world[0, :, H_OBS - 1] = torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.0, 1.5], [5.0, 0.0], [0.5, 0.5]])
+    rolled = torch.tensor([[True, True, True, True, False]])
+    scored = torch.tensor([[True, False, True, True, False]])
+    win = SimpleNamespace(world=world, rolled=rolled, scored=scored, num_agents=5,
+                          scenes=(SimpleNamespace(collision_radius=0.2),))
+    assert crowding(win).tolist() == [2, 2, 0]  # agents 0, 2, 3
+
+
 def test_goal_ablation_trains_each_variant_and_scores_validation_and_test(tmp_path):
     """``benchmarks.goal_ablation`` on the synthetic crowd: one row per scene and variant, the history-only
     variant has no neighbour code, the validation score is the chosen reducer's, the test covers every scored
@@ -132,8 +151,12 @@ def test_goal_ablation_trains_each_variant_and_scores_validation_and_test(tmp_pa
     for r in rows:
         assert r["test_agents"] == n and np.isfinite(r["val_fde20"]) and np.isfinite(r["test_fde20"])
         assert r["test_fde20"] <= r["test_fde_mean"] and r["reducer"] in ("kmeans", "kmedians")
+        assert sum(c["agents"] for c in r["by_crowding"]) == n  # the crowding bins partition the scored agents
+        got = [c for c in r["by_crowding"] if c["agents"]]
+        assert abs(sum(c["agents"] * c["fde20"] for c in got) / n - r["test_fde20"]) < 1e-4
     md = (tmp_path / "goal_ablation.md").read_text()
     assert "| synthetic | " in md and "history: val / test" in md and "neighbours: val / test" in md
+    assert "| synthetic | neighbours | " in md
     assert json.loads((tmp_path / "goal_ablation.json").read_text())["rows"][1]["variant"] == "neighbours"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     for argv, says in ((["--variants", "nope"], "nope"), (["--scenes", "mars"], "mars")):
