@@ -37,13 +37,14 @@ Choices made here (each a :class:`GoalSamplerConfig` field):
   agents nearest to the agent at its last observed frame (every agent visible there, as at prediction),
   in the agent's heading frame, each through a small MLP ``E_n``, max-pooled (order-invariant; masked
   where fewer than M are present) and added to the history code. Endpoints of people who walk together
-  or give way depend on the others. Measured with phase 0 alone (3000 steps, seed 0, 1 thread; a scratch
-  script calling :func:`train_goal_sampler` and :func:`endpoint_fde`), best-of-20 endpoint FDE in m,
-  validation (chosen reducer, 1000 candidates) / leave-one-out test, history only -> with neighbours:
-  eth 0.307 / 0.616 -> 0.308 / 0.582, zara1 0.326 / 0.373 -> 0.312 / 0.332, hotel validation
-  0.349 -> 0.332 and test 0.205 -> 0.190, zara2 validation 0.362 -> 0.354 and test 0.268 -> 0.263
-  (hotel and zara2 "history only": the goal-line FDE and validation score of the 2026-12-17 accuracy-table
-  runs, same seed and budget). Runs saved before this option existed load as history-only
+  or give way depend on the others. ``python -m benchmarks.goal_ablation --scenes univ,eth,hotel,zara1,zara2
+  --variants history,neighbours --jobs 2`` (phase 0 alone, 3000 steps, seed 0;
+  ``benchmarks/results/goal_ablation.md``), best-of-20 endpoint FDE in m, validation (chosen reducer, 1000
+  candidates) / leave-one-out test, history only -> with neighbours: eth 0.307 / 0.616 -> 0.308 / 0.582,
+  hotel 0.351 / 0.200 -> 0.332 / 0.190, univ 0.291 / 0.403 -> 0.273 / 0.399, zara1 0.326 / 0.373 ->
+  0.312 / 0.332, zara2 0.366 / 0.266 -> 0.354 / 0.263; average 0.328 / 0.372 -> 0.316 / 0.353. The gain
+  is in sparse and medium crowds; in univ's densest windows (6+ others within 2 m) it is a tie. Runs saved
+  before this option existed load as history-only
   (``inference.config.from_dict``).
 * ``sigma_goal`` is learned (``learn_sigma``, started at ``sigma_goal_px``, floored at
   ``sigma_min_px``): the ELBO then weighs reconstruction against the KL by the actual endpoint spread
