@@ -42,9 +42,9 @@ Choices made here (each a :class:`GoalSamplerConfig` field):
   ``benchmarks/results/goal_ablation.md``), best-of-20 endpoint FDE in m, validation (chosen reducer, 1000
   candidates) / leave-one-out test, history only -> with neighbours: eth 0.307 / 0.616 -> 0.308 / 0.582,
   hotel 0.351 / 0.200 -> 0.332 / 0.190, univ 0.291 / 0.403 -> 0.273 / 0.399, zara1 0.326 / 0.373 ->
-  0.312 / 0.332, zara2 0.366 / 0.266 -> 0.354 / 0.263; average 0.328 / 0.372 -> 0.316 / 0.353. The gain
-  is in sparse and medium crowds; in univ's densest windows (6+ others within 2 m) it is a tie. Runs saved
-  before this option existed load as history-only
+  0.312 / 0.332, zara2 0.366 / 0.266 -> 0.354 / 0.263; average 0.328 / 0.372 -> 0.316 / 0.353. By
+  crowding, test FDE improves on every scene for agents with 1-5 others within 2 m; with none or with 6+
+  it is mixed (univ 6+: 0.360 -> 0.362). Runs saved before this option existed load as history-only
   (``inference.config.from_dict``).
 * ``sigma_goal`` is learned (``learn_sigma``, started at ``sigma_goal_px``, floored at
   ``sigma_min_px``): the ELBO then weighs reconstruction against the KL by the actual endpoint spread
