@@ -43,8 +43,9 @@ Choices made here (each a :class:`GoalSamplerConfig` field):
   candidates) / leave-one-out test, history only -> with neighbours: eth 0.307 / 0.616 -> 0.308 / 0.582,
   hotel 0.351 / 0.200 -> 0.332 / 0.190, univ 0.291 / 0.403 -> 0.273 / 0.399, zara1 0.326 / 0.373 ->
   0.312 / 0.332, zara2 0.366 / 0.266 -> 0.354 / 0.263; average 0.328 / 0.372 -> 0.316 / 0.353. By
-  crowding, test FDE improves on every scene for agents with 1-5 others within 2 m; with none or with 6+
-  it is mixed (univ 6+: 0.360 -> 0.362). Runs saved before this option existed load as history-only
+  crowding (other agents within 2 m at the last observed frame), test FDE improves on every scene at 1-2
+  others, on four of five at 3-5 (zara2 0.210 -> 0.211), and is mixed with none or 6+ (univ 6+: 0.360 ->
+  0.362). Runs saved before this option existed load as history-only
   (``inference.config.from_dict``).
 * ``sigma_goal`` is learned (``learn_sigma``, started at ``sigma_goal_px``, floored at
   ``sigma_min_px``): the ELBO then weighs reconstruction against the KL by the actual endpoint spread
