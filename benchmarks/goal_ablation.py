@@ -88,9 +88,8 @@ def one(scene: str, variant: str, steps: int, seed: int) -> dict:
     train, val, test = (load_split(spec, s) for s in ("train", "val", "test"))
     cfg = dataclasses.replace(GoalSamplerConfig(), **VARIANTS[variant])
     t0 = time.time()
-    logs = []
     sampler, st = train_goal_sampler(train, val, cfg, steps=steps, batch_size=tc.phase0_batch_size, lr=tc.lr_phase0,
-                                     seed=seed, log=logs.append, progress=False, eval_every=max(steps // 6, 1),
+                                     seed=seed, log=lambda *a: None, progress=False, eval_every=max(steps // 6, 1),
                                      checkpoint_every=max(steps // 6, 1))
     train_s = time.time() - t0
     m = endpoint_fde(sampler, test, 20, generator=torch.Generator().manual_seed(seed), per_agent=True)

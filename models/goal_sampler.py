@@ -93,7 +93,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable
 
 import pyro
@@ -356,8 +356,8 @@ class GoalSampler(nn.Module):
     def _batch(self, hist, valid, goal, num_windows) -> GoalBatch:
         b = hist if isinstance(hist, GoalBatch) else GoalBatch(hist, valid, goal, num_windows)
         m = self.cfg.social_neighbours
-        if m > 0 and b.nbr is None:
-            b.nbr, b.nbr_mask = neighbour_offsets(b.hist, b.valid, m)
+        if m > 0 and b.nbr is None:  # a new batch: the caller's is left as it was
+            b = replace(b, **dict(zip(("nbr", "nbr_mask"), neighbour_offsets(b.hist, b.valid, m))))
         return b
 
     def _plates(self, b: GoalBatch):
