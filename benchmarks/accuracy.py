@@ -1,7 +1,7 @@
 """The accuracy benchmark: ETH/UCY leave-one-out and SDD, best-of-20, our default protocol.
 
 ``python -m benchmarks.accuracy [--scenes eth,hotel,univ,zara1,zara2,sdd] [--budget default|quick|smoke]
-[--jobs N] [--runs DIR] [--out DIR] [--reuse] [--oracle-rows SCENES]`` (``make bench-accuracy``).
+[--jobs N] [--runs DIR] [--out DIR] [--reuse | --reforecast] [--oracle-rows SCENES]`` (``make bench-accuracy``).
 
 Per experiment it trains ``python -m inference.svi`` (phase 0 goal sampler, phases 1-2, selection on the
 validation split only) into ``--runs/<scene>`` and scores the test split under the **default protocol**:
@@ -23,8 +23,10 @@ outside check reads). Collision rate: the fraction of scored agent pairs of a wi
 labelled). Each experiment runs in its own process (``OMP_NUM_THREADS=1``); ``--jobs 2`` runs two at
 once on a 2-core machine. ``--oracle-rows`` also forecasts the named scenes under the paper's ORACLE
 evaluation settings (every neighbour on its true future; best-of-20 and the per-step pick nearest the truth,
-its Table 4 "ultra-sampling"), shown in a separate table labelled ORACLE. Writes ``--out/accuracy.json`` and
-``--out/accuracy.md``.
+its Table 4 "ultra-sampling"), shown in a separate table labelled ORACLE. ``--reuse`` scores finished runs
+as they are; ``--reforecast`` keeps their trained weights and redoes every forecast with the current code
+(for a test-time change: ``inference.svi --resume`` finds every phase trained and goes straight to the test).
+Writes ``--out/accuracy.json`` and ``--out/accuracy.md``.
 """
 from __future__ import annotations
 
@@ -75,6 +77,9 @@ def parse_args(argv=None):
     ap.add_argument("--runs", default=str(REPO_ROOT / "runs" / "accuracy"), help="run directories (default %(default)s)")
     ap.add_argument("--out", default=str(REPO_ROOT / "benchmarks" / "results"), help="where accuracy.{json,md} go")
     ap.add_argument("--reuse", action="store_true", help="score existing finished runs instead of retraining them")
+    ap.add_argument("--reforecast", action="store_true",
+                    help="keep the finished runs' trained weights but forecast and score them again with this code "
+                         "(their earlier outputs move to <run>/before_reforecast/; training is not redone)")
     ap.add_argument("--test-extras", action="store_true",
                     help="also forecast with phase 1 only and with ORACLE goals (two more test passes)")
     ap.add_argument("--oracle-rows", default="",
@@ -89,6 +94,8 @@ def parse_args(argv=None):
         raise DataError(f"--scenes: unknown {bad} (choose from {', '.join(SPECS)})")
     if args.jobs < 1:
         raise DataError("--jobs must be >= 1")
+    if args.reuse and args.reforecast:
+        raise DataError("--reuse scores the runs' existing forecasts, --reforecast redoes them: pass one")
     args.scenes = scenes
     args.oracle_rows = [s.strip() for s in args.oracle_rows.split(",") if s.strip()]
     bad = [s for s in args.oracle_rows if s not in scenes]
@@ -114,11 +121,33 @@ def _launch(cmd: list[str], log: Path) -> subprocess.Popen:
     return subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, env=env, cwd=str(REPO_ROOT))
 
 
+FORECAST_OUTPUTS = ("metrics.json", "predictions.npz", "predictions_phase1.npz", "posterior.nc", "nsp")
+
+
+def set_aside_forecasts(run: Path) -> Path:
+    """``--reforecast``: move a finished run's forecasts and scores to ``run/before_reforecast/`` (replacing
+    an earlier set there), so that ``inference.svi --resume`` finds every phase trained and only forecasts."""
+    import shutil
+
+    old = run / "before_reforecast"
+    if old.exists():
+        shutil.rmtree(old)
+    old.mkdir()
+    for name in (*FORECAST_OUTPUTS, *(f"oracle_{n}" for n in ORACLE_SETTINGS)):
+        if (run / name).exists():
+            shutil.move(str(run / name), str(old / name))
+    return old
+
+
 def train_all(args, runs: Path) -> dict[str, float]:
     """Train every requested scene (``--jobs`` at a time); returns wall seconds per scene."""
     todo = []
     for scene in args.scenes:
         run = runs / scene
+        if getattr(args, "reforecast", False):
+            if not _finished(run):
+                raise DataError(f"{run}: --reforecast needs a finished run (metrics.json and predictions.npz)")
+            print(f"[{scene}] reforecasting the trained run {run} (earlier outputs -> {set_aside_forecasts(run)})")
         if args.reuse and _finished(run):
             print(f"[{scene}] reusing the finished run {run}")
             continue
@@ -282,6 +311,9 @@ def markdown(res: dict) -> str:
              "one torch thread each, experiments run concurrently (`--jobs`) and beside other work on the same cores, so they are not clean timings; "
              "with `--reuse` the column is the run's own `metrics.json` wall time, which after a `--resume` "
              "counts only the resumed part)",
+             *(["- `--reforecast`: the runs' trained weights come from an earlier invocation and were not retrained "
+                "here; the forecasts and every score are this commit's, and the last column is the forecasting pass "
+                "alone"] if res.get("reforecast") else []),
              "- protocol (default): goals from our goal sampler (observed positions only: each agent's history and "
              "its nearest neighbours' last two observed positions, `GoalSamplerConfig.social_neighbours`), neighbours predicted (all visible "
              "agents rolled out jointly; sample k of a scene gives each agent its k-th goal, each agent's K goals "
@@ -355,7 +387,7 @@ def main(argv=None) -> dict:
     res = collect(args, runs, walls)
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                             cwd=str(REPO_ROOT)).stdout.strip()
-    res.update(commit=commit, budget=args.budget, budget_overrides=BUDGETS[args.budget],
+    res.update(commit=commit, budget=args.budget, reforecast=bool(args.reforecast), budget_overrides=BUDGETS[args.budget],
                command="python -m benchmarks.accuracy " + " ".join(argv if argv is not None else sys.argv[1:]),
                machine=f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}, torch {torch.__version__}",
                wall_time_s=time.time() - t0)

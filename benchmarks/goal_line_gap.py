@@ -6,8 +6,10 @@ A diagnostic of a trained run (``python -m inference.svi``), for issue 4's "the 
 goal sampler + straight line on every scene". It draws the run's K = 20 model goals once (the same
 goals for every row below) and forecasts the split with them:
 
-* ``order``: the goals as the sampler returns them, sorted by bearing in each agent's heading frame
-  (``GoalSamplerConfig.order_by_bearing``), or ``unordered`` (the same k-means centres in k-means order).
+* ``order`` (``--orders``): ``decollided``, the goals as the sampler returns them by default (sorted by
+  bearing in each agent's heading frame, ``GoalSamplerConfig.order_by_bearing``, then permuted to lower
+  the conflicts of the joint samples' straight paths, ``GoalSamplerConfig.decollide``); ``ordered``, by
+  bearing only; or ``unordered`` (the same k-means centres in k-means order).
   An agent's own best-of-K numbers cannot change with the order; the joint scene samples, and so the
   collision rate, do.
 * ``velocity_steps`` n: a **test-time intervention** for diagnosis only: the rollout's initial velocity
@@ -39,6 +41,7 @@ from bnsp_pyro.metrics import collision_rate
 from bnsp_pyro.obstacles import grid_for_scenes
 from bnsp_pyro.predictions import from_windows
 
+ORDERS = ("decollided", "ordered", "unordered")
 SPEED_BINS = ((0.0, 0.1), (0.1, 0.3), (0.3, 0.8), (0.8, float("inf")))  # world units per second
 
 
@@ -83,7 +86,13 @@ def parse_args(argv=None):
     ap.add_argument("--velocity-steps", default="1,4", help="comma list of n (1 = the model as trained)")
     ap.add_argument("--out", help="JSON path (default DIR/goal_line_gap_<split>.json)")
     ap.add_argument("--chunk", type=int, default=32)
+    ap.add_argument("--orders", default="decollided,ordered,unordered",
+                    help=f"comma list of {', '.join(ORDERS)}")
     args = ap.parse_args(argv)
+    args.orders = [o.strip() for o in args.orders.split(",") if o.strip()]
+    bad = [o for o in args.orders if o not in ORDERS]
+    if bad or not args.orders:
+        raise DataError(f"--orders: {', '.join(bad) or 'empty'}: expected a comma list of {', '.join(ORDERS)}")
     try:
         args.velocity_steps = [int(s) for s in args.velocity_steps.split(",") if s.strip()]
     except ValueError:
@@ -111,8 +120,8 @@ def main(argv=None) -> dict:
     K = cfg.test_samples
     print(f"{run} {cfg.data} {args.split}: {windows.summary()}, K={K}")
     goals = {}
-    for order in ("ordered", "unordered"):
-        gcfg = replace(cfg.goal, order_by_bearing=order == "ordered")
+    for order in args.orders:
+        gcfg = replace(cfg.goal, order_by_bearing=order != "unordered", decollide=order == "decollided")
         goals[order] = draw_goals(windows, model_goals(load_goal_sampler(run, gcfg), seed=cfg.seed), K,
                                   chunk=cfg.eval_chunk)
     rows = []

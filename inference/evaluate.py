@@ -218,14 +218,17 @@ def _jsonable(x):
 
 
 def default_json_path(files: list[str]) -> Path:
-    """``<dir>/<first stem>_metrics.json``: next to a single file, in the files' common folder otherwise."""
+    """``<dir>/<first stem>_metrics.json``: next to a single file, in the files' common folder otherwise
+    (the first file's folder when that common folder is the filesystem root)."""
     first = Path(files[0])
     folder = first.parent
     if len(files) > 1:
         try:
-            folder = Path(os.path.commonpath([str(Path(f).resolve().parent) for f in files]))
+            common = Path(os.path.commonpath([str(Path(f).resolve().parent) for f in files]))
         except ValueError:
-            pass
+            common = None
+        if common is not None and common.parent != common:  # not "/" (nor a drive root)
+            folder = common
     return folder / f"{first.stem}_metrics.json"
 
 

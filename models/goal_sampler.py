@@ -80,6 +80,19 @@ Choices made here (each a :class:`GoalSamplerConfig` field):
   scene samples, which the collision rate measures. ``python -m benchmarks.goal_line_gap --run DIR``
   on the default-budget runs (the same goals, unordered against ordered): collision rate zara1 7.52% ->
   4.38%, hotel 6.16% -> 4.96%, best-of-20 ADE 0.2032 -> 0.2035 and 0.1383 -> 0.1383 (sampling noise).
+* **Decollided joint order** (``decollide``, on by default, after the bearing order). Bearing alone
+  does not stop two agents' k-th goals from crossing, and with the neighbour code the goals of nearby
+  agents come closer together (the collision rate of the joint samples rose on every scene).
+  :func:`decollide` then permutes each agent's own K goals by a local search over slot swaps that lowers
+  the summed conflict of the joint samples' straight paths (:func:`path_conflict`: closest approach of
+  two constant-speed paths to their goals under ``decollide_px``), among each agent's
+  ``decollide_neighbours`` nearest agents. Like the bearing order it changes no agent's own best-of-K or
+  sample-mean metric, only which goals meet in one joint scene sample.
+  ``python -m benchmarks.goal_line_gap --run runs/accuracy/<scene> --velocity-steps 1 --orders decollided,ordered``
+  on the 58f6c4f table's runs (``benchmarks/results/goal_line_gap_decollide/``), collision rate of BNSP /
+  of the straight lines, bearing order -> decollided: zara1 5.58% / 5.95% -> 1.30% / 0.11% (ground truth
+  0.04%), hotel 6.08% / 5.69% -> 3.39% / 2.10% (ground truth 1.44%); BNSP best-of-20 ADE zara1 0.1865
+  both, hotel 0.1314 both.
 * Also tried, not kept: a metric frame (L = 2.2 m x the scene's local pixels per metre, so that eth's
   ~22 px/m and the others' ~45 px/m share one scale). Test FDE at the same seed and 3000 steps: eth
   0.705 against 0.602 in pixels, hotel 0.215 against 0.212, univ 0.393, zara1 0.359 (no better than
@@ -101,7 +114,7 @@ import pyro.distributions as dist
 import torch
 from torch import Tensor, nn
 
-from bnsp_pyro.data.batch import H_OBS, SceneWindows
+from bnsp_pyro.data.batch import F_FUT, H_OBS, SceneWindows
 from bnsp_pyro.nets import mlp
 from models import sites as S
 
@@ -138,6 +151,12 @@ class GoalSamplerConfig:
         kmedians_iters: k-medians iterations of the ``"kmedians"`` reducer.
         order_by_bearing: sort each agent's K goals by bearing in its heading frame (module docstring:
             couples the K joint scene samples).
+        decollide: then permute each agent's K goals to lower the conflicts of the joint samples' straight
+            paths (:func:`decollide`, module docstring); no per-agent metric changes.
+        decollide_px: px; two straight paths closer than this conflict (0.4 m, twice the collision metric's
+            0.2 m disc radius, at ETH/UCY's ~50 px/m; eth's image has ~20 px/m, where it is about 1 m).
+        decollide_neighbours: agents each agent's paths are checked against (nearest at the last frame).
+        decollide_iters: most swap iterations.
         social_neighbours: M, the nearest other agents (at the last observed frame) whose last two
             observed positions enter the history code (0 = history only; module docstring).
         nbr_hidden: per-neighbour encoder hidden layers (input 4 normalised offsets).
@@ -163,6 +182,10 @@ class GoalSamplerConfig:
     reducers: tuple = ("kmeans", "kmedians")
     kmedians_iters: int = 10
     order_by_bearing: bool = True
+    decollide: bool = True
+    decollide_px: float = 20.0
+    decollide_neighbours: int = 8
+    decollide_iters: int = 50
     social_neighbours: int = 8
     nbr_hidden: tuple = (64, 64)
 
@@ -201,6 +224,38 @@ class GoalBatch:
     nbr_mask: Tensor | None = None
 
 
+def nearest_agents(last: Tensor, present: Tensor, m: int) -> tuple[Tensor, Tensor]:
+    """Indices of the ``m`` agents of the same window nearest to each agent (vectorised over windows
+    and agents; chunked by windows to bound the [W, A, A] distance block).
+
+    Args:
+        last: float [W, A, 2] positions.
+        present: bool [W, A] agents that can be neighbours.
+        m: neighbour slots M.
+
+    Returns:
+        (idx int64 [W, A, M] agent index within the window, nearest first (0 in unused slots),
+        mask bool [W, A, M]: slot holds a present agent other than the agent itself).
+    """
+    W, A = present.shape
+    if W > _NBR_CHUNK_WINDOWS:
+        parts = [nearest_agents(last[i:i + _NBR_CHUNK_WINDOWS], present[i:i + _NBR_CHUNK_WINDOWS], m)
+                 for i in range(0, W, _NBR_CHUNK_WINDOWS)]
+        return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
+    idx = torch.zeros(W, A, m, dtype=torch.long, device=last.device)
+    mask = torch.zeros(W, A, m, dtype=torch.bool, device=last.device)
+    k = min(m, max(A - 1, 0))
+    if k == 0:
+        return idx, mask
+    d = (last[:, None, :, :] - last[:, :, None, :]).norm(dim=-1)  # [W, A(i), A(j)]
+    ok = present[:, None, :] & present[:, :, None] & ~torch.eye(A, dtype=torch.bool, device=last.device)
+    dist_k, near = d.masked_fill(~ok, float("inf")).topk(k, dim=-1, largest=False)  # [W, A, k]
+    used = torch.isfinite(dist_k)
+    idx[:, :, :k] = torch.where(used, near, 0)
+    mask[:, :, :k] = used
+    return idx, mask
+
+
 def neighbour_offsets(hist: Tensor, present: Tensor, m: int) -> tuple[Tensor, Tensor]:
     """The ``m`` agents of the same window nearest to each agent at the last observed frame, as
     offsets from the agent's own last observed position (vectorised over windows and agents).
@@ -215,25 +270,12 @@ def neighbour_offsets(hist: Tensor, present: Tensor, m: int) -> tuple[Tensor, Te
         position at H-1 (0 in unused slots), mask bool [W, A, M]: slot holds a present agent other than i).
     """
     W, A = present.shape
-    if W > _NBR_CHUNK_WINDOWS:  # bound the [W, A, A] distance block
-        parts = [neighbour_offsets(hist[i:i + _NBR_CHUNK_WINDOWS], present[i:i + _NBR_CHUNK_WINDOWS], m)
-                 for i in range(0, W, _NBR_CHUNK_WINDOWS)]
-        return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
     last = hist[:, :, -1]  # [W, A, 2]
-    d = (last[:, None, :, :] - last[:, :, None, :]).norm(dim=-1)  # [W, A(i), A(j)]
-    ok = present[:, None, :] & present[:, :, None] & ~torch.eye(A, dtype=torch.bool, device=hist.device)
-    d = d.masked_fill(~ok, float("inf"))
-    k = min(m, max(A - 1, 0))
-    off = hist.new_zeros(W, A, m, 2, 2)
-    mask = torch.zeros(W, A, m, dtype=torch.bool, device=hist.device)
-    if k == 0:
-        return off, mask
-    dist_k, idx = d.topk(k, dim=-1, largest=False)  # [W, A, k]
+    idx, mask = nearest_agents(last, present, m)  # [W, A, M]
     two = hist[:, :, -2:]  # [W, A, 2, 2]
-    nb = torch.gather(two[:, None].expand(W, A, A, 2, 2), 2, idx[..., None, None].expand(W, A, k, 2, 2))
-    used = torch.isfinite(dist_k)
-    off[:, :, :k] = torch.where(used[..., None, None], nb - last[:, :, None, None, :], off.new_zeros(()))
-    mask[:, :, :k] = used
+    w = torch.arange(W, device=hist.device)[:, None, None]
+    nb = two[w, idx]  # [W, A, M, 2, 2]
+    off = torch.where(mask[..., None, None], nb - last[:, :, None, None, :], hist.new_zeros(()))
     return off, mask
 
 
@@ -480,6 +522,9 @@ class GoalSampler(nn.Module):
                 g = order_by_bearing(g, origin, R)
             res.append(g)
         out[:, vw, va] = torch.cat(res).transpose(0, 1).to(out.dtype)  # [K, B, 2]
+        if cfg.decollide:
+            out, _ = decollide(out, hist[:, :, -1], valid, cfg.decollide_px, cfg.decollide_neighbours,
+                               cfg.decollide_iters)
         return out
 
     # ------------------------------------------------------------------------------- training
@@ -502,6 +547,118 @@ def order_by_bearing(goals: Tensor, origin: Tensor, R: Tensor) -> Tensor:
     local = torch.einsum("bij,bkj->bki", R, goals - origin[:, None])  # [B, K, 2]
     order = torch.atan2(local[..., 1], local[..., 0]).argsort(-1)  # [B, K]
     return torch.gather(goals, 1, order[..., None].expand_as(goals))
+
+
+def path_conflict(o1: Tensor, g1: Tensor, o2: Tensor, g2: Tensor, pair_px: float, s0: float) -> Tensor:
+    """Conflict cost of straight constant-speed paths, every goal of one agent against every goal of another.
+
+    A path is ``o + s (g - o)`` for ``s`` in ``[s0, 1]`` (the F future steps: ``s0 = 1 / F``). The
+    closest approach of two such paths has a closed form (the relative position is linear in ``s``);
+    the cost is ``relu(1 - d_min / pair_px)``: positive exactly when the paths come closer than
+    ``pair_px``, and larger the closer they come.
+
+    Args:
+        o1: [..., 2], g1: [..., J, 2] the first agent's start and goals.
+        o2: [..., 2], g2: [..., K, 2] the second agent's start and goals.
+        pair_px: distance below which two paths conflict (the unit of the positions).
+        s0: first path fraction scored.
+
+    Returns:
+        [..., K, J]: path ``o1 -> g1[j]`` against path ``o2 -> g2[k]``.
+    """
+    d0 = (o1 - o2)[..., None, None, :]  # [..., 1, 1, 2]
+    dv = (g1 - o1[..., None, :])[..., None, :, :] - (g2 - o2[..., None, :])[..., :, None, :]  # [..., K, J, 2]
+    s = (-(d0 * dv).sum(-1) / dv.pow(2).sum(-1).clamp_min(1e-12)).clamp(s0, 1.0)
+    dmin = (d0 + s[..., None] * dv).norm(dim=-1)
+    return torch.relu(1.0 - dmin / pair_px)
+
+
+def decollide(goals: Tensor, last: Tensor, valid: Tensor, pair_px: float, m: int = 8, iters: int = 50,
+              s0: float = 1.0 / F_FUT) -> tuple[Tensor, dict]:
+    """Permute each agent's K goals so that the joint samples' straight paths conflict less.
+
+    Sample ``k`` of a scene gives every agent its ``k``-th goal. This local search lowers
+    ``J = sum_k sum_{a -> n} path_conflict(a's k-th path, n's k-th path)`` over the directed edges from
+    each agent to its ``m`` nearest agents (at the last observed frame): at every iteration each agent
+    finds the swap of two of its own slots that lowers ``J`` most, and an agent makes its swap when no
+    agent it is linked to (either way) wants to swap with a larger gain. Movers are then never linked, so
+    their gains add up and ``J`` strictly decreases; it stops when no swap helps or after ``iters``.
+    It only permutes an agent's own goals, so no best-of-K or sample-mean metric of any agent changes.
+    Vectorised over agents, neighbours and slots (chunks of agents bound memory); the loop is the iterations.
+
+    Args:
+        goals: [K, W, A, 2] px, per agent in its starting order (e.g. by bearing).
+        last: [W, A, 2] px last observed positions.
+        valid: bool [W, A] agents whose goals are permuted and which count as each other's neighbours.
+        pair_px: :func:`path_conflict`'s distance.
+        m: neighbours per agent.
+        iters: most iterations.
+        s0: first path fraction scored (``1 / F``).
+
+    Returns:
+        (goals [K, W, A, 2] permuted per agent (others unchanged), info dict with ``cost_before``,
+        ``cost_after`` (J), ``costs`` (J before each iteration and at the end) and ``iterations``).
+    """
+    K, W, A, _ = goals.shape
+    dev = goals.device
+    vw, va = valid.nonzero(as_tuple=True)
+    B = vw.numel()
+    info = {"cost_before": 0.0, "cost_after": 0.0, "iterations": 0, "costs": []}
+    if K < 2 or B < 2 or m < 1:
+        return goals, info
+    idx, mask = nearest_agents(last, valid, m)  # [W, A, M]
+    flat = torch.full((W, A), -1, dtype=torch.long, device=dev)
+    flat[vw, va] = torch.arange(B, device=dev)
+    nb = flat[vw[:, None], idx[vw, va]]  # [B, M] flat neighbour index
+    nbm = mask[vw, va] & (nb >= 0)
+    nb = nb.clamp_min(0)
+    src = torch.arange(B, device=dev)[:, None].expand_as(nb)[nbm]
+    dst = nb[nbm]
+    g = goals[:, vw, va].transpose(0, 1).contiguous().float()  # [B, K(goal), 2]
+    o = last[vw, va].float()  # [B, 2]
+    perm = torch.arange(K, device=dev).repeat(B, 1)  # [B, K]: slot -> goal index
+    M = nb.shape[1]
+    # P[b, m, j, j']: b's path to its goal j against neighbour nb[b, m]'s path to its goal j'. It does not
+    # depend on the slots, so every iteration below only gathers from it.
+    P = g.new_empty(B, M, K, K)
+    chunk = max(1, (1 << 22) // (M * K * K))
+    for s in range(0, B, chunk):
+        i = nb[s:s + chunk]
+        P[s:s + chunk] = path_conflict(o[i], g[i], o[s:s + chunk, None], g[s:s + chunk, None], pair_px,
+                                       s0) * nbm[s:s + chunk, :, None, None]
+    for it in range(iters + 1):
+        # c[b, slot k, goal j]: b's goal j put at slot k, against every linked agent's goal at slot k
+        pn = perm[nb]  # [B, M, K] the neighbours' slot -> goal
+        out = P.gather(3, pn[:, :, None, :].expand(B, M, K, K)).sum(1).transpose(1, 2)  # [B, k, j]
+        back = P.gather(2, perm[:, None, :, None].expand(B, M, K, K))  # [B, M, k, j']: the neighbour's side
+        c = out.index_add(0, nb.reshape(-1), back.reshape(-1, K, K))
+        cc = torch.gather(c, 2, perm[:, None, :].expand(B, K, K))  # cc[b, k, i] = c[b, k, perm[b, i]]
+        diag = cc.diagonal(dim1=1, dim2=2)  # [B, K] current cost per slot
+        total = float(diag.sum()) / 2  # every directed edge is counted at both its ends
+        if it == 0:
+            info["cost_before"] = total
+        info["cost_after"], info["iterations"] = total, it
+        info["costs"].append(total)
+        if it == iters:
+            break
+        delta = cc + cc.transpose(1, 2) - diag[:, :, None] - diag[:, None, :]  # [B, K, K]: swap slots k, i
+        best, arg = delta.flatten(1).min(-1)
+        want = best < -1e-6
+        if not bool(want.any()):
+            break
+        rank = torch.empty(B, dtype=torch.long, device=dev)
+        rank[torch.argsort(torch.where(want, best, torch.full_like(best, float("inf"))), stable=True)] = \
+            torch.arange(B, device=dev)
+        rank = torch.where(want, rank, torch.full_like(rank, B))  # lower = larger gain
+        out_min = torch.where(nbm, rank[nb], torch.full_like(nb, B)).amin(-1)
+        in_min = torch.full_like(rank, B).scatter_reduce(0, dst, rank[src], "amin")
+        b = (want & (rank < out_min) & (rank < in_min)).nonzero(as_tuple=True)[0]
+        k, i = arg[b] // K, arg[b] % K
+        pk, pi = perm[b, k], perm[b, i]
+        perm[b, k], perm[b, i] = pi, pk
+    res = goals.clone()
+    res[:, vw, va] = torch.gather(g, 1, perm[..., None].expand(B, K, 2)).transpose(0, 1).to(goals.dtype)
+    return res, info
 
 
 def kmeans(x: Tensor, k: int, iters: int, generator: torch.Generator | None = None,
@@ -629,7 +786,8 @@ def train_goal_sampler(train: SceneWindows, val: SceneWindows, cfg: GoalSamplerC
                        steps: int = 3000, batch_size: int = 512, lr: float = 1e-3, ckpt=None, seed: int = 0,
                        log: Callable = print, progress: bool = True, eval_every: int = 250, patience: int = 6,
                        val_agents: int = 2000, val_candidates: int = 200, checkpoint_every: int = 250,
-                       time_limit_s: float | None = None, select_candidates: int | None = None):
+                       time_limit_s: float | None = None, select_candidates: int | None = None,
+                       final_lr_ratio: float = 1.0):
     """Phase 0: fit the goal sampler with ``inference.fit.fit`` (PhaseSpec ``"phase0"``).
 
     Training batches are ``batch_size`` scored agents (packed 16 to a pseudo-window); validation is the
@@ -642,6 +800,7 @@ def train_goal_sampler(train: SceneWindows, val: SceneWindows, cfg: GoalSamplerC
     Args:
         ckpt: an ``inference.fit.Checkpoint`` holding this sampler (resume); None -> a temporary one.
         time_limit_s: stop after this many seconds of training (wall clock), keeping the best so far.
+        final_lr_ratio: the learning rate decays geometrically to ``lr * final_lr_ratio`` at ``steps``.
 
     Returns:
         (the sampler with its best validation parameters, the phase state dict of ``fit``).
@@ -691,7 +850,8 @@ def train_goal_sampler(train: SceneWindows, val: SceneWindows, cfg: GoalSamplerC
         return out
 
     spec = PhaseSpec("phase0", sampler.model, sampler.guide, [("goal_sampler",)], lr, batches, validate, steps,
-                     eval_every=eval_every, checkpoint_every=checkpoint_every, patience=patience)
+                     eval_every=eval_every, checkpoint_every=checkpoint_every, patience=patience,
+                     final_lr_ratio=final_lr_ratio)
     st = fit(sampler, spec, ckpt, sampler.train_only, log=log, progress=progress)
     sampler.train_only()
     # Sampling temperature, chosen on the validation split with the best parameters.

@@ -150,3 +150,10 @@ def test_cv_reproduces_zara1_on_real_data(real_data, tmp_path):
     assert round(r["ade"], 3) == ade and round(r["fde"], 3) == fde
     ev = evaluate.main([r["path"]])["files"][0]["all"]
     assert round(ev["ade"], 3) == ade and round(ev["fde"], 3) == fde
+
+
+def test_evaluate_never_writes_its_metrics_to_the_filesystem_root(tmp_path):
+    """Files whose only common folder is ``/`` get their metrics beside the first file, not in ``/``."""
+    first = str(tmp_path / "a" / "predictions.npz")
+    assert evaluate.default_json_path([first, "/x/predictions.npz"]) == tmp_path / "a" / "predictions_metrics.json"
+    assert evaluate.default_json_path([first, str(tmp_path / "b" / "p.npz")]) == tmp_path / "predictions_metrics.json"

@@ -8,6 +8,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 import torch
 
 from benchmarks.accuracy import PAPER, markdown
@@ -163,3 +164,26 @@ def test_goal_ablation_trains_each_variant_and_scores_validation_and_test(tmp_pa
         proc = subprocess.run([sys.executable, "-m", "benchmarks.goal_ablation", *argv, "--out", str(tmp_path)],
                               capture_output=True, text=True, env=env)
         assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1 and says in proc.stderr
+
+
+def test_reforecast_sets_the_forecasts_aside_and_needs_finished_runs(tmp_path):
+    """``--reforecast`` keeps the trained weights, moves the forecasts and scores aside (so that
+    ``inference.svi --resume`` only forecasts), refuses unfinished runs, and cannot go with ``--reuse``."""
+    from benchmarks.accuracy import parse_args, set_aside_forecasts, train_all
+    from bnsp_pyro.errors import DataError
+
+    run = tmp_path / "hotel"
+    (run / "oracle_gt_neighbours_best_of_20").mkdir(parents=True)
+    for name in ("checkpoint.pt", "goal_sampler.pt", "config.json", "metrics.json", "predictions.npz",
+                 "oracle_gt_neighbours_best_of_20/predictions.npz"):
+        (run / name).write_text(name)
+    old = set_aside_forecasts(run)
+    assert sorted(p.name for p in run.iterdir()) == ["before_reforecast", "checkpoint.pt", "config.json",
+                                                     "goal_sampler.pt"]
+    assert (old / "oracle_gt_neighbours_best_of_20" / "predictions.npz").read_text().endswith("predictions.npz")
+    assert (old / "metrics.json").read_text() == "metrics.json"
+    args = parse_args(["--scenes", "hotel", "--reforecast", "--runs", str(tmp_path)])
+    with pytest.raises(DataError, match="needs a finished run"):
+        train_all(args, tmp_path)  # the forecasts were set aside above: no longer finished
+    with pytest.raises(DataError, match="pass one"):
+        parse_args(["--scenes", "hotel", "--reforecast", "--reuse"])

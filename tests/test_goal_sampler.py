@@ -147,8 +147,8 @@ def test_goals_ordered_by_bearing_in_the_heading_frame():
 
     pos, valid = toy(W=4, A=3)
     hist = pos[:, :, :H_OBS]
-    gs = GoalSampler(SMALL)
-    off = GoalSampler(GoalSamplerConfig(**{**SMALL.__dict__, "order_by_bearing": False}))
+    gs = GoalSampler(GoalSamplerConfig(**{**SMALL.__dict__, "decollide": False}))
+    off = GoalSampler(GoalSamplerConfig(**{**SMALL.__dict__, "order_by_bearing": False, "decollide": False}))
     off.load_state_dict(gs.state_dict())
     a = gs.sample(hist, valid, 9, num_candidates=100, generator=torch.Generator().manual_seed(2))
     b = off.sample(hist, valid, 9, num_candidates=100, generator=torch.Generator().manual_seed(2))
@@ -303,3 +303,77 @@ def test_social_sampler_trains_and_older_configs_mean_history_only(tmp_path):
     d = to_dict(TrainConfig())
     del d["goal"]["social_neighbours"]  # a run saved before the neighbour code existed
     assert from_dict(d).goal.social_neighbours == 0
+
+
+def _line_cost_bruteforce(goals, last, valid, pair_px, m, steps=4000):
+    """J of :func:`models.goal_sampler.decollide` from densely sampled straight paths (an independent
+    computation: positions at many s in [1/F, 1], the minimum distance taken over them)."""
+    from models.goal_sampler import nearest_agents
+
+    s = torch.linspace(1.0 / F, 1.0, steps)
+    paths = last[None, :, :, None] + (goals - last[None])[..., None, :] * s[:, None]  # [K, W, A, S, 2]
+    idx, mask = nearest_agents(last, valid, m)
+    w = torch.arange(last.shape[0])[:, None, None]
+    other = paths[:, w, idx]  # [K, W, A, M, S, 2]
+    dmin = (paths[:, :, :, None] - other).norm(dim=-1).amin(-1)  # [K, W, A, M]
+    edge = mask & valid[..., None]
+    return float((torch.relu(1 - dmin / pair_px) * edge).sum())
+
+
+def test_decollide_known_answer_uncrosses_two_walkers():
+    """Two walkers 40 px apart, each with one straight and one veering goal: the first-order slots make
+    one pair of paths cross (cost 1 per direction); one swap makes both joint samples parallel."""
+    from bnsp_pyro.metrics import collision_rate
+    from models.goal_sampler import decollide
+
+    goals = torch.tensor([[[[100.0, 80.0], [100.0, 40.0]]], [[[100.0, 0.0], [100.0, 120.0]]]])  # [K=2, 1, 2, 2]
+    last = torch.tensor([[[0.0, 0.0], [0.0, 40.0]]])
+    valid = torch.ones(1, 2, dtype=torch.bool)
+    out, info = decollide(goals, last, valid, pair_px=20.0)
+    assert info["cost_before"] == pytest.approx(2.0) and info["cost_after"] == 0.0
+    # the result: both agents go straight together in one sample and veer up together in the other
+    assert {tuple(out[k, 0, :, 1].tolist()) for k in range(2)} == {(0.0, 40.0), (80.0, 120.0)}
+    s = torch.arange(1, F + 1) / F
+    lines = last[None, :, :, None] + (out - last[None])[..., None, :] * s[:, None]  # [K, 1, 2, F, 2]
+    before = last[None, :, :, None] + (goals - last[None])[..., None, :] * s[:, None]
+    assert collision_rate(before, valid, 5.0)["rate"] == 0.5
+    assert collision_rate(lines, valid, 5.0)["rate"] == 0.0
+
+
+def test_decollide_permutes_each_agents_goals_and_lowers_the_conflict_cost():
+    """On a random crowd: every agent keeps its own K goals (so no per-agent metric can change), absent
+    agents are untouched, the cost J falls at every iteration, and J agrees with a brute-force one."""
+    from models.goal_sampler import decollide
+
+    g = torch.Generator().manual_seed(3)
+    W, A, K = 6, 9, 7
+    last = torch.rand(W, A, 2, generator=g) * 200
+    goals = last[None] + torch.randn(K, W, A, 2, generator=g) * 60
+    valid = torch.rand(W, A, generator=g) > 0.25
+    out, info = decollide(goals, last, valid, pair_px=20.0, m=4)
+    key = lambda x: (x[..., 0] * 1e4 + x[..., 1]).sort(0).values  # noqa: E731  (a per-agent multiset key)
+    torch.testing.assert_close(key(out), key(goals))
+    assert torch.equal(out[:, ~valid], goals[:, ~valid])
+    costs = info["costs"]
+    assert len(costs) >= 3 and all(b < a for a, b in zip(costs, costs[1:]))
+    assert info["cost_after"] < 0.8 * info["cost_before"]
+    assert _line_cost_bruteforce(goals, last, valid, 20.0, 4) == pytest.approx(info["cost_before"], rel=1e-3)
+    assert _line_cost_bruteforce(out, last, valid, 20.0, 4) == pytest.approx(info["cost_after"], rel=1e-3)
+
+
+def test_sampler_decollides_by_default_without_changing_any_agents_goals():
+    """``GoalSamplerConfig.decollide`` (on by default) only re-orders the bearing-ordered goals."""
+    from models.goal_sampler import decollide
+
+    pos, valid = toy(W=6, A=6, seed=4)
+    hist = pos[:, :, :H_OBS]
+    on = GoalSampler(SMALL)
+    assert SMALL.decollide
+    off = GoalSampler(GoalSamplerConfig(**{**SMALL.__dict__, "decollide": False}))
+    off.load_state_dict(on.state_dict())
+    a = on.sample(hist, valid, 8, num_candidates=100, generator=torch.Generator().manual_seed(1))
+    b = off.sample(hist, valid, 8, num_candidates=100, generator=torch.Generator().manual_seed(1))
+    expected, _ = decollide(b, hist[:, :, -1], valid, SMALL.decollide_px, SMALL.decollide_neighbours,
+                            SMALL.decollide_iters)
+    assert torch.equal(a, expected)
+    torch.testing.assert_close(a[:, valid].sort(0).values, b[:, valid].sort(0).values)

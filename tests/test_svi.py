@@ -255,22 +255,26 @@ def test_goal_line_baseline_uses_the_runs_goal_sampler(cli_run, crowd, tmp_path)
 
 def test_goal_line_gap_diagnostic(cli_run, tmp_path):
     """``benchmarks.goal_line_gap``: the goal order is a per-agent permutation, so the straight lines' best-of-K
-    numbers agree exactly between ordered and unordered goals; n = 1 is the model as trained."""
+    numbers agree exactly between decollided and unordered goals; n = 1 is the model as trained."""
     from benchmarks.goal_line_gap import main as gap_main
 
     _, run = cli_run
-    res = gap_main(["--run", str(run), "--velocity-steps", "1,3", "--out", str(tmp_path / "gap.json")])
+    res = gap_main(["--run", str(run), "--velocity-steps", "1,3", "--orders", "decollided,unordered",
+                    "--out", str(tmp_path / "gap.json")])
     rows = {(r["order"], r["velocity_steps"]): r for r in res["rows"]}
-    assert set(rows) == {(o, n) for o in ("ordered", "unordered") for n in (1, 3)}
+    assert set(rows) == {(o, n) for o in ("decollided", "unordered") for n in (1, 3)}
     for n in (1, 3):
-        assert rows["ordered", n]["line_ade"] == pytest.approx(rows["unordered", n]["line_ade"], abs=1e-6)
-        assert rows["ordered", n]["line_fde"] == pytest.approx(rows["unordered", n]["line_fde"], abs=1e-6)
+        assert rows["decollided", n]["line_ade"] == pytest.approx(rows["unordered", n]["line_ade"], abs=1e-6)
+        assert rows["decollided", n]["line_fde"] == pytest.approx(rows["unordered", n]["line_fde"], abs=1e-6)
     assert all(np.isfinite(r["bnsp_ade"]) and 0 <= r["bnsp_collision"] <= 1 for r in res["rows"])
     assert sum(b["agents"] for b in res["rows"][0]["by_speed"]) == res["num_agents"]
     assert json.loads((tmp_path / "gap.json").read_text())["rows"] == res["rows"]
     proc = subprocess.run([sys.executable, "-m", "benchmarks.goal_line_gap", "--run", str(tmp_path / "none")],
                           capture_output=True, text=True, env=ENV)
     assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1 and "config.json" in proc.stderr
+    proc = subprocess.run([sys.executable, "-m", "benchmarks.goal_line_gap", "--run", str(run), "--orders", "random"],
+                          capture_output=True, text=True, env=ENV)
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1 and "random" in proc.stderr
 
 
 def test_goal_line_baseline_without_run_is_one_line(crowd, tmp_path):
