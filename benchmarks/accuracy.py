@@ -317,7 +317,9 @@ def markdown(res: dict) -> str:
              "- protocol (default): goals from our goal sampler (observed positions only: each agent's history and "
              "its nearest neighbours' last two observed positions, `GoalSamplerConfig.social_neighbours`), neighbours predicted (all visible "
              "agents rolled out jointly; sample k of a scene gives each agent its k-th goal, each agent's K goals "
-             "ordered by bearing in its heading frame, `GoalSamplerConfig.order_by_bearing`), checkpoints selected "
+             "ordered by bearing in its heading frame, `GoalSamplerConfig.order_by_bearing`, then permuted to lower the "
+             "conflicts of the joint samples' straight paths, `GoalSamplerConfig.decollide`; neither changes any agent's own "
+             "goals), checkpoints selected "
              "on the validation split only, K = 20, all samples kept (best-of-20). Numbers recomputed from each run's `predictions.npz` by `inference.evaluate`.",
              "- cov95: fraction of true positions inside the central 95% region of a Gaussian fitted to the K "
              "samples per step (calibrated = 0.95); NLL: KDE negative log-likelihood per position (nats, per unit^2).",

@@ -460,7 +460,7 @@ class GoalSampler(nn.Module):
     def sample(self, hist: Tensor, valid: Tensor, num_samples: int, num_candidates: int | None = None,
                cluster: bool | None = None, generator: torch.Generator | None = None,
                latent_scale: float | None = None, reducer: str | None = None,
-               present: Tensor | None = None) -> Tensor:
+               present: Tensor | None = None, decollide_goals: bool | None = None) -> Tensor:
         """K goals per agent from the history alone (its own, and with ``social_neighbours`` its
         neighbours' last two observed positions).
 
@@ -482,6 +482,8 @@ class GoalSampler(nn.Module):
             latent_scale: z ~ N(0, latent_scale^2 I) (default: the ``latent_scale`` buffer).
             reducer: ``"kmeans"`` or ``"kmedians"`` (default: :attr:`reducer`, chosen on validation).
             present: bool [W, A] agents that count as neighbours (default ``valid``; complete in ``hist``).
+            decollide_goals: apply :func:`decollide` (default ``cfg.decollide``); False where only per-agent
+                metrics are read (it cannot change them).
 
         Returns:
             float32 [K, W, A, 2] px.
@@ -522,7 +524,7 @@ class GoalSampler(nn.Module):
                 g = order_by_bearing(g, origin, R)
             res.append(g)
         out[:, vw, va] = torch.cat(res).transpose(0, 1).to(out.dtype)  # [K, B, 2]
-        if cfg.decollide:
+        if cfg.decollide if decollide_goals is None else decollide_goals:
             out, _ = decollide(out, hist[:, :, -1], valid, cfg.decollide_px, cfg.decollide_neighbours,
                                cfg.decollide_iters)
         return out
@@ -745,7 +747,7 @@ def endpoint_fde(sampler: GoalSampler, windows: SceneWindows, num_samples: int =
     dev = sampler.latent_scale.device
     px = sampler.sample(hist.to(dev), windows.scored.to(dev), num_samples, num_candidates=num_candidates,
                         generator=generator, latent_scale=latent_scale, reducer=reducer,
-                        present=rolled.to(dev))  # [K, W, A, 2]
+                        present=rolled.to(dev), decollide_goals=False)  # [K, W, A, 2]; per-agent only
     world = model_to_world(windows, px, window_dim=1)  # [K, W, A, 2]
     gt = windows.world[:, :, -1].to(world.device)  # [W, A, 2]
     d = (world - gt).norm(dim=-1)[:, windows.scored.cpu()]  # [K, N]
