@@ -19,8 +19,10 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(VPY) -m inference.svi
 
+# -n auto: one pytest worker per core (each test runs one torch thread); --dist loadfile keeps a file's
+# tests, and so its module fixtures (small trained runs), on one worker.
 test: $(STAMP)
-	$(VPY) -m pytest -q tests
+	$(VPY) -m pytest -q -n auto --dist loadfile tests
 
 bench-train: $(STAMP)
 	$(VPY) -m benchmarks.train_throughput

@@ -93,6 +93,11 @@ Choices made here (each a :class:`GoalSamplerConfig` field):
   of the straight lines, bearing order -> decollided: zara1 5.58% / 5.95% -> 1.30% / 0.11% (ground truth
   0.04%), hotel 6.08% / 5.69% -> 3.39% / 2.10% (ground truth 1.44%); BNSP best-of-20 ADE zara1 0.1865
   both, hotel 0.1314 both.
+* Also tried, not kept (scratch runs, phase 0 alone as in ``benchmarks.goal_ablation``, seed 0): a
+  learning rate decaying geometrically to a tenth, over 3000 or 9000 steps. Validation / test best-of-20
+  endpoint FDE (m) against the shipped 3000 constant-rate steps (eth 0.308 / 0.582, hotel 0.332 / 0.190):
+  eth 0.307 / 0.635 and 0.304 / 0.606, hotel 0.342 / 0.187 and 0.331 / 0.197. Validation moves by at
+  most 0.01 and test does not follow it, so phase 0 is not short of training.
 * Also tried, not kept: a metric frame (L = 2.2 m x the scene's local pixels per metre, so that eth's
   ~22 px/m and the others' ~45 px/m share one scale). Test FDE at the same seed and 3000 steps: eth
   0.705 against 0.602 in pixels, hotel 0.215 against 0.212, univ 0.393, zara1 0.359 (no better than
@@ -788,8 +793,7 @@ def train_goal_sampler(train: SceneWindows, val: SceneWindows, cfg: GoalSamplerC
                        steps: int = 3000, batch_size: int = 512, lr: float = 1e-3, ckpt=None, seed: int = 0,
                        log: Callable = print, progress: bool = True, eval_every: int = 250, patience: int = 6,
                        val_agents: int = 2000, val_candidates: int = 200, checkpoint_every: int = 250,
-                       time_limit_s: float | None = None, select_candidates: int | None = None,
-                       final_lr_ratio: float = 1.0):
+                       time_limit_s: float | None = None, select_candidates: int | None = None):
     """Phase 0: fit the goal sampler with ``inference.fit.fit`` (PhaseSpec ``"phase0"``).
 
     Training batches are ``batch_size`` scored agents (packed 16 to a pseudo-window); validation is the
@@ -802,7 +806,6 @@ def train_goal_sampler(train: SceneWindows, val: SceneWindows, cfg: GoalSamplerC
     Args:
         ckpt: an ``inference.fit.Checkpoint`` holding this sampler (resume); None -> a temporary one.
         time_limit_s: stop after this many seconds of training (wall clock), keeping the best so far.
-        final_lr_ratio: the learning rate decays geometrically to ``lr * final_lr_ratio`` at ``steps``.
 
     Returns:
         (the sampler with its best validation parameters, the phase state dict of ``fit``).
@@ -852,8 +855,7 @@ def train_goal_sampler(train: SceneWindows, val: SceneWindows, cfg: GoalSamplerC
         return out
 
     spec = PhaseSpec("phase0", sampler.model, sampler.guide, [("goal_sampler",)], lr, batches, validate, steps,
-                     eval_every=eval_every, checkpoint_every=checkpoint_every, patience=patience,
-                     final_lr_ratio=final_lr_ratio)
+                     eval_every=eval_every, checkpoint_every=checkpoint_every, patience=patience)
     st = fit(sampler, spec, ckpt, sampler.train_only, log=log, progress=progress)
     sampler.train_only()
     # Sampling temperature, chosen on the validation split with the best parameters.
