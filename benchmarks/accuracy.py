@@ -146,7 +146,8 @@ def train_all(args, runs: Path) -> dict[str, float]:
         run = runs / scene
         if getattr(args, "reforecast", False):
             if not _finished(run):
-                raise DataError(f"{run}: --reforecast needs a finished run (metrics.json and predictions.npz)")
+                raise DataError(f"{run}: --reforecast needs a finished run (metrics.json and predictions.npz); "
+                                "to finish an interrupted one, run again without --reforecast")
             print(f"[{scene}] reforecasting the trained run {run} (earlier outputs -> {set_aside_forecasts(run)})")
         if args.reuse and _finished(run):
             print(f"[{scene}] reusing the finished run {run}")
