@@ -136,7 +136,40 @@ def set_aside_forecasts(run: Path) -> Path:
     for name in (*FORECAST_OUTPUTS, *(f"oracle_{n}" for n in ORACLE_SETTINGS)):
         if (run / name).exists():
             shutil.move(str(run / name), str(old / name))
+    shutil.copy2(run / "config.json", old / "config.json")
+    refresh_test_time_settings(run / "config.json")
     return old
+
+
+def refresh_test_time_settings(cfg_path: Path) -> dict:
+    """Give a trained run today's test-time goal settings: the ``GoalSamplerConfig`` fields that no trained
+    weight depends on (``models.goal_sampler.TEST_TIME_FIELDS``: candidates, reducers and their iterations,
+    the goal order) take the shipped defaults in the run's ``config.json``; ``inference.svi --resume`` then
+    re-selects the reducer on the validation split with them. Returns ``{field: [before, after]}``."""
+    from inference.config import TrainConfig, to_dict
+    from models.goal_sampler import TEST_TIME_FIELDS
+
+    saved = json.loads(cfg_path.read_text())
+    today = json.loads(json.dumps(to_dict(TrainConfig())["goal"]))  # tuples as the saved JSON lists
+    goal = dict(saved.get("goal") or {})
+    changes = {f: [goal.get(f), today[f]] for f in TEST_TIME_FIELDS if goal.get(f) != today[f]}
+    if changes:
+        goal.update({f: today[f] for f in changes})
+        tmp = cfg_path.with_name(f".{cfg_path.name}.{os.getpid()}.tmp")
+        tmp.write_text(json.dumps({**saved, "goal": goal}, indent=2))
+        os.replace(tmp, cfg_path)
+    return changes
+
+
+def goal_settings_changes(run: Path) -> dict:
+    """``{field: [before, after]}`` of the test-time goal settings a ``--reforecast`` gave ``run`` (empty if none)."""
+    from models.goal_sampler import TEST_TIME_FIELDS
+
+    before, now = run / "before_reforecast" / "config.json", run / "config.json"
+    if not before.exists():
+        return {}
+    b, n = (json.loads(p.read_text()).get("goal") or {} for p in (before, now))
+    return {f: [b.get(f), n.get(f)] for f in TEST_TIME_FIELDS if b.get(f) != n.get(f)}
 
 
 def train_all(args, runs: Path) -> dict[str, float]:
@@ -256,6 +289,7 @@ def collect(args, runs: Path, walls: dict) -> dict:
         bnsp = score_file(run / "predictions.npz")
         test = metrics["test"]
         row = {"scene": scene, "data": SPECS[scene], "units": bnsp["units"], "bnsp": bnsp,
+               "reforecast_goal_settings": goal_settings_changes(run) if getattr(args, "reforecast", False) else {},
                "bnsp_phase1": test.get("phase1"),
                "oracle_goals (ORACLE)": test.get("phase1+2 with oracle goals (oracle)"),
                "baselines": baselines(SPECS[scene], args.seed, run), "paper": PAPER.get(scene), "paper_nsp_sfm": PAPER_NSP.get(scene),
@@ -303,6 +337,18 @@ def _pct(x) -> str:
     return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:.2f}%"
 
 
+def _settings_lines(rows: dict) -> list[str]:
+    """The test-time goal settings a ``--reforecast`` changed (``refresh_test_time_settings``), if any."""
+    changed = {s: r["reforecast_goal_settings"] for s, r in rows.items() if r.get("reforecast_goal_settings")}
+    if not changed:
+        return []
+    desc = {}
+    for s, ch in changed.items():
+        desc.setdefault("; ".join(f"`{f}` {a} -> {b}" for f, (a, b) in ch.items()), []).append(s)
+    return ["- test-time goal settings given to the trained runs by `--reforecast` (today's defaults; the reducer "
+            "re-selected on the validation split): " + ". ".join(f"{', '.join(ss)}: {d}" for d, ss in desc.items())]
+
+
 def markdown(res: dict) -> str:
     rows, avg = res["rows"], res["eth_ucy_average"]
     lines = ["# Accuracy benchmark (best-of-20 ADE/FDE)", "",
@@ -315,6 +361,7 @@ def markdown(res: dict) -> str:
              *(["- `--reforecast`: the runs' trained weights come from an earlier invocation and were not retrained "
                 "here; the forecasts and every score are this commit's, and the last column is the forecasting pass "
                 "alone"] if res.get("reforecast") else []),
+             *_settings_lines(rows),
              "- protocol (default): goals from our goal sampler (observed positions only: each agent's history and "
              "its nearest neighbours' last two observed positions, `GoalSamplerConfig.social_neighbours`), neighbours predicted (all visible "
              "agents rolled out jointly; sample k of a scene gives each agent its k-th goal, each agent's K goals "

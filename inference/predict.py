@@ -65,7 +65,7 @@ def parse_args(argv=None):
     ap.add_argument("--goals", default="model", choices=["model", "ynet", "oracle"])
     ap.add_argument("--num-candidates", type=int, default=None,
                     help="goal candidates per agent before they are reduced to K (goals model; default the run's "
-                         "GoalSamplerConfig.num_candidates, 1000; at most K: K raw draws, no reducer): more cost more "
+                         "GoalSamplerConfig.num_candidates, 3000; at most K: K raw draws, no reducer): more cost more "
                          "time and cover the endpoints better")
     ap.add_argument("--selection", default="best-of-k", choices=["best-of-k", "per-step-oracle"])
     ap.add_argument("--neighbours", default="predicted", choices=["predicted", "ground-truth"],

@@ -63,6 +63,16 @@ Choices made here (each a :class:`GoalSamplerConfig` field):
   smaller validation best-of-20 endpoint FDE at the test-time ``num_candidates`` (the buffer
   ``use_kmedians``; samplers saved before it existed load as k-means). ``python -m benchmarks.goal_reducer``
   measures both on trained runs (``benchmarks/results/goal_reducer.md``).
+* **3000 candidates, 40 k-medians iterations** (``num_candidates``, ``kmedians_iters``; were 1000 and 10).
+  Scratch measurement on the 58f6c4f table's eth and hotel runs (weights unchanged, best-of-20 endpoint FDE in m,
+  validation = phase 0's 2000-agent subset, test = every scored agent): 1000 / 3000 / 10000 candidates with
+  10 k-medians iterations gave eth validation 0.309 / 0.302 / 0.302, test 0.532 / 0.521 / 0.500, hotel
+  validation 0.332 / 0.330 / 0.331, test 0.189 / 0.193 / 0.190; 3000 with 40 iterations eth 0.300 / 0.507,
+  hotel 0.325 / 0.191 (validation / test); 30 k-means iterations instead 0.302 / 0.516 and 0.328 / 0.190. Drawing
+  costs about 3x the 1000 candidates' (``benchmarks/results/goal_candidates.md``). Not kept in the same
+  measurement: latent scales 1.2 and 1.4 (worse on validation: eth 0.308 / 0.327, hotel 0.344 / 0.375) and an
+  ensemble of three phase-0 seeds pooling 3 x 1000 candidates (eth test 0.550, hotel 0.193; single seeds
+  0.54-0.65 and 0.198-0.210: the seed moves eth's test score more than any of these settings).
 * Tried and not kept (3000 steps, one thread, best-of-20 endpoint FDE in m on the leave-one-out test
   scenes, against this configuration's eth 0.592, hotel 0.198, univ 0.392, zara1 0.355, zara2 0.269):
   a speed-relative frame (L = 12 x the agent's mean observed step, sigma relative to L; a scale-invariant
@@ -147,7 +157,7 @@ class GoalSamplerConfig:
         sigma_min_px: px floor of the learned ``sigma_goal``.
         latent_scale: initial prior scale of z at sampling time (1 = the trained prior; PECNet uses 1.3).
         latent_scales: candidates for ``latent_scale``, selected on the validation split after training.
-        num_candidates: candidates drawn per agent before k-means (Y-net: 1000 -> 20).
+        num_candidates: candidates drawn per agent before the reducer (Y-net: 1000 -> 20; 3000 here, module docstring).
         cluster: reduce candidates to K k-means centres in :meth:`GoalSampler.sample`.
         kmeans_iters: Lloyd iterations after k-means++ initialisation.
         reducer: ``"kmeans"`` or ``"kmedians"`` (``kmeans_iters`` k-means iterations, then ``kmedians_iters``
@@ -180,12 +190,12 @@ class GoalSamplerConfig:
     sigma_min_px: float = 1.0
     latent_scale: float = 1.0
     latent_scales: tuple = (0.6, 0.8, 1.0)
-    num_candidates: int = 1000
+    num_candidates: int = 3000
     cluster: bool = True
     kmeans_iters: int = 10
     reducer: str = "kmedians"
     reducers: tuple = ("kmeans", "kmedians")
-    kmedians_iters: int = 10
+    kmedians_iters: int = 40
     order_by_bearing: bool = True
     decollide: bool = True
     decollide_px: float = 20.0
@@ -193,6 +203,12 @@ class GoalSamplerConfig:
     decollide_iters: int = 50
     social_neighbours: int = 8
     nbr_hidden: tuple = (64, 64)
+
+
+# GoalSamplerConfig fields read only at sampling time or by the post-training selection (latent scale, reducer),
+# never by the trained weights: a trained run can take new values of them (``benchmarks.accuracy --reforecast``).
+TEST_TIME_FIELDS = ("latent_scales", "num_candidates", "cluster", "kmeans_iters", "reducers", "kmedians_iters",
+                    "order_by_bearing", "decollide", "decollide_px", "decollide_neighbours", "decollide_iters")
 
 
 def _random(fn, *args, generator: torch.Generator | None, device) -> Tensor:

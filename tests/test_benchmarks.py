@@ -172,16 +172,38 @@ def test_reforecast_sets_the_forecasts_aside_and_needs_finished_runs(tmp_path):
     from benchmarks.accuracy import parse_args, set_aside_forecasts, train_all
     from bnsp_pyro.errors import DataError
 
+    import dataclasses
+    import json
+
+    from benchmarks.accuracy import goal_settings_changes
+    from inference.config import TrainConfig, from_dict, to_dict
+
     run = tmp_path / "hotel"
     (run / "oracle_gt_neighbours_best_of_20").mkdir(parents=True)
-    for name in ("checkpoint.pt", "goal_sampler.pt", "config.json", "metrics.json", "predictions.npz",
+    for name in ("checkpoint.pt", "goal_sampler.pt", "metrics.json", "predictions.npz",
                  "oracle_gt_neighbours_best_of_20/predictions.npz"):
         (run / name).write_text(name)
+    today = TrainConfig()
+    # a run trained with other test-time goal settings (and one training setting that must stay)
+    trained = dataclasses.replace(today, goal=dataclasses.replace(
+        today.goal, num_candidates=today.goal.num_candidates + 7, kmedians_iters=today.goal.kmedians_iters + 3,
+        decollide=not today.goal.decollide, z_dim=today.goal.z_dim + 1))
+    (run / "config.json").write_text(json.dumps(to_dict(trained), indent=2))
     old = set_aside_forecasts(run)
     assert sorted(p.name for p in run.iterdir()) == ["before_reforecast", "checkpoint.pt", "config.json",
                                                      "goal_sampler.pt"]
     assert (old / "oracle_gt_neighbours_best_of_20" / "predictions.npz").read_text().endswith("predictions.npz")
     assert (old / "metrics.json").read_text() == "metrics.json"
+    # the test-time goal settings are today's; the trained ones (z_dim) and the rest of the config are kept
+    assert from_dict(json.loads((old / "config.json").read_text())) == trained
+    now = from_dict(json.loads((run / "config.json").read_text()))
+    assert now == dataclasses.replace(trained, goal=dataclasses.replace(
+        trained.goal, num_candidates=today.goal.num_candidates, kmedians_iters=today.goal.kmedians_iters,
+        decollide=today.goal.decollide))
+    assert goal_settings_changes(run) == {
+        "num_candidates": [trained.goal.num_candidates, today.goal.num_candidates],
+        "kmedians_iters": [trained.goal.kmedians_iters, today.goal.kmedians_iters],
+        "decollide": [trained.goal.decollide, today.goal.decollide]}
     args = parse_args(["--scenes", "hotel", "--reforecast", "--runs", str(tmp_path)])
     with pytest.raises(DataError, match="needs a finished run"):
         train_all(args, tmp_path)  # the forecasts were set aside above: no longer finished
