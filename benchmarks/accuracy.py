@@ -26,6 +26,10 @@ evaluation settings (every neighbour on its true future; best-of-20 and the per-
 its Table 4 "ultra-sampling"), shown in a separate table labelled ORACLE. ``--reuse`` scores finished runs
 as they are; ``--reforecast`` keeps their trained weights and redoes every forecast with the current code
 (for a test-time change: ``inference.svi --resume`` finds every phase trained and goes straight to the test).
+It first gives each run today's test-time goal settings (``models.goal_sampler.TEST_TIME_FIELDS``: candidates,
+reducers, goal order; the run's old ``config.json`` goes to ``before_reforecast/``), with which phase 0's
+post-training selection picks the latent scale and the reducer again on the validation split; the markdown
+names every setting that changed.
 Writes ``--out/accuracy.json`` and ``--out/accuracy.md``.
 """
 from __future__ import annotations
