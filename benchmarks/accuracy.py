@@ -145,35 +145,37 @@ def set_aside_forecasts(run: Path) -> Path:
     return old
 
 
-def refresh_test_time_settings(cfg_path: Path) -> dict:
+def _goal_diff(before: dict, after: dict) -> dict:
+    """``{field: [before, after]}`` of the test-time goal settings (``TEST_TIME_FIELDS``) that differ."""
+    from models.goal_sampler import TEST_TIME_FIELDS
+
+    return {f: [before.get(f), after.get(f)] for f in TEST_TIME_FIELDS if before.get(f) != after.get(f)}
+
+
+def refresh_test_time_settings(cfg_path: Path) -> None:
     """Give a trained run today's test-time goal settings: the ``GoalSamplerConfig`` fields that no trained
     weight depends on (``models.goal_sampler.TEST_TIME_FIELDS``: candidates, reducers and their iterations,
     the goal order) take the shipped defaults in the run's ``config.json``; ``inference.svi --resume`` then
-    re-selects the reducer on the validation split with them. Returns ``{field: [before, after]}``."""
+    re-selects the latent scale and the reducer on the validation split with them."""
     from inference.config import TrainConfig, to_dict
-    from models.goal_sampler import TEST_TIME_FIELDS
 
     saved = json.loads(cfg_path.read_text())
     today = json.loads(json.dumps(to_dict(TrainConfig())["goal"]))  # tuples as the saved JSON lists
     goal = dict(saved.get("goal") or {})
-    changes = {f: [goal.get(f), today[f]] for f in TEST_TIME_FIELDS if goal.get(f) != today[f]}
+    changes = _goal_diff(goal, today)
     if changes:
-        goal.update({f: today[f] for f in changes})
+        goal.update({f: after for f, (_, after) in changes.items()})
         tmp = cfg_path.with_name(f".{cfg_path.name}.{os.getpid()}.tmp")
         tmp.write_text(json.dumps({**saved, "goal": goal}, indent=2))
         os.replace(tmp, cfg_path)
-    return changes
 
 
 def goal_settings_changes(run: Path) -> dict:
     """``{field: [before, after]}`` of the test-time goal settings a ``--reforecast`` gave ``run`` (empty if none)."""
-    from models.goal_sampler import TEST_TIME_FIELDS
-
     before, now = run / "before_reforecast" / "config.json", run / "config.json"
     if not before.exists():
         return {}
-    b, n = (json.loads(p.read_text()).get("goal") or {} for p in (before, now))
-    return {f: [b.get(f), n.get(f)] for f in TEST_TIME_FIELDS if b.get(f) != n.get(f)}
+    return _goal_diff(*(json.loads(p.read_text()).get("goal") or {} for p in (before, now)))
 
 
 def train_all(args, runs: Path) -> dict[str, float]:

@@ -169,13 +169,11 @@ def test_goal_ablation_trains_each_variant_and_scores_validation_and_test(tmp_pa
 def test_reforecast_sets_the_forecasts_aside_and_needs_finished_runs(tmp_path):
     """``--reforecast`` keeps the trained weights, moves the forecasts and scores aside (so that
     ``inference.svi --resume`` only forecasts), refuses unfinished runs, and cannot go with ``--reuse``."""
-    from benchmarks.accuracy import parse_args, set_aside_forecasts, train_all
-    from bnsp_pyro.errors import DataError
-
     import dataclasses
     import json
 
-    from benchmarks.accuracy import goal_settings_changes
+    from benchmarks.accuracy import goal_settings_changes, parse_args, set_aside_forecasts, train_all
+    from bnsp_pyro.errors import DataError
     from inference.config import TrainConfig, from_dict, to_dict
 
     run = tmp_path / "hotel"
