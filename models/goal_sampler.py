@@ -535,10 +535,8 @@ class GoalSampler(nn.Module):
         for s in range(0, B, chunk):  # blocks of agents bound memory; each block is vectorised
             bw, ba = vw[s:s + chunk], va[s:s + chunk]
             h = hist[bw, ba]  # [b, H, 2]
-            c, origin, R = self.encode(h, None if nbr is None else nbr[bw, ba], None if nbr is None else nbr_mask[bw, ba])
-            z = _random(torch.randn, (N, h.shape[0], cfg.z_dim), generator=generator, device=h.device) * scale  # [N, b, Z]
-            y = self.decode(z, c, self.dec_c(c))  # [N, b, 2]
-            g = _to_px(y, origin, R, cfg.length_scale_px).transpose(0, 1)  # [b, N, 2]
+            g, origin, R = self.candidates(h, None if nbr is None else nbr[bw, ba],
+                                           None if nbr is None else nbr_mask[bw, ba], N, generator, scale)  # [b, N, 2]
             if cluster:
                 g = kmeans(g, K, cfg.kmeans_iters, generator, median_iters)  # [b, K, 2]
             if cfg.order_by_bearing:
@@ -549,6 +547,26 @@ class GoalSampler(nn.Module):
             out, _ = decollide(out, hist[:, :, -1], valid, cfg.decollide_px, cfg.decollide_neighbours,
                                cfg.decollide_iters)
         return out
+
+    @torch.no_grad()
+    def candidates(self, h: Tensor, nbr: Tensor | None, nbr_mask: Tensor | None, n: int,
+                   generator: torch.Generator | None = None, latent_scale: float | None = None
+                   ) -> tuple[Tensor, Tensor, Tensor]:
+        """``n`` decoder means per agent, before any reducer (vectorised over agents and candidates).
+
+        Args:
+            h: float32 [b, H, 2] px histories; nbr, nbr_mask: their :func:`neighbour_offsets` rows.
+            latent_scale: z ~ N(0, latent_scale^2 I) (default: the ``latent_scale`` buffer).
+
+        Returns:
+            (goals float32 [b, n, 2] px, origin [b, 2], R [b, 2, 2]: the agents' heading frames).
+        """
+        cfg = self.cfg
+        scale = float(self.latent_scale) if latent_scale is None else latent_scale
+        c, origin, R = self.encode(h, nbr, nbr_mask)
+        z = _random(torch.randn, (n, h.shape[0], cfg.z_dim), generator=generator, device=h.device) * scale  # [n, b, Z]
+        y = self.decode(z, c, self.dec_c(c))  # [n, b, 2]
+        return _to_px(y, origin, R, cfg.length_scale_px).transpose(0, 1), origin, R
 
     # ------------------------------------------------------------------------------- training
     def train_only(self, *groups: str) -> None:
