@@ -74,10 +74,17 @@ def _build(cls, d: dict, where: str):
     return cls(**kw)
 
 
+# Goal-sampler fields that every saved run config holds (``to_dict`` writes them all, and they predate the neighbour
+# code): a goal section with all of them is a saved run's, not a user's partial override.
+_SAVED_GOAL_KEYS = ("hist_hidden", "feat_dim", "enc_hidden", "dec_hidden", "z_dim", "length_scale_px", "rotate",
+                    "sigma_goal_px", "latent_scale", "num_candidates", "kmeans_iters")
+
+
 def from_dict(d: dict, where: str = "config") -> TrainConfig:
     goal = d.get("goal") if isinstance(d, dict) else None
-    if isinstance(goal, dict) and "social_neighbours" not in goal:
-        # a run saved before the goal sampler's neighbour code existed: its sampler reads the history only
+    if isinstance(goal, dict) and "social_neighbours" not in goal and all(k in goal for k in _SAVED_GOAL_KEYS):
+        # a run saved before the goal sampler's neighbour code existed: its sampler reads the history only.
+        # A user's config that names only a few goal fields keeps the default neighbour code.
         d = {**d, "goal": {**goal, "social_neighbours": 0}}
     return _build(TrainConfig, d, where)
 

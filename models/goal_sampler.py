@@ -175,6 +175,9 @@ class GoalSamplerConfig:
         social_neighbours: M, the nearest other agents (at the last observed frame) whose last two
             observed positions enter the history code (0 = history only; module docstring).
         nbr_hidden: per-neighbour encoder hidden layers (input 4 normalised offsets).
+        members: S, a seed ensemble: phase 0 trains S samplers (seeds ``seed``, ``seed + 1``, ...; the first is
+            the one a single sampler would be) and :meth:`GoalSampler.sample` pools their candidates, each
+            member drawing ``num_candidates`` (module docstring). 1 = one sampler.
     """
 
     hist_hidden: tuple = (128, 128)
@@ -203,6 +206,7 @@ class GoalSamplerConfig:
     decollide_iters: int = 50
     social_neighbours: int = 8
     nbr_hidden: tuple = (64, 64)
+    members: int = 1
 
 
 # GoalSamplerConfig fields read only at sampling time or by the post-training selection (latent scale, reducer),
@@ -364,6 +368,15 @@ class GoalSampler(nn.Module):
             raise ValueError(f"GoalSamplerConfig.reducer must be one of {REDUCERS}, got {cfg.reducer!r}")
         self.register_buffer("use_kmedians", torch.tensor(cfg.reducer == "kmedians"))  # set on val after training
         self._register_load_state_dict_pre_hook(_older_checkpoint)
+        # The other members of a seed ensemble (``cfg.members``), sampled with this one; a plain list, so that
+        # this sampler's own state dict (its checkpoint) is the same with or without them.
+        self.pool: list[GoalSampler] = []
+
+    def _apply(self, fn, *args, **kwargs):  # .to(device) etc. also move the ensemble's other members
+        super()._apply(fn, *args, **kwargs)
+        for m in self.pool:
+            m._apply(fn, *args, **kwargs)
+        return self
 
     @property
     def reducer(self) -> str:
@@ -492,6 +505,9 @@ class GoalSampler(nn.Module):
         ``num_samples`` raw draws. With ``cfg.order_by_bearing`` the K goals of each agent are sorted by
         bearing in its heading frame (the order couples agents in the joint samples). Only
         ``valid`` agents are computed; the others get their last observed position (finite padding).
+        With a seed ensemble (:attr:`pool`, ``cfg.members`` > 1) every member draws ``num_candidates``
+        and the reducer (this sampler's) reduces them together; without a reducer the k-th of the K raw
+        draws comes from member k mod S.
 
         Args:
             hist: float32 [W, A, H, 2] px (fill unannotated frames first, e.g. ``models.bnsp.fill_history``).
@@ -535,8 +551,13 @@ class GoalSampler(nn.Module):
         for s in range(0, B, chunk):  # blocks of agents bound memory; each block is vectorised
             bw, ba = vw[s:s + chunk], va[s:s + chunk]
             h = hist[bw, ba]  # [b, H, 2]
-            g, origin, R = self.candidates(h, None if nbr is None else nbr[bw, ba],
-                                           None if nbr is None else nbr_mask[bw, ba], N, generator, scale)  # [b, N, 2]
+            hb = (h, None if nbr is None else nbr[bw, ba], None if nbr is None else nbr_mask[bw, ba], N, generator)
+            g, origin, R = self.candidates(*hb, scale)  # [b, N, 2]
+            if self.pool:  # a seed ensemble: every member draws N (at its own scale unless one is given)
+                g = torch.cat([g] + [m.candidates(*hb, latent_scale)[0] for m in self.pool], 1)  # [b, S N, 2]
+                if not cluster:  # K raw draws, the k-th from member k mod S
+                    k = torch.arange(K, device=g.device)
+                    g = g.reshape(g.shape[0], len(self.pool) + 1, N, 2)[:, k % (len(self.pool) + 1), k]
             if cluster:
                 g = kmeans(g, K, cfg.kmeans_iters, generator, median_iters)  # [b, K, 2]
             if cfg.order_by_bearing:

@@ -291,6 +291,8 @@ def test_social_sampler_is_rotation_equivariant_and_reads_only_present_neighbour
 
 
 def test_social_sampler_trains_and_older_configs_mean_history_only(tmp_path):
+    import dataclasses
+
     from bnsp_pyro.data import load_split
     from inference.config import from_dict, to_dict, TrainConfig
     from models.goal_sampler import train_goal_sampler
@@ -303,6 +305,8 @@ def test_social_sampler_trains_and_older_configs_mean_history_only(tmp_path):
     d = to_dict(TrainConfig())
     del d["goal"]["social_neighbours"]  # a run saved before the neighbour code existed
     assert from_dict(d).goal.social_neighbours == 0
+    # a user's config naming only some goal fields keeps the default neighbour code
+    assert from_dict({"goal": {"members": 2}}).goal == dataclasses.replace(TrainConfig().goal, members=2)
 
 
 def _line_cost_bruteforce(goals, last, valid, pair_px, m, steps=4000):
@@ -377,3 +381,51 @@ def test_sampler_decollides_by_default_without_changing_any_agents_goals():
                             SMALL.decollide_iters)
     assert torch.equal(a, expected)
     torch.testing.assert_close(a[:, valid].sort(0).values, b[:, valid].sort(0).values)
+
+
+def test_seed_ensemble_pools_every_members_candidates():
+    """``GoalSampler.pool`` (``GoalSamplerConfig.members`` > 1): every member draws ``num_candidates`` and the
+    reducer sees them all; without a reducer the k-th raw draw is member k mod S's; the first member's state
+    dict is unchanged by the pool, and moving the sampler moves the members."""
+    import dataclasses
+
+    cfg = dataclasses.replace(SMALL, order_by_bearing=False, decollide=False, num_candidates=100)
+    pos, valid = toy(W=4, A=3)
+    hist, last = pos[:, :, :H_OBS], pos[:, :, H_OBS - 1]
+    torch.manual_seed(0)
+    near, far = GoalSampler(cfg), GoalSampler(cfg)
+    with torch.no_grad():
+        far.dec[-1].bias += 50.0  # this member's goals lie about 50 L = 5000 px from the agent
+    keys = set(near.state_dict())
+    near.pool = [far]
+    assert set(near.state_dict()) == keys
+    dist = lambda g: (g - last).norm(dim=-1)[:, valid]  # noqa: E731  [K, N]
+    alone = GoalSampler(cfg)
+    alone.load_state_dict(near.state_dict())
+    assert (dist(alone.sample(hist, valid, 2)) < 2000).all()  # one member: every goal near
+    pooled = dist(near.sample(hist, valid, 2, generator=torch.Generator().manual_seed(1))).sort(0).values
+    assert (pooled[0] < 2000).all() and (pooled[1] > 2000).all()  # one centre per member's cloud
+    raw = dist(near.sample(hist, valid, 4, cluster=False))
+    assert (raw[0::2] < 2000).all() and (raw[1::2] > 2000).all()  # draw k from member k mod 2
+    near.double()
+    assert far.dec[-1].bias.dtype == torch.float64
+
+
+def test_load_goal_sampler_needs_every_member(tmp_path):
+    """A run whose config asks for a seed ensemble loads every member file, and one missing is a one-line
+    ``DataError`` naming the file."""
+    import dataclasses
+
+    from bnsp_pyro.errors import DataError
+    from inference.goals import GOAL_SAMPLER_FILE, load_goal_sampler, member_file
+
+    cfg = dataclasses.replace(SMALL, members=3)
+    for m in (0, 1):
+        torch.save({"model": GoalSampler(cfg).state_dict()}, tmp_path / member_file(m))
+    assert member_file(0) == GOAL_SAMPLER_FILE
+    with pytest.raises(DataError, match="goal_sampler_m2.pt: missing"):
+        load_goal_sampler(tmp_path, cfg)
+    torch.save({"model": GoalSampler(cfg).state_dict()}, tmp_path / member_file(2))
+    gs = load_goal_sampler(tmp_path, cfg)
+    assert len(gs.pool) == 2 and not any(p.requires_grad for m in (gs, *gs.pool) for p in m.parameters())
+    assert len(load_goal_sampler(tmp_path, SMALL).pool) == 0

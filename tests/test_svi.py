@@ -353,3 +353,28 @@ def test_goal_candidates_benchmark(cli_run, tmp_path):
         proc = subprocess.run([sys.executable, "-m", "benchmarks.goal_candidates", *argv], capture_output=True,
                               text=True, env=ENV)
         assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1 and says in proc.stderr
+
+
+def test_seed_ensemble_trains_extra_members_without_changing_phases_1_and_2(cli_run, crowd, tmp_path):
+    """``goal.members = 2``: phase 0 trains a second sampler (``goal_sampler_m1.pt``, seed + 1) from RNG state that
+    is put back afterwards, so phases 1-2 end with the very parameters of the single-sampler run; the test goals
+    then come from both members, and the run is named in the outputs."""
+    proc0, out0 = cli_run
+    assert proc0.returncode == 0, proc0.stderr[-2000:]
+    data, _ = crowd
+    cfg = tmp_path / "ens.json"
+    cfg.write_text(json.dumps({**TINY, "goal": {"members": 2}}))
+    out = tmp_path / "ens"
+    proc = _cli("--data", data, "--config", cfg, "--phase1-steps", 2, "--phase2-steps", 2, "--out", out,
+                "--no-progress")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "ensemble member 2 of 2 (seed 1)" in proc.stdout and f"{out / 'goal_sampler_m1.pt'}" in proc.stdout
+    g0 = torch.load(out / "goal_sampler.pt", weights_only=False)["model"]
+    g1 = torch.load(out / "goal_sampler_m1.pt", weights_only=False)["model"]
+    single = torch.load(out0 / "goal_sampler.pt", weights_only=False)["model"]
+    assert all(torch.equal(g0[k], single[k]) for k in single)  # member 0 is the single run's sampler
+    assert not all(torch.equal(g0[k], g1[k]) for k in g0 if g0[k].is_floating_point())
+    a = torch.load(out / "checkpoint.pt", weights_only=False)["model"]
+    b = torch.load(out0 / "checkpoint.pt", weights_only=False)["model"]
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert not np.array_equal(load_predictions(out / "predictions.npz").pred, load_predictions(out0 / "predictions.npz").pred)
