@@ -298,7 +298,8 @@ def main(argv=None) -> list[dict]:
         from concurrent.futures import ProcessPoolExecutor
 
         with ProcessPoolExecutor(args.jobs) as ex:
-            rows = list(ex.map(one, *zip(*jobs), [steps] * len(jobs), [args.draws] * len(jobs)))
+            sc, vs, sds = zip(*jobs)
+            rows = list(ex.map(one, sc, vs, [steps] * len(jobs), sds, [args.draws] * len(jobs)))
             member_rows = [[r for r in rows if (r["scene"], r["variant"]) == g] for g in groups]
             ensembles = list(ex.map(ensemble, *zip(*groups), member_rows)) if groups else []
     else:

@@ -86,6 +86,9 @@ def from_dict(d: dict, where: str = "config") -> TrainConfig:
         # a run saved before the goal sampler's neighbour code existed: its sampler reads the history only.
         # A user's config that names only a few goal fields keeps the default neighbour code.
         d = {**d, "goal": {**goal, "social_neighbours": 0}}
+        goal = d["goal"]
+    if isinstance(goal, dict) and "members" not in goal and all(k in goal for k in _SAVED_GOAL_KEYS):
+        d = {**d, "goal": {**goal, "members": 1}}  # saved before seed ensembles existed: one goal sampler
     return _build(TrainConfig, d, where)
 
 

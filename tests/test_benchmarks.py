@@ -148,6 +148,7 @@ def test_goal_ablation_trains_each_variant_and_scores_validation_and_test(tmp_pa
                           "--out", str(tmp_path)])
     assert [r["variant"] for r in rows] == ["history", "neighbours"]
     assert rows[0]["overrides"] == {"social_neighbours": 0} and rows[1]["overrides"] == {}
+    assert all(r["steps"] == 4 and r["seed"] == 0 for r in rows)
     n = load_split("synthetic", "test").num_scored
     for r in rows:
         assert r["test_agents"] == n and np.isfinite(r["val_fde20"]) and np.isfinite(r["test_fde20"])

@@ -305,6 +305,8 @@ def test_social_sampler_trains_and_older_configs_mean_history_only(tmp_path):
     d = to_dict(TrainConfig())
     del d["goal"]["social_neighbours"]  # a run saved before the neighbour code existed
     assert from_dict(d).goal.social_neighbours == 0
+    del d["goal"]["members"]  # saved before seed ensembles existed: one sampler, whatever today's default
+    assert from_dict(d).goal.members == 1
     # a user's config naming only some goal fields keeps the default neighbour code
     assert from_dict({"goal": {"members": 2}}).goal == dataclasses.replace(TrainConfig().goal, members=2)
 
