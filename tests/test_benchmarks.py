@@ -161,7 +161,8 @@ def test_goal_ablation_trains_each_variant_and_scores_validation_and_test(tmp_pa
     assert "| synthetic | neighbours | " in md
     assert json.loads((tmp_path / "goal_ablation.json").read_text())["rows"][1]["variant"] == "neighbours"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    for argv, says in ((["--variants", "nope"], "nope"), (["--scenes", "mars"], "mars")):
+    for argv, says in ((["--variants", "nope"], "nope"), (["--scenes", "mars"], "mars"), (["--seeds", "0,x"], "--seeds"),
+                       (["--draws", "0"], "--draws")):
         proc = subprocess.run([sys.executable, "-m", "benchmarks.goal_ablation", *argv, "--out", str(tmp_path)],
                               capture_output=True, text=True, env=env)
         assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1 and says in proc.stderr
@@ -208,3 +209,31 @@ def test_reforecast_sets_the_forecasts_aside_and_needs_finished_runs(tmp_path):
         train_all(args, tmp_path)  # the forecasts were set aside above: no longer finished
     with pytest.raises(DataError, match="pass one"):
         parse_args(["--scenes", "hotel", "--reforecast", "--reuse"])
+
+
+def test_goal_ablation_seeds_draws_and_the_seed_ensemble(tmp_path):
+    """``--seeds 0,1 --draws 2 --jobs 2``: one row per seed with its own steps and seed, every row scored on the
+    common validation subset and twice on the test, one pooled ensemble row per (scene, variant), and the
+    markdown's section on chance; :func:`pooled_endpoint_fde` of one sampler is that sampler's best-of-K."""
+    from benchmarks.goal_ablation import main as ablation_main, pooled_endpoint_fde
+    from bnsp_pyro.data import load_split
+    from models.goal_sampler import GoalSampler, GoalSamplerConfig, endpoint_fde
+
+    rows = ablation_main(["--scenes", "synthetic", "--variants", "neighbours", "--steps", "3", "--seeds", "0,1",
+                          "--draws", "2", "--jobs", "2", "--out", str(tmp_path)])
+    assert [(r["seed"], r["steps"]) for r in rows] == [(0, 3), (1, 3)]
+    for r in rows:
+        assert len(r["test_fde20_draws"]) == 2 and r["test_fde20_draws"][0] == r["test_fde20"]
+        assert np.isfinite(r["val_common_fde20"]) and "_state" not in r
+    assert rows[0]["val_common_fde20"] == rows[0]["val_fde20"]  # seed 0's subset is the common one
+    saved = json.loads((tmp_path / "goal_ablation.json").read_text())
+    (ens,) = saved["ensembles"]
+    assert ens["seeds"] == [0, 1] and np.isfinite(ens["test_fde20"]) and saved["meta"]["seeds"] == [0, 1]
+    md = (tmp_path / "goal_ablation.md").read_text()
+    assert "How far chance moves these numbers" in md and "| synthetic | neighbours | " in md
+    torch.manual_seed(0)
+    gs = GoalSampler(GoalSamplerConfig(num_candidates=300))
+    win = load_split("synthetic", "test").index(slice(0, 8))
+    one = endpoint_fde(gs, win, 20, generator=torch.Generator().manual_seed(3), reducer="kmedians")
+    pooled = pooled_endpoint_fde([gs], win, 20, generator=torch.Generator().manual_seed(3))
+    assert abs(one["fde"] - pooled["fde"]) < 1e-5 and one["num_agents"] == pooled["num_agents"]
