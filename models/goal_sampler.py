@@ -112,6 +112,18 @@ Choices made here (each a :class:`GoalSamplerConfig` field):
   ~22 px/m and the others' ~45 px/m share one scale). Test FDE at the same seed and 3000 steps: eth
   0.705 against 0.602 in pixels, hotel 0.215 against 0.212, univ 0.393, zara1 0.359 (no better than
   the figures above).
+* Also tried, not kept (scratch variants of ``benchmarks.goal_ablation``, phase 0 alone, 3000 steps, seed 0,
+  validation / test best-of-20 endpoint FDE in m against the shipped sampler's eth 0.299 / 0.521, hotel 0.323 /
+  0.181, univ 0.279 / 0.392 in the same run): a **conditional prior** ``p(z | c) = Normal(mu_p(c), s_p(c))``
+  instead of ``Normal(0, I)`` gave eth 0.300 / 0.652, hotel 0.325 / 0.193, univ 0.293 / 0.392; a fixed
+  ``sigma_goal`` of 4 px (the learned one ends at 10-14 px) eth 0.390 / 0.626, hotel 0.393 / 0.257; both
+  together eth 0.306 / 0.713, hotel 0.337 / 0.191. None is better on validation.
+* **Seed ensemble** (``members``, default 1): phase 0 trains S samplers with seeds ``seed``, ``seed + 1``, ...
+  (:func:`inference.svi.train`; the extra members from RNG state that is put back afterwards, so phases 1-2
+  are the same as with one sampler) and :meth:`GoalSampler.sample` pools their candidates, each member
+  drawing ``num_candidates`` at its own latent scale, reduced with the first member's reducer (a deep
+  ensemble: a uniform mixture of S independently fitted CVAEs). ``python -m benchmarks.goal_ablation
+  --seeds 0,1,2 --draws 2`` measures it against the single seeds (``benchmarks/results/goal_seeds/``).
 * No scene map: the endpoint depends on the histories only. The walkable maps of ETH/UCY are coarse, and
   the test scene is unseen in leave-one-out. On eth's test split 18% of the true endpoints (and 12% of
   the last observed positions) fall on cells the oracle map marks unwalkable, so filtering candidates by
