@@ -122,8 +122,13 @@ Choices made here (each a :class:`GoalSamplerConfig` field):
   (:func:`inference.svi.train`; the extra members from RNG state that is put back afterwards, so phases 1-2
   are the same as with one sampler) and :meth:`GoalSampler.sample` pools their candidates, each member
   drawing ``num_candidates`` at its own latent scale, reduced with the first member's reducer (a deep
-  ensemble: a uniform mixture of S independently fitted CVAEs). ``python -m benchmarks.goal_ablation
-  --seeds 0,1,2 --draws 2`` measures it against the single seeds (``benchmarks/results/goal_seeds/``).
+  ensemble: a uniform mixture of S independently fitted CVAEs). ``python -m benchmarks.goal_ablation --scenes
+  univ,eth,hotel,zara1,zara2 --variants neighbours --seeds 0,1,2 --draws 2 --jobs 2 --out
+  benchmarks/results/goal_seeds`` (80 min; best-of-20 endpoint FDE in m, validation on one common subset / test):
+  the single seeds average 0.3128 ± 0.0020 / 0.3435 ± 0.0070 over ETH/UCY (seed-to-seed sd; eth's test alone
+  0.52-0.57), the ensemble of the three 0.3050 / 0.3358. It is better on validation on every scene, and on test
+  than every single seed on univ, hotel, zara1 and zara2 (eth: 0.545 against 0.521 / 0.573 / 0.560). It costs S
+  phase-0 trainings and S times the candidates. The default stays 1 until the accuracy table is retrained with it.
 * No scene map: the endpoint depends on the histories only. The walkable maps of ETH/UCY are coarse, and
   the test scene is unseen in leave-one-out. On eth's test split 18% of the true endpoints (and 12% of
   the last observed positions) fall on cells the oracle map marks unwalkable, so filtering candidates by
