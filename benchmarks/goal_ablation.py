@@ -132,37 +132,20 @@ def one(scene: str, variant: str, steps: int, seed: int, draws: int = 1) -> dict
     return res
 
 
-@torch.no_grad()
 def pooled_endpoint_fde(samplers: list, windows, num_samples: int = 20, num_candidates: int | None = None,
                         generator: torch.Generator | None = None, reducer: str = "kmedians") -> dict:
-    """Best-of-K endpoint error of a seed ensemble (world units): per scored agent each of the S samplers
-    draws ``num_candidates`` decoder means (``GoalSampler.candidates``, each at its own latent scale),
-    and the pooled candidates are reduced to K together (``models.goal_sampler.kmeans``; k-medians
-    iterations with ``reducer="kmedians"``). The samplers must share their neighbour count."""
-    from bnsp_pyro.predictions import model_to_world
-    from models.goal_sampler import kmeans, neighbour_offsets, observed_history
+    """Best-of-K endpoint error of a seed ensemble (world units): the first sampler with the others as its
+    :attr:`~models.goal_sampler.GoalSampler.pool` (each member draws ``num_candidates`` at its own latent
+    scale, reduced to K together with ``reducer``), scored by ``models.goal_sampler.endpoint_fde``."""
+    from models.goal_sampler import endpoint_fde
 
-    cfg = samplers[0].cfg
-    if len({s.cfg.social_neighbours for s in samplers}) != 1:
-        raise ValueError("pooled_endpoint_fde: the samplers read different numbers of neighbours")
-    n_each = cfg.num_candidates if num_candidates is None else int(num_candidates)
-    hist, rolled = observed_history(windows)
-    vw, va = windows.scored.nonzero(as_tuple=True)
-    nbr = mask = None
-    if cfg.social_neighbours > 0:
-        nbr, mask = neighbour_offsets(hist, rolled, cfg.social_neighbours)
-    goals = []
-    for s in range(0, vw.numel(), 256):  # blocks of agents bound memory; each block is vectorised
-        bw, ba = vw[s:s + 256], va[s:s + 256]
-        cand = torch.cat([m.candidates(hist[bw, ba], None if nbr is None else nbr[bw, ba],
-                                       None if nbr is None else mask[bw, ba], n_each, generator)[0]
-                          for m in samplers], 1)  # [b, S n_each, 2]
-        goals.append(kmeans(cand, num_samples, cfg.kmeans_iters, generator,
-                            cfg.kmedians_iters if reducer == "kmedians" else 0))  # [b, K, 2]
-    px = hist[:, :, -1].unsqueeze(0).expand(num_samples, *hist.shape[:2], 2).clone()  # [K, W, A, 2]
-    px[:, vw, va] = torch.cat(goals).transpose(0, 1)
-    d = (model_to_world(windows, px, window_dim=1) - windows.world[:, :, -1]).norm(dim=-1)[:, windows.scored]
-    return {"fde": float(d.min(0).values.mean()), "fde_mean": float(d.mean(0).mean()), "num_agents": int(d.shape[1])}
+    head, kept = samplers[0], samplers[0].pool
+    head.pool = list(samplers[1:])
+    try:
+        return endpoint_fde(head, windows, num_samples, num_candidates=num_candidates, generator=generator,
+                            reducer=reducer)
+    finally:
+        head.pool = kept
 
 
 def ensemble(scene: str, variant: str, rows: list[dict]) -> dict:

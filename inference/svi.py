@@ -35,7 +35,7 @@ from inference import distributed
 from inference.config import TrainConfig, from_dict, load_config, to_dict
 from inference.fit import Checkpoint, PhaseSpec, fit
 from inference.forecast import draw_goals, forecast, score, straight_line_to_goal, straight_lines_to_goals
-from inference.goals import GOAL_SAMPLER_FILE, member_file, model_goals
+from inference.goals import member_file, model_goals
 from models.goal_sampler import GoalSampler, train_goal_sampler
 from models.bnsp import BNSP, rollout_batch
 from models.residual import (no_residual_nll, residual_errors, residual_guide, residual_model, residual_neg_elbo,
@@ -166,28 +166,25 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
     sampler = None
     if cfg.phase0_steps > 0:
         log(f"phase 0: goal sampler, {cfg.phase0_steps} SVI steps, batch {cfg.phase0_batch_size} agents")
-        sampler = GoalSampler(cfg.goal).to(device)
-        ckpt0 = Checkpoint(out / GOAL_SAMPLER_FILE, sampler, extra={"config": to_dict(cfg)})
-        sampler, _ = train_goal_sampler(train_w, val_w, cfg.goal, steps=cfg.phase0_steps,
-                                        batch_size=cfg.phase0_batch_size, lr=cfg.lr_phase0, ckpt=ckpt0,
-                                        seed=cfg.seed, log=log, progress=progress,
-                                        eval_every=max(cfg.phase0_steps // 6, 1),
-                                        checkpoint_every=max(cfg.phase0_steps // 6, 1))
-        if cfg.goal.members > 1:
-            # A seed ensemble: members 1.. are trained with seeds seed + m from RNG state that is put back
-            # afterwards, so that phases 1-2 draw exactly what they would after a single sampler.
-            rng = pyro.util.get_rng_state()
-            for m in range(1, cfg.goal.members):
-                log(f"phase 0, ensemble member {m + 1} of {cfg.goal.members} (seed {cfg.seed + m})")
-                member = GoalSampler(cfg.goal).to(device)
-                ckpt_m = Checkpoint(out / member_file(m), member, extra={"config": to_dict(cfg)})
-                member, _ = train_goal_sampler(train_w, val_w, cfg.goal, steps=cfg.phase0_steps,
-                                               batch_size=cfg.phase0_batch_size, lr=cfg.lr_phase0, ckpt=ckpt_m,
-                                               seed=cfg.seed + m, log=log, progress=progress,
-                                               eval_every=max(cfg.phase0_steps // 6, 1),
-                                               checkpoint_every=max(cfg.phase0_steps // 6, 1))
-                sampler.pool.append(member)
-            pyro.util.set_rng_state(rng)
+
+        def train_member(m: int) -> GoalSampler:
+            gs = GoalSampler(cfg.goal).to(device)
+            ckpt_m = Checkpoint(out / member_file(m), gs, extra={"config": to_dict(cfg)})
+            gs, _ = train_goal_sampler(train_w, val_w, cfg.goal, steps=cfg.phase0_steps,
+                                       batch_size=cfg.phase0_batch_size, lr=cfg.lr_phase0, ckpt=ckpt_m,
+                                       seed=cfg.seed + m, log=log, progress=progress,
+                                       eval_every=max(cfg.phase0_steps // 6, 1),
+                                       checkpoint_every=max(cfg.phase0_steps // 6, 1))
+            return gs
+
+        sampler = train_member(0)
+        # A seed ensemble (GoalSamplerConfig.members): members 1.. are trained with seeds seed + m from RNG
+        # state that is put back afterwards, so that phases 1-2 draw exactly what they would after one sampler.
+        rng = pyro.util.get_rng_state()
+        for m in range(1, cfg.goal.members):
+            log(f"phase 0, ensemble member {m + 1} of {cfg.goal.members} (seed {cfg.seed + m})")
+            sampler.pool.append(train_member(m))
+        pyro.util.set_rng_state(rng)
         goal_fn, goals_label = model_goals(sampler, seed=cfg.seed), "model goals"
     else:
         log("no goal sampler (phase0_steps = 0): validation and test use oracle goals")
@@ -335,8 +332,7 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
     log(f"wrote {out / 'config.json'}, {out / 'checkpoint.pt'}, {out / 'metrics.json'}, "
         f"{out / 'predictions.npz'} ({goals_label})"
         + (f", {out / 'predictions_phase1.npz'}" if pred1 is not None else "")
-        + (f", {out / GOAL_SAMPLER_FILE}" if sampler is not None else "")
-        + "".join(f", {out / member_file(m)}" for m in range(1, len(sampler.pool) + 1 if sampler is not None else 1)))
+        + "".join(f", {out / member_file(m)}" for m in range(0 if sampler is None else 1 + len(sampler.pool))))
     return result
 
 

@@ -559,6 +559,8 @@ class GoalSampler(nn.Module):
         B = vw.numel()
         if B == 0:
             return out
+        if any(m.cfg.social_neighbours != cfg.social_neighbours for m in self.pool):
+            raise ValueError("GoalSampler.pool: every member must read the same number of neighbours")
         nbr = nbr_mask = None
         if cfg.social_neighbours > 0:
             nbr, nbr_mask = neighbour_offsets(hist, valid if present is None else present, cfg.social_neighbours)
