@@ -28,8 +28,9 @@ as they are; ``--reforecast`` keeps their trained weights and redoes every forec
 (for a test-time change: ``inference.svi --resume`` finds every phase trained and goes straight to the test).
 It first gives each run today's test-time goal settings (``models.goal_sampler.TEST_TIME_FIELDS``: candidates,
 reducers, goal order; the run's old ``config.json`` goes to ``before_reforecast/``), with which phase 0's
-post-training selection picks the latent scale and the reducer again on the validation split; the markdown
-names every setting that changed.
+post-training selection picks the latent scale and the reducer again on the validation split, and today's
+seed-ensemble size (``ADDABLE_FIELDS``: ``members``; the missing members are trained, exactly as a fresh run
+would train them); the markdown names every setting that changed.
 Writes ``--out/accuracy.json`` and ``--out/accuracy.md``.
 """
 from __future__ import annotations
@@ -146,17 +147,22 @@ def set_aside_forecasts(run: Path) -> Path:
 
 
 def _goal_diff(before: dict, after: dict) -> dict:
-    """``{field: [before, after]}`` of the test-time goal settings (``TEST_TIME_FIELDS``) that differ."""
-    from models.goal_sampler import TEST_TIME_FIELDS
+    """``{field: [before, after]}`` of the goal settings a trained run can take (``TEST_TIME_FIELDS`` and
+    ``ADDABLE_FIELDS``) that differ; a ``members`` missing from an older config counts as 1."""
+    from models.goal_sampler import ADDABLE_FIELDS, TEST_TIME_FIELDS
 
-    return {f: [before.get(f), after.get(f)] for f in TEST_TIME_FIELDS if before.get(f) != after.get(f)}
+    before = {"members": 1, **before}
+    return {f: [before.get(f), after.get(f)] for f in (*TEST_TIME_FIELDS, *ADDABLE_FIELDS)
+            if before.get(f) != after.get(f)}
 
 
 def refresh_test_time_settings(cfg_path: Path) -> None:
     """Give a trained run today's test-time goal settings: the ``GoalSamplerConfig`` fields that no trained
     weight depends on (``models.goal_sampler.TEST_TIME_FIELDS``: candidates, reducers and their iterations,
     the goal order) take the shipped defaults in the run's ``config.json``; ``inference.svi --resume`` then
-    re-selects the latent scale and the reducer on the validation split with them."""
+    re-selects the latent scale and the reducer on the validation split with them. So does the seed ensemble's
+    size (``ADDABLE_FIELDS``: ``members``), whose missing members ``--resume`` trains (seeds seed + m, from the
+    run's training split; the trained phase-0 member and phases 1-2 stay as they are)."""
     from inference.config import TrainConfig, to_dict
 
     saved = json.loads(cfg_path.read_text())
@@ -351,8 +357,9 @@ def _settings_lines(rows: dict) -> list[str]:
     desc = {}
     for s, ch in changed.items():
         desc.setdefault("; ".join(f"`{f}` {a} -> {b}" for f, (a, b) in ch.items()), []).append(s)
-    return ["- test-time goal settings given to the trained runs by `--reforecast` (today's defaults; the reducer "
-            "re-selected on the validation split): " + ". ".join(f"{', '.join(ss)}: {d}" for d, ss in desc.items())]
+    return ["- goal settings given to the trained runs by `--reforecast` (today's defaults; the reducer "
+            "re-selected on the validation split; `members`: the added seed-ensemble members trained in this "
+            "invocation): " + ". ".join(f"{', '.join(ss)}: {d}" for d, ss in desc.items())]
 
 
 def markdown(res: dict) -> str:
@@ -365,8 +372,9 @@ def markdown(res: dict) -> str:
              "with `--reuse` the column is the run's own `metrics.json` wall time, which after a `--resume` "
              "counts only the resumed part)",
              *(["- `--reforecast`: the runs' trained weights come from an earlier invocation and were not retrained "
-                "here; the forecasts and every score are this commit's, and the last column is the forecasting pass "
-                "alone"] if res.get("reforecast") else []),
+                "here (except added seed-ensemble members, below); the forecasts and every score are this commit's, "
+                "and the last column is the forecasting pass alone (with the added members' training)"]
+              if res.get("reforecast") else []),
              *_settings_lines(rows),
              "- protocol (default): goals from our goal sampler (observed positions only: each agent's history and "
              "its nearest neighbours' last two observed positions, `GoalSamplerConfig.social_neighbours`), neighbours predicted (all visible "

@@ -168,6 +168,11 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
         log(f"phase 0: goal sampler, {cfg.phase0_steps} SVI steps, batch {cfg.phase0_batch_size} agents")
 
         def train_member(m: int) -> GoalSampler:
+            if m > 0:
+                # Member m's initial weights from its own seed too: it then depends on (config, data, m) alone,
+                # so a member added to a trained run later (``--resume`` after raising ``goal.members``) is
+                # the one a fresh run would train. Member 0 starts from the run's seed set above.
+                pyro.set_rng_seed(cfg.seed + m)
             gs = GoalSampler(cfg.goal).to(device)
             ckpt_m = Checkpoint(out / member_file(m), gs, extra={"config": to_dict(cfg)})
             gs, _ = train_goal_sampler(train_w, val_w, cfg.goal, steps=cfg.phase0_steps,
@@ -178,8 +183,9 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
             return gs
 
         sampler = train_member(0)
-        # A seed ensemble (GoalSamplerConfig.members): members 1.. are trained with seeds seed + m from RNG
-        # state that is put back afterwards, so that phases 1-2 draw exactly what they would after one sampler.
+        # A seed ensemble (GoalSamplerConfig.members): members 1.. are trained with seeds seed + m, and the RNG
+        # state is put back afterwards, so that phases 1-2 draw exactly what they would after one sampler. On
+        # --resume the members already trained are loaded from their files and the missing ones trained.
         rng = pyro.util.get_rng_state()
         for m in range(1, cfg.goal.members):
             log(f"phase 0, ensemble member {m + 1} of {cfg.goal.members} (seed {cfg.seed + m})")

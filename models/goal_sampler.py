@@ -223,13 +223,17 @@ class GoalSamplerConfig:
     decollide_iters: int = 50
     social_neighbours: int = 8
     nbr_hidden: tuple = (64, 64)
-    members: int = 1
+    members: int = 3
 
 
 # GoalSamplerConfig fields read only at sampling time or by the post-training selection (latent scale, reducer),
 # never by the trained weights: a trained run can take new values of them (``benchmarks.accuracy --reforecast``).
 TEST_TIME_FIELDS = ("latent_scales", "num_candidates", "cluster", "kmeans_iters", "reducers", "kmedians_iters",
                     "order_by_bearing", "decollide", "decollide_px", "decollide_neighbours", "decollide_iters")
+# GoalSamplerConfig fields a trained run can also take new values of, by training only what is missing: seed-ensemble
+# members m >= 1 depend on (config, data, seed + m) alone and phases 1-2 never see them, so ``inference.svi --resume``
+# on a run whose ``goal.members`` was raised trains the new members and changes nothing trained before.
+ADDABLE_FIELDS = ("members",)
 
 
 def _random(fn, *args, generator: torch.Generator | None, device) -> Tensor:

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -378,3 +379,19 @@ def test_seed_ensemble_trains_extra_members_without_changing_phases_1_and_2(cli_
     b = torch.load(out0 / "checkpoint.pt", weights_only=False)["model"]
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     assert not np.array_equal(load_predictions(out / "predictions.npz").pred, load_predictions(out0 / "predictions.npz").pred)
+
+    # Raising goal.members of the trained single run and resuming trains the missing member only, and it is the
+    # very member the fresh two-member run trained (its own seed and initial weights); nothing trained changes.
+    up = tmp_path / "upgraded"
+    shutil.copytree(out0, up)
+    saved = json.loads((up / "config.json").read_text())
+    (up / "config.json").write_text(json.dumps({**saved, "goal": {**saved["goal"], "members": 2}}))
+    before = {n: (up / n).read_bytes() for n in ("checkpoint.pt", "goal_sampler.pt")}
+    proc = _cli("--resume", "--out", up, "--no-progress")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "ensemble member 2 of 2 (seed 1)" in proc.stdout
+    added = torch.load(up / "goal_sampler_m1.pt", weights_only=False)["model"]
+    assert added.keys() == g1.keys() and all(torch.equal(added[k], g1[k]) for k in g1)
+    assert (up / "checkpoint.pt").read_bytes() == before["checkpoint.pt"]
+    g0_up = torch.load(up / "goal_sampler.pt", weights_only=False)["model"]
+    assert all(torch.equal(g0_up[k], single[k]) for k in single)
