@@ -184,26 +184,33 @@ def test_reforecast_sets_the_forecasts_aside_and_needs_finished_runs(tmp_path):
                  "oracle_gt_neighbours_best_of_20/predictions.npz"):
         (run / name).write_text(name)
     today = TrainConfig()
-    # a run trained with other test-time goal settings (and one training setting that must stay)
+    # a run trained with other test-time goal settings, one goal sampler (and one training setting that must stay)
+    assert today.goal.members > 1
     trained = dataclasses.replace(today, goal=dataclasses.replace(
         today.goal, num_candidates=today.goal.num_candidates + 7, kmedians_iters=today.goal.kmedians_iters + 3,
-        decollide=not today.goal.decollide, z_dim=today.goal.z_dim + 1))
+        decollide=not today.goal.decollide, z_dim=today.goal.z_dim + 1, members=1))
     (run / "config.json").write_text(json.dumps(to_dict(trained), indent=2))
     old = set_aside_forecasts(run)
     assert sorted(p.name for p in run.iterdir()) == ["before_reforecast", "checkpoint.pt", "config.json",
                                                      "goal_sampler.pt"]
     assert (old / "oracle_gt_neighbours_best_of_20" / "predictions.npz").read_text().endswith("predictions.npz")
     assert (old / "metrics.json").read_text() == "metrics.json"
-    # the test-time goal settings are today's; the trained ones (z_dim) and the rest of the config are kept
+    # the test-time goal settings and the ensemble size are today's (--resume trains the missing members); the
+    # trained ones (z_dim) and the rest of the config are kept
     assert from_dict(json.loads((old / "config.json").read_text())) == trained
     now = from_dict(json.loads((run / "config.json").read_text()))
     assert now == dataclasses.replace(trained, goal=dataclasses.replace(
         trained.goal, num_candidates=today.goal.num_candidates, kmedians_iters=today.goal.kmedians_iters,
-        decollide=today.goal.decollide))
+        decollide=today.goal.decollide, members=today.goal.members))
     assert goal_settings_changes(run) == {
         "num_candidates": [trained.goal.num_candidates, today.goal.num_candidates],
         "kmedians_iters": [trained.goal.kmedians_iters, today.goal.kmedians_iters],
-        "decollide": [trained.goal.decollide, today.goal.decollide]}
+        "decollide": [trained.goal.decollide, today.goal.decollide], "members": [1, today.goal.members]}
+    # a run saved before seed ensembles existed has no members field: one sampler
+    legacy = json.loads((old / "config.json").read_text())
+    del legacy["goal"]["members"]
+    (old / "config.json").write_text(json.dumps(legacy))
+    assert goal_settings_changes(run)["members"] == [1, today.goal.members]
     args = parse_args(["--scenes", "hotel", "--reforecast", "--runs", str(tmp_path)])
     with pytest.raises(DataError, match="needs a finished run"):
         train_all(args, tmp_path)  # the forecasts were set aside above: no longer finished

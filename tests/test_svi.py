@@ -358,8 +358,9 @@ def test_goal_candidates_benchmark(cli_run, tmp_path):
 
 def test_seed_ensemble_trains_extra_members_without_changing_phases_1_and_2(cli_run, crowd, tmp_path):
     """``goal.members = 2``: phase 0 trains a second sampler (``goal_sampler_m1.pt``, seed + 1) from RNG state that
-    is put back afterwards, so phases 1-2 end with the very parameters of the single-sampler run; the test goals
-    then come from both members, and the run is named in the outputs."""
+    is put back afterwards, so phases 1-2 end with the very parameters of the default run (three members); the test
+    goals then come from both members, and the run is named in the outputs. A member added later by ``--resume``
+    is the same member."""
     proc0, out0 = cli_run
     assert proc0.returncode == 0, proc0.stderr[-2000:]
     data, _ = crowd
@@ -380,10 +381,13 @@ def test_seed_ensemble_trains_extra_members_without_changing_phases_1_and_2(cli_
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     assert not np.array_equal(load_predictions(out / "predictions.npz").pred, load_predictions(out0 / "predictions.npz").pred)
 
-    # Raising goal.members of the trained single run and resuming trains the missing member only, and it is the
-    # very member the fresh two-member run trained (its own seed and initial weights); nothing trained changes.
+    # A trained run with one sampler (the default run with its extra members taken away), its goal.members raised
+    # to 2 and resumed: it trains the missing member only, and that is the very member the fresh two-member run
+    # trained (its own seed and initial weights); nothing trained before changes.
     up = tmp_path / "upgraded"
     shutil.copytree(out0, up)
+    for f in up.glob("goal_sampler_m*.pt"):
+        f.unlink()
     saved = json.loads((up / "config.json").read_text())
     (up / "config.json").write_text(json.dumps({**saved, "goal": {**saved["goal"], "members": 2}}))
     before = {n: (up / n).read_bytes() for n in ("checkpoint.pt", "goal_sampler.pt")}
