@@ -293,6 +293,24 @@ def score_file(path: Path) -> dict:
             "K": r["K"], "units": r["units"], "labels": r["labels"], "file": repo_relative(path)}
 
 
+def _goal_members(run: Path) -> int:
+    """The size of the run's goal-sampler seed ensemble (``GoalSamplerConfig.members``, 1 for older runs)."""
+    from inference.config import from_dict
+
+    return int(from_dict(json.loads((run / "config.json").read_text()), str(run / "config.json")).goal.members)
+
+
+def _ensemble_words(rows: dict) -> str:
+    """'a seed ensemble of 3 CVAEs ...' from the rows' ``goal_members`` (empty for tables written before it)."""
+    sizes = sorted({r["goal_members"] for r in rows.values() if r.get("goal_members")})
+    if not sizes:
+        return ""
+    if sizes == [1]:
+        return "one CVAE, `GoalSamplerConfig.members` = 1; "
+    return (f"a seed ensemble of {' or '.join(map(str, sizes))} CVAEs trained with seeds seed, seed + 1, ..., whose "
+            "candidates are pooled before the reducer, `GoalSamplerConfig.members`; ")
+
+
 def collect(args, runs: Path, walls: dict) -> dict:
     rows = {}
     for scene in args.scenes:
@@ -307,7 +325,7 @@ def collect(args, runs: Path, walls: dict) -> dict:
                "baselines": baselines(SPECS[scene], args.seed, run), "paper": PAPER.get(scene), "paper_nsp_sfm": PAPER_NSP.get(scene),
                "paper_collision": PAPER_COLLISION.get(scene), "train_wall_s": walls.get(scene, metrics.get("wall_time_s")),
                "test_residual": metrics.get("test_residual"), "k_env_posterior": metrics.get("k_env_posterior"),
-               "run": repo_relative(run)}
+               "goal_members": _goal_members(run), "run": repo_relative(run)}
         if scene in args.oracle_rows:
             row["oracle_settings (ORACLE)"] = {n: score_file(predict_oracle(runs, scene, n)) for n in ORACLE_SETTINGS}
         row["goal_line"] = row["baselines"]["goal-line"]
@@ -376,7 +394,7 @@ def markdown(res: dict) -> str:
                 "and the last column is the forecasting pass alone (with the added members' training)"]
               if res.get("reforecast") else []),
              *_settings_lines(rows),
-             "- protocol (default): goals from our goal sampler (observed positions only: each agent's history and "
+             "- protocol (default): goals from our goal sampler (" + _ensemble_words(rows) + "observed positions only: each agent's history and "
              "its nearest neighbours' last two observed positions, `GoalSamplerConfig.social_neighbours`), neighbours predicted (all visible "
              "agents rolled out jointly; sample k of a scene gives each agent its k-th goal, each agent's K goals "
              "ordered by bearing in its heading frame, `GoalSamplerConfig.order_by_bearing`, then permuted to lower the "

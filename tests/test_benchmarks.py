@@ -42,6 +42,11 @@ def test_markdown_states_protocol_average_and_oracles():
     assert "**0.220/0.350**" in md and "ORACLE goals" in md
     partial = markdown({**res, "rows": {"zara1": rows["zara1"]}})
     assert "not computed: eth, hotel, univ, zara2 not run" in partial
+    assert "seed ensemble" not in md and "members" not in md  # tables written before the field: nothing claimed
+    ens = markdown({**res, "rows": {s: {**r, "goal_members": 3} for s, r in rows.items()}})
+    assert "a seed ensemble of 3 CVAEs" in ens
+    one = markdown({**res, "rows": {s: {**r, "goal_members": 1} for s, r in rows.items()}})
+    assert "one CVAE, `GoalSamplerConfig.members` = 1" in one
 
 
 def test_speed_flop_model_counts_the_paper_networks_by_hand():
@@ -174,7 +179,7 @@ def test_reforecast_sets_the_forecasts_aside_and_needs_finished_runs(tmp_path):
     import dataclasses
     import json
 
-    from benchmarks.accuracy import goal_settings_changes, parse_args, set_aside_forecasts, train_all
+    from benchmarks.accuracy import _goal_members, goal_settings_changes, parse_args, set_aside_forecasts, train_all
     from bnsp_pyro.errors import DataError
     from inference.config import TrainConfig, from_dict, to_dict
 
@@ -211,6 +216,7 @@ def test_reforecast_sets_the_forecasts_aside_and_needs_finished_runs(tmp_path):
     del legacy["goal"]["members"]
     (old / "config.json").write_text(json.dumps(legacy))
     assert goal_settings_changes(run)["members"] == [1, today.goal.members]
+    assert _goal_members(old) == 1 and _goal_members(run) == today.goal.members  # the table's protocol line
     args = parse_args(["--scenes", "hotel", "--reforecast", "--runs", str(tmp_path)])
     with pytest.raises(DataError, match="needs a finished run"):
         train_all(args, tmp_path)  # the forecasts were set aside above: no longer finished
