@@ -189,11 +189,10 @@ def test_reforecast_sets_the_forecasts_aside_and_needs_finished_runs(tmp_path):
                  "oracle_gt_neighbours_best_of_20/predictions.npz"):
         (run / name).write_text(name)
     today = TrainConfig()
-    # a run trained with other test-time goal settings, one goal sampler (and one training setting that must stay)
-    assert today.goal.members > 1
+    # a run trained with other test-time goal settings, another ensemble size (and one training setting that must stay)
     trained = dataclasses.replace(today, goal=dataclasses.replace(
         today.goal, num_candidates=today.goal.num_candidates + 7, kmedians_iters=today.goal.kmedians_iters + 3,
-        decollide=not today.goal.decollide, z_dim=today.goal.z_dim + 1, members=1))
+        decollide=not today.goal.decollide, z_dim=today.goal.z_dim + 1, members=today.goal.members + 2))
     (run / "config.json").write_text(json.dumps(to_dict(trained), indent=2))
     old = set_aside_forecasts(run)
     assert sorted(p.name for p in run.iterdir()) == ["before_reforecast", "checkpoint.pt", "config.json",
@@ -210,13 +209,15 @@ def test_reforecast_sets_the_forecasts_aside_and_needs_finished_runs(tmp_path):
     assert goal_settings_changes(run) == {
         "num_candidates": [trained.goal.num_candidates, today.goal.num_candidates],
         "kmedians_iters": [trained.goal.kmedians_iters, today.goal.kmedians_iters],
-        "decollide": [trained.goal.decollide, today.goal.decollide], "members": [1, today.goal.members]}
+        "decollide": [trained.goal.decollide, today.goal.decollide],
+        "members": [trained.goal.members, today.goal.members]}
+    assert _goal_members(old) == trained.goal.members and _goal_members(run) == today.goal.members  # protocol line
     # a run saved before seed ensembles existed has no members field: one sampler
     legacy = json.loads((old / "config.json").read_text())
     del legacy["goal"]["members"]
     (old / "config.json").write_text(json.dumps(legacy))
-    assert goal_settings_changes(run)["members"] == [1, today.goal.members]
-    assert _goal_members(old) == 1 and _goal_members(run) == today.goal.members  # the table's protocol line
+    assert goal_settings_changes(run).get("members") == (None if today.goal.members == 1 else [1, today.goal.members])
+    assert _goal_members(old) == 1
     args = parse_args(["--scenes", "hotel", "--reforecast", "--runs", str(tmp_path)])
     with pytest.raises(DataError, match="needs a finished run"):
         train_all(args, tmp_path)  # the forecasts were set aside above: no longer finished

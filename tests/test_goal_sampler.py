@@ -430,4 +430,4 @@ def test_load_goal_sampler_needs_every_member(tmp_path):
     torch.save({"model": GoalSampler(cfg).state_dict()}, tmp_path / member_file(2))
     gs = load_goal_sampler(tmp_path, cfg)
     assert len(gs.pool) == 2 and not any(p.requires_grad for m in (gs, *gs.pool) for p in m.parameters())
-    assert len(load_goal_sampler(tmp_path, SMALL).pool) == 0
+    assert len(load_goal_sampler(tmp_path, dataclasses.replace(SMALL, members=1)).pool) == 0

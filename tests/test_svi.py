@@ -358,7 +358,7 @@ def test_goal_candidates_benchmark(cli_run, tmp_path):
 
 def test_seed_ensemble_trains_extra_members_without_changing_phases_1_and_2(cli_run, crowd, tmp_path):
     """``goal.members = 2``: phase 0 trains a second sampler (``goal_sampler_m1.pt``, seed + 1) from RNG state that
-    is put back afterwards, so phases 1-2 end with the very parameters of the default run (three members); the test
+    is put back afterwards, so phases 1-2 end with the very parameters of the default run (one sampler); the test
     goals then come from both members, and the run is named in the outputs. A member added later by ``--resume``
     is the same member."""
     proc0, out0 = cli_run
@@ -381,7 +381,7 @@ def test_seed_ensemble_trains_extra_members_without_changing_phases_1_and_2(cli_
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     assert not np.array_equal(load_predictions(out / "predictions.npz").pred, load_predictions(out0 / "predictions.npz").pred)
 
-    # A trained run with one sampler (the default run with its extra members taken away), its goal.members raised
+    # A trained run with one sampler (the default run, any extra members taken away), its goal.members raised
     # to 2 and resumed: it trains the missing member only, and that is the very member the fresh two-member run
     # trained (its own seed and initial weights); nothing trained before changes.
     up = tmp_path / "upgraded"
