@@ -390,12 +390,12 @@ def test_seed_ensemble_trains_extra_members_without_changing_phases_1_and_2(cli_
         f.unlink()
     saved = json.loads((up / "config.json").read_text())
     (up / "config.json").write_text(json.dumps({**saved, "goal": {**saved["goal"], "members": 2}}))
-    before = {n: (up / n).read_bytes() for n in ("checkpoint.pt", "goal_sampler.pt")}
+    phases_1_2 = (up / "checkpoint.pt").read_bytes()
     proc = _cli("--resume", "--out", up, "--no-progress")
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "ensemble member 2 of 2 (seed 1)" in proc.stdout
     added = torch.load(up / "goal_sampler_m1.pt", weights_only=False)["model"]
     assert added.keys() == g1.keys() and all(torch.equal(added[k], g1[k]) for k in g1)
-    assert (up / "checkpoint.pt").read_bytes() == before["checkpoint.pt"]
+    assert (up / "checkpoint.pt").read_bytes() == phases_1_2
     g0_up = torch.load(up / "goal_sampler.pt", weights_only=False)["model"]
     assert all(torch.equal(g0_up[k], single[k]) for k in single)
