@@ -126,7 +126,8 @@ def _launch(cmd: list[str], log: Path) -> subprocess.Popen:
     return subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, env=env, cwd=str(REPO_ROOT))
 
 
-FORECAST_OUTPUTS = ("metrics.json", "predictions.npz", "predictions_phase1.npz", "posterior.nc", "nsp")
+FORECAST_OUTPUTS = ("metrics.json", "predictions.npz", "predictions_phase1.npz", "posterior.nc", "nsp", "test_goals.npz",
+                    "baselines")
 
 
 def set_aside_forecasts(run: Path) -> Path:
@@ -262,24 +263,18 @@ def predict_oracle(runs: Path, scene: str, name: str) -> Path:
     return out / "predictions.npz"
 
 
-def baselines(spec: str, seed: int, run: Path | None = None) -> dict:
-    """Constant velocity (K = 1), sampled constant velocity (K = 20) and, given the run, its goal sampler's
-    goals joined by straight lines: the identical 20 goals of every agent that the run's BNSP forecast
-    used (``inference.baselines --model goal-line --run``)."""
-    from bnsp_pyro.data import load_split
-    from bnsp_pyro.metrics import ade_fde
-    from bnsp_pyro.predictions import from_windows
-    from inference.baselines import BaselineConfig, predict
+def baselines(spec: str, seed: int, run: Path) -> dict:
+    """Constant velocity (K = 1), sampled constant velocity (K = 20) and the run's goal sampler's goals joined
+    by straight lines: the identical 20 goals of every agent that the run's BNSP forecast used, read from its
+    ``test_goals.npz`` (``inference.baselines --model goal-line --run``). Each is written, as
+    ``inference.baselines`` writes it, to ``run/baselines/<name>/predictions.npz``, for an outside check."""
+    from inference.baselines import BaselineConfig, run_experiment
 
-    win = load_split(spec, "test")
     out = {}
     for name in ("cv", "cv-sampled", "goal-line"):
-        if name == "goal-line" and run is None:
-            continue
-        cfg = BaselineConfig(model=name, data=spec, seed=seed, run=str(run) if run else None)
-        arr = from_windows(win, predict(win, cfg, torch.Generator().manual_seed(seed), spec), layout="WAK")
-        m = ade_fde(arr["pred"], arr["gt"])
-        out[name] = {"ade": float(m["ade"]), "fde": float(m["fde"])}
+        cfg = BaselineConfig(model=name, data=spec, seed=seed, run=str(run))
+        r = run_experiment(spec, cfg, run / "baselines" / name / "predictions.npz")
+        out[name] = {"ade": r["ade"], "fde": r["fde"], "file": repo_relative(Path(r["path"]))}
     return out
 
 
@@ -316,6 +311,7 @@ def collect(args, runs: Path, walls: dict) -> dict:
     for scene in args.scenes:
         run = runs / scene
         metrics = json.loads((run / "metrics.json").read_text())
+        print(f"[{scene}] scoring the forecast and the baselines (cv, cv-sampled, goal-line) ...", flush=True)
         bnsp = score_file(run / "predictions.npz")
         test = metrics["test"]
         row = {"scene": scene, "data": SPECS[scene], "units": bnsp["units"], "bnsp": bnsp,

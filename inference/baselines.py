@@ -74,8 +74,9 @@ def predict(windows: SceneWindows, cfg: BaselineConfig, generator: torch.Generat
             spec: str = "") -> torch.Tensor:
     """[W, A, K, F, 2] baseline futures for every agent of ``windows``, world units."""
     if cfg.model == "goal-line":
-        from inference.forecast import draw_goals, straight_lines_to_goals
-        from inference.goals import goal_source
+        from inference.config import from_dict
+        from inference.forecast import straight_lines_to_goals
+        from inference.goals import draw_run_goals
 
         if not cfg.run:
             raise DataError("--model goal-line needs --run DIR (an inference.svi run with a goal sampler; "
@@ -83,10 +84,11 @@ def predict(windows: SceneWindows, cfg: BaselineConfig, generator: torch.Generat
         run = Path(cfg.run.format(experiment=experiment_name(spec)))
         if not (run / "config.json").exists():
             raise DataError(f"{run}: not a run directory of python -m inference.svi (no config.json)")
-        # Drawn chunk by chunk exactly as the run's test forecast drew them (same seed, same chunks), so
-        # the lines end at the very goals BNSP used in that run's predictions.npz.
-        chunk = int(json.loads((run / "config.json").read_text()).get("eval_chunk", 32))
-        goals = draw_goals(windows, goal_source(run, seed=cfg.seed), cfg.num_samples, chunk=chunk)
+        # The very goals BNSP used in that run's predictions.npz: read from the run's test_goals.npz, or drawn
+        # chunk by chunk exactly as its test forecast drew them (its seed, its chunks).
+        # (So the run's seed draws them, whatever --seed says: --seed is cv-sampled's.)
+        run_cfg = from_dict(json.loads((run / "config.json").read_text()), str(run / "config.json"))
+        goals, _ = draw_run_goals(run, windows, run_cfg, cfg.num_samples)
         lines = straight_lines_to_goals(windows, goals, cfg.num_samples)
         return lines.permute(1, 2, 0, 3, 4)  # [W, A, K, F, 2]
     k = 1 if cfg.model == "cv" else cfg.num_samples

@@ -1,10 +1,16 @@
 """Goal sources for forecasting: the run's goal sampler (``model``) or the true endpoint (``oracle``)."""
 from __future__ import annotations
 
+import dataclasses
+import hashlib
+import json
+import os
 from pathlib import Path
 
+import numpy as np
 import torch
 
+from bnsp_pyro.data.batch import H_OBS
 from bnsp_pyro.errors import DataError
 from models.goal_sampler import GoalSampler, GoalSamplerConfig, observed_history
 
@@ -54,9 +60,93 @@ def load_goal_sampler(run: Path, cfg: GoalSamplerConfig, device="cpu") -> GoalSa
 def goal_source(run: Path, device="cpu", seed: int = 0, num_candidates: int | None = None):
     """The ``model`` goal source of a run directory (``num_candidates``: candidates per agent before the
     reducer; default the run's ``GoalSamplerConfig.num_candidates``)."""
-    import json
-
     from inference.config import from_dict
 
     cfg = from_dict(json.loads((Path(run) / "config.json").read_text()))
     return model_goals(load_goal_sampler(run, cfg.goal, device), num_candidates=num_candidates, seed=seed)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The goals of a run's test forecast, kept beside it
+#
+# ``inference.svi`` draws the K test goals of every agent once (:func:`inference.forecast.draw_goals`, the run's seed,
+# chunks of ``eval_chunk`` windows) and forecasts BNSP and the goal-line baseline from them. Drawing them is the
+# dearest test-time step with a seed ensemble (members x 3000 candidates and k-medians per agent: univ's 24k agents
+# took most of an hour), so the run keeps them in TEST_GOALS_FILE, under a key of everything they depend on: the
+# windows' observed part, K, seed, chunk, candidates, the goal settings and the sampler files' bytes. Readers
+# (``inference.baselines --model goal-line``, ``inference.predict --goals model``) take them only when the whole key
+# matches, and otherwise draw them the same way; so the file changes no number, only the time.
+
+TEST_GOALS_FILE = "test_goals.npz"
+
+
+def windows_fingerprint(windows) -> str:
+    """sha256 of what a goal depends on in ``windows``: observed positions, masks, rolled agents, ids, frames."""
+    h = hashlib.sha256()
+    for t in (windows.pos[:, :, :H_OBS], windows.mask[:, :, :H_OBS], windows.rolled, windows.agent_id,
+              windows.frames[:, :H_OBS]):
+        a = np.ascontiguousarray(t.detach().cpu().numpy())
+        h.update(f"{a.dtype}{a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def goals_key(run: Path, windows, cfg: GoalSamplerConfig, num_samples: int, seed: int, chunk: int,
+              num_candidates: int | None = None) -> dict:
+    """Everything the goals drawn by :func:`draw_run_goals` depend on (JSON-serialisable)."""
+    goal_cfg = {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(cfg).items()}
+    return {"windows": windows_fingerprint(windows), "K": int(num_samples), "seed": int(seed), "chunk": int(chunk),
+            "num_candidates": int(num_candidates or cfg.num_candidates), "goal_config": goal_cfg,
+            "samplers": [_file_sha256(Path(run) / member_file(m)) for m in range(max(int(cfg.members), 1))]}
+
+
+def save_test_goals(run: Path, goals: torch.Tensor, key: dict) -> Path:
+    """Write ``goals`` [K, W, A, 2] px under ``key`` (:func:`goals_key`) to ``run/TEST_GOALS_FILE``, atomically."""
+    path = Path(run) / TEST_GOALS_FILE
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.npz")
+    np.savez_compressed(tmp, goals=goals.detach().cpu().numpy().astype(np.float32), key=np.array(json.dumps(key)))
+    os.replace(tmp, path)
+    return path
+
+
+def load_test_goals(run: Path, key: dict) -> torch.Tensor | None:
+    """The goals saved by :func:`save_test_goals` if their key equals ``key``, else None (missing, unreadable, or
+    drawn for other windows, settings or samplers)."""
+    path = Path(run) / TEST_GOALS_FILE
+    if not path.exists():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if json.loads(str(z["key"])) != json.loads(json.dumps(key)):
+                return None
+            goals = torch.from_numpy(z["goals"])
+    except (OSError, ValueError, KeyError):
+        return None
+    return goals
+
+
+def draw_run_goals(run: Path, windows, cfg, num_samples: int, device="cpu", num_candidates: int | None = None,
+                   log=print) -> tuple[torch.Tensor, str]:
+    """The run's model goals for ``windows``: [K, W, A, 2] px and where they came from.
+
+    ``cfg`` is the run's TrainConfig. They are the goals ``inference.svi`` draws for its test forecast (the run's seed,
+    ``eval_chunk`` chunks), read from ``run/TEST_GOALS_FILE`` when its key matches and drawn otherwise."""
+    from inference.forecast import draw_goals
+
+    chunk = int(cfg.eval_chunk)
+    key = goals_key(run, windows, cfg.goal, num_samples, cfg.seed, chunk, num_candidates)
+    cached = load_test_goals(run, key)
+    if cached is not None and tuple(cached.shape) == (num_samples, len(windows), windows.num_agents, 2):
+        log(f"goals: the run's test-forecast goals, {Path(run) / TEST_GOALS_FILE}")
+        return cached, f"{TEST_GOALS_FILE} (the run's test-forecast goals)"
+    source = model_goals(load_goal_sampler(run, cfg.goal, device), num_candidates=num_candidates, seed=cfg.seed)
+    log(f"goals: drawing {num_samples} per agent from the run's goal sampler (seed {cfg.seed}) ...")
+    return draw_goals(windows, source, num_samples, chunk=chunk), "drawn (the run's goal sampler, its seed)"

@@ -74,7 +74,8 @@ def parse_args(argv=None):
     ap.add_argument("--no-posterior", action="store_true", help="skip posterior.nc")
     ap.add_argument("--out", help="output folder (default: the run directory)")
     ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=0, help="the rollouts' noise (default 0; model goals are the run's own "
+                    "test goals, drawn with the run's seed)")
     ap.add_argument("--chunk", type=int, default=32, help="windows per forward pass")
     ap.add_argument("--no-progress", action="store_true")
     return ap.parse_args(argv)
@@ -99,14 +100,18 @@ def main(argv=None) -> dict:
     spec = args.data or cfg.data
     out = Path(args.out) if args.out else run
     out.mkdir(parents=True, exist_ok=True)
-    torch.manual_seed(args.seed)
     t0 = time.time()
     windows = load_split(spec, args.split)
     grid = grid_for_scenes(windows.scenes, cfg.model.physics)
+    goals_from = None
     if args.goals == "model":
-        from inference.goals import goal_source  # the run's goal sampler (phase 0)
+        from inference.goals import draw_run_goals  # the run's goal sampler (phase 0)
 
-        goals = goal_source(run, args.device, num_candidates=args.num_candidates)
+        # Drawn as the run's own test forecast drew them (its seed, its chunks), so a forecast of the test split
+        # under other settings (the ORACLE ones) starts from the default forecast's very goals; read from the
+        # run's test_goals.npz when they are the same goals.
+        goals, goals_from = draw_run_goals(run, windows, cfg, args.num_samples, args.device,
+                                           num_candidates=args.num_candidates)
     elif args.goals == "ynet":
         if spec != "sdd:nsp" or args.split != "test":
             raise DataError("--goals ynet exists only for --data sdd:nsp --split test (the NSP SDD test set)")
@@ -125,6 +130,7 @@ def main(argv=None) -> dict:
     label = "ORACLE " if oracle else ""
     print(f"{label}forecasting {spec} {args.split}: {windows.summary()}, K={args.num_samples}, goals={args.goals}, "
           f"neighbours={args.neighbours}, selection={args.selection}")
+    torch.manual_seed(args.seed)  # the rollouts' noise, the same whether the goals were read or drawn
     pred, rec = forecast(model, windows, grid, args.num_samples, residual=not args.no_residual, goals=goals,
                          chunk=args.chunk, device=args.device, progress=not args.no_progress, record=True,
                          ground_truth_neighbours=args.neighbours == "ground-truth")
@@ -138,6 +144,7 @@ def main(argv=None) -> dict:
             "collision_radius": float(windows.scenes[0].collision_radius), "seed": args.seed}
     if args.goals == "model":
         meta["goal_candidates"] = int(args.num_candidates or cfg.goal.num_candidates)
+        meta["goals_from"] = goals_from
     arrays["pred"] = pred_np
     npz = save_predictions(out / "predictions.npz", **arrays, meta=meta)
     m = score(windows, pred) if args.selection == "best-of-k" else None

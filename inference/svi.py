@@ -35,7 +35,7 @@ from inference import distributed
 from inference.config import TrainConfig, from_dict, load_config, to_dict
 from inference.fit import Checkpoint, PhaseSpec, fit
 from inference.forecast import draw_goals, forecast, score, straight_line_to_goal, straight_lines_to_goals
-from inference.goals import member_file, model_goals
+from inference.goals import TEST_GOALS_FILE, goals_key, member_file, model_goals, save_test_goals
 from models.goal_sampler import GoalSampler, train_goal_sampler
 from models.bnsp import BNSP, rollout_batch
 from models.residual import (no_residual_nll, residual_errors, residual_guide, residual_model, residual_neg_elbo,
@@ -277,6 +277,9 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
         # The test goals are drawn once, so that BNSP (both phases) and the goal-line baseline are compared
         # on the identical K goals of every agent.
         goal_fn = draw_goals(test_w, goal_fn, cfg.test_samples, chunk=cfg.eval_chunk)
+        # Kept beside the run (inference.goals.TEST_GOALS_FILE): the goal-line baseline and inference.predict
+        # read these very goals instead of drawing them again.
+        save_test_goals(out, goal_fn, goals_key(out, test_w, cfg.goal, cfg.test_samples, cfg.seed, cfg.eval_chunk))
     pred2 = forecast(model, test_w, grids["test"], cfg.test_samples, residual=True, goals=goal_fn,
                      desc="test phase 1+2", **ev)
     pred1 = (forecast(model, test_w, grids["test"], cfg.test_samples, residual=False, goals=goal_fn,
@@ -338,7 +341,8 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
     log(f"wrote {out / 'config.json'}, {out / 'checkpoint.pt'}, {out / 'metrics.json'}, "
         f"{out / 'predictions.npz'} ({goals_label})"
         + (f", {out / 'predictions_phase1.npz'}" if pred1 is not None else "")
-        + "".join(f", {out / member_file(m)}" for m in range(0 if sampler is None else 1 + len(sampler.pool))))
+        + "".join(f", {out / member_file(m)}" for m in range(0 if sampler is None else 1 + len(sampler.pool)))
+        + (f", {out / TEST_GOALS_FILE}" if sampler is not None else ""))
     return result
 
 

@@ -185,8 +185,9 @@ def test_reforecast_sets_the_forecasts_aside_and_needs_finished_runs(tmp_path):
 
     run = tmp_path / "hotel"
     (run / "oracle_gt_neighbours_best_of_20").mkdir(parents=True)
-    for name in ("checkpoint.pt", "goal_sampler.pt", "metrics.json", "predictions.npz",
-                 "oracle_gt_neighbours_best_of_20/predictions.npz"):
+    (run / "baselines" / "goal-line").mkdir(parents=True)
+    for name in ("checkpoint.pt", "goal_sampler.pt", "metrics.json", "predictions.npz", "test_goals.npz",
+                 "oracle_gt_neighbours_best_of_20/predictions.npz", "baselines/goal-line/predictions.npz"):
         (run / name).write_text(name)
     today = TrainConfig()
     # a run trained with other test-time goal settings, another ensemble size (and one training setting that must stay)
@@ -199,6 +200,7 @@ def test_reforecast_sets_the_forecasts_aside_and_needs_finished_runs(tmp_path):
                                                      "goal_sampler.pt"]
     assert (old / "oracle_gt_neighbours_best_of_20" / "predictions.npz").read_text().endswith("predictions.npz")
     assert (old / "metrics.json").read_text() == "metrics.json"
+    assert (old / "test_goals.npz").exists() and (old / "baselines" / "goal-line" / "predictions.npz").exists()
     # the test-time goal settings and the ensemble size are today's (--resume trains the missing members); the
     # trained ones (z_dim) and the rest of the config are kept
     assert from_dict(json.loads((old / "config.json").read_text())) == trained

@@ -254,6 +254,56 @@ def test_goal_line_baseline_uses_the_runs_goal_sampler(cli_run, crowd, tmp_path)
     assert np.isfinite(res["experiments"][0]["ade"])
 
 
+def test_test_goals_are_kept_and_reused_by_the_baseline_and_predict(cli_run, crowd, tmp_path, monkeypatch):
+    """svi keeps its test goals (test_goals.npz); the goal-line baseline and inference.predict read them when their
+    key matches, and drawing them again gives the very same goals, so the file changes no number."""
+    from bnsp_pyro.data import load_split
+    from inference.baselines import main as baselines_main
+    from inference.config import load_config
+    from inference.goals import TEST_GOALS_FILE, draw_run_goals, goals_key, load_test_goals
+    from inference.predict import main as predict_main
+    from models.goal_sampler import GoalSampler
+
+    proc, run0 = cli_run
+    assert proc.returncode == 0 and f"{run0 / TEST_GOALS_FILE}" in proc.stdout
+    run = tmp_path / "run"
+    shutil.copytree(run0, run)
+    data, _ = crowd
+    cfg = load_config(run / "config.json")
+    test = load_split(str(data), "test")
+    K = TINY["test_samples"]
+    key = goals_key(run, test, cfg.goal, K, cfg.seed, cfg.eval_chunk)
+    kept = load_test_goals(run, key)
+    assert kept is not None and kept.shape == (K, len(test), test.num_agents, 2)
+    assert load_test_goals(run, {**key, "K": K + 1}) is None and load_test_goals(run, {**key, "seed": 9}) is None
+    calls = []
+    orig = GoalSampler.sample
+
+    def spy(self, *a, **kw):
+        calls.append(1)
+        return orig(self, *a, **kw)
+
+    monkeypatch.setattr(GoalSampler, "sample", spy)
+    g, source = draw_run_goals(run, test, cfg, K, log=lambda *a: None)
+    assert not calls and TEST_GOALS_FILE in source and torch.equal(g, kept)
+    args = ["--model", "goal-line", "--run", str(run), "--data", str(data), "--num-samples", str(K)]
+    baselines_main([*args, "--out", str(tmp_path / "line_kept")])
+    predict_main(["--run", str(run), "--num-samples", str(K), "--out", str(tmp_path / "pred_kept"), "--no-progress",
+                  "--no-posterior"])
+    assert not calls
+    p_kept = load_predictions(tmp_path / "pred_kept" / "predictions.npz")
+    assert TEST_GOALS_FILE in p_kept.meta["goals_from"]
+    (run / TEST_GOALS_FILE).unlink()  # now drawn again, from the run's sampler with its seed and chunks
+    g2, source2 = draw_run_goals(run, test, cfg, K, log=lambda *a: None)
+    assert calls and "drawn" in source2 and torch.equal(g2, kept)
+    baselines_main([*args, "--out", str(tmp_path / "line_drawn")])
+    kept_line, drawn_line = (load_predictions(tmp_path / d / "predictions.npz") for d in ("line_kept", "line_drawn"))
+    np.testing.assert_array_equal(kept_line.pred, drawn_line.pred)
+    predict_main(["--run", str(run), "--num-samples", str(K), "--out", str(tmp_path / "pred_drawn"), "--no-progress",
+                  "--no-posterior"])
+    np.testing.assert_array_equal(load_predictions(tmp_path / "pred_drawn" / "predictions.npz").pred, p_kept.pred)
+
+
 def test_goal_line_gap_diagnostic(cli_run, tmp_path):
     """``benchmarks.goal_line_gap``: the goal order is a per-agent permutation, so the straight lines' best-of-K
     numbers agree exactly between decollided and unordered goals; n = 1 is the model as trained."""
