@@ -30,7 +30,7 @@ How far the numbers move by chance (``--seeds``, ``--draws``):
 Variants (:data:`VARIANTS`, each a set of ``GoalSamplerConfig`` fields over the shipped defaults):
 ``history`` (the endpoint from the agent's own history only), ``neighbours`` (the default: the history
 code also reads the 8 nearest agents' last two observed positions), ``neighbours4`` and ``neighbours16``
-(4 or 16 of them).
+(4 or 16 of them), ``wide`` (the default with every hidden layer 256 wide and a 128-dim history code).
 Every process uses one torch thread. Writes ``OUT/goal_ablation.json`` and ``OUT/goal_ablation.md``
 (default OUT ``benchmarks/results``).
 """
@@ -51,7 +51,8 @@ import torch
 from bnsp_pyro.errors import DataError, cli_errors
 
 VARIANTS = {"history": {"social_neighbours": 0}, "neighbours": {}, "neighbours4": {"social_neighbours": 4},
-            "neighbours16": {"social_neighbours": 16}}
+            "neighbours16": {"social_neighbours": 16},
+            "wide": {"hist_hidden": (256, 256), "enc_hidden": (256, 256), "dec_hidden": (256, 256), "feat_dim": 128}}
 SPECS = {"eth": "eth_ucy:eth", "hotel": "eth_ucy:hotel", "univ": "eth_ucy:univ", "zara1": "eth_ucy:zara1",
          "zara2": "eth_ucy:zara2", "sdd": "sdd", "synthetic": "synthetic"}
 ETH_UCY = ("eth", "hotel", "univ", "zara1", "zara2")
