@@ -118,7 +118,7 @@ Choices made here (each a :class:`GoalSamplerConfig` field):
   instead of ``Normal(0, I)`` gave eth 0.300 / 0.652, hotel 0.325 / 0.193, univ 0.293 / 0.392; a fixed
   ``sigma_goal`` of 4 px (the learned one ends at 10-14 px) eth 0.390 / 0.626, hotel 0.393 / 0.257; both
   together eth 0.306 / 0.713, hotel 0.337 / 0.191. None is better on validation.
-* **Seed ensemble** (``members``, default 1): phase 0 trains S samplers with seeds ``seed``, ``seed + 1``, ...
+* **Seed ensemble** (``members``, default 3): phase 0 trains S samplers with seeds ``seed``, ``seed + 1``, ...
   (:func:`inference.svi.train`; member m >= 1 initialised and trained from seed + m, and the RNG state put back
   afterwards, so phases 1-2 are the same as with one sampler, and a member added to a trained run by ``--resume``
   is the one a fresh run trains: ``ADDABLE_FIELDS``) and :meth:`GoalSampler.sample` pools their candidates, each member
@@ -129,9 +129,8 @@ Choices made here (each a :class:`GoalSamplerConfig` field):
   the single seeds average 0.3128 ± 0.0020 / 0.3435 ± 0.0070 over ETH/UCY (seed-to-seed sd; eth's test alone
   0.52-0.57), the ensemble of the three 0.3050 / 0.3358. It is better on validation on every scene, and on test
   than every single seed on univ, hotel, zara1 and zara2 (eth: 0.545 against 0.521 / 0.573 / 0.560). It costs S
-  phase-0 trainings and S times the candidates. The default stays 1 until the accuracy table is forecast with
-  it: a ``--reforecast`` of the table's runs with three members (README) was stopped before its baselines and
-  ORACLE rows were done.
+  phase-0 trainings and S times the candidates. The default is 3, chosen on validation (better on every
+  scene above); ``"goal": {"members": 1}`` trains and forecasts with one sampler.
 * No scene map: the endpoint depends on the histories only. The walkable maps of ETH/UCY are coarse, and
   the test scene is unseen in leave-one-out. On eth's test split 18% of the true endpoints (and 12% of
   the last observed positions) fall on cells the oracle map marks unwalkable, so filtering candidates by
@@ -195,7 +194,7 @@ class GoalSamplerConfig:
         social_neighbours: M, the nearest other agents (at the last observed frame) whose last two
             observed positions enter the history code (0 = history only; module docstring).
         nbr_hidden: per-neighbour encoder hidden layers (input 4 normalised offsets).
-        members: S, a seed ensemble: phase 0 trains S samplers (seeds ``seed``, ``seed + 1``, ...; the first is
+        members: S (default 3), a seed ensemble: phase 0 trains S samplers (seeds ``seed``, ``seed + 1``, ...; the first is
             the one a single sampler would be) and :meth:`GoalSampler.sample` pools their candidates, each
             member drawing ``num_candidates`` (module docstring). 1 = one sampler; runs saved before this field
             existed load as 1.
@@ -227,7 +226,7 @@ class GoalSamplerConfig:
     decollide_iters: int = 50
     social_neighbours: int = 8
     nbr_hidden: tuple = (64, 64)
-    members: int = 1
+    members: int = 3
 
 
 # GoalSamplerConfig fields read only at sampling time or by the post-training selection (latent scale, reducer),
