@@ -130,7 +130,9 @@ Choices made here (each a :class:`GoalSamplerConfig` field):
   0.52-0.57), the ensemble of the three 0.3050 / 0.3358. It is better on validation on every scene, and on test
   than every single seed on univ, hotel, zara1 and zara2 (eth: 0.545 against 0.521 / 0.573 / 0.560). It costs S
   phase-0 trainings and S times the candidates. The default is 3, chosen on validation (better on every
-  scene above); ``"goal": {"members": 1}`` trains and forecasts with one sampler.
+  scene above); ``"goal": {"members": 1}`` trains and forecasts with one sampler. In the 8a16225 accuracy
+  table's own runs the three also beat their first member alone on every test scene (goal-line FDE, ETH/UCY
+  average 0.348 against 0.370; README).
 * No scene map: the endpoint depends on the histories only. The walkable maps of ETH/UCY are coarse, and
   the test scene is unseen in leave-one-out. On eth's test split 18% of the true endpoints (and 12% of
   the last observed positions) fall on cells the oracle map marks unwalkable, so filtering candidates by
