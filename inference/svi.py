@@ -126,15 +126,17 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
     out.mkdir(parents=True, exist_ok=True)
     ckpt_path = out / "checkpoint.pt"
     cfg_path = out / "config.json"
+    # A run killed in phase 0 has only the goal sampler's checkpoint (phase 0 resumes from it): it is a started run.
+    started = [p.name for p in (ckpt_path, out / member_file(0)) if p.exists()]
     if resume:
-        if not ckpt_path.exists():
-            raise DataError(f"{out}: --resume but no checkpoint.pt there")
+        if not started or not cfg_path.exists():
+            raise DataError(f"{out}: --resume but no checkpoint.pt, {member_file(0)} or config.json there")
         saved = from_dict(json.loads(cfg_path.read_text()), str(cfg_path))
         if saved != dataclasses.replace(cfg, device=saved.device):
             log(f"note: resuming with the run's saved config {cfg_path} (command-line changes ignored)")
         cfg = dataclasses.replace(saved, device=cfg.device)
-    elif ckpt_path.exists():
-        raise DataError(f"{out}: already holds a run (checkpoint.pt); pass --resume or another --out")
+    elif started:
+        raise DataError(f"{out}: already holds a run ({', '.join(started)}); pass --resume or another --out")
     distributed.barrier()  # every rank has checked the run directory before rank 0 writes into it
     if distributed.is_main():
         cfg_path.write_text(json.dumps(to_dict(cfg), indent=2))

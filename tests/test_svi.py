@@ -135,6 +135,40 @@ def test_resume_after_a_kill_continues_from_the_checkpoint(crowd, tmp_path, monk
         assert torch.equal(a[k], b[k]), k
 
 
+def test_a_run_killed_in_phase_0_resumes_and_is_not_overwritten(crowd, tmp_path, monkeypatch, capsys):
+    """Killed during phase 0 a run holds only ``goal_sampler.pt``: ``--resume`` continues it (and gives the sampler
+    an uninterrupted run trains), and a plain run into that directory is refused instead of silently resuming."""
+    data, cfg = crowd
+    argv = ["--data", str(data), "--config", str(cfg), "--phase1-steps", "2", "--phase2-steps", "2", "--no-progress"]
+    step = pyro.infer.SVI.step
+    calls = {"n": 0}
+
+    def killed_after(self, *args, **kwargs):
+        if calls["n"] == 5:
+            raise KeyboardInterrupt
+        calls["n"] += 1
+        return step(self, *args, **kwargs)
+
+    run = tmp_path / "run"
+    monkeypatch.setattr(pyro.infer.SVI, "step", killed_after)
+    with pytest.raises(SystemExit) as exc:
+        svi.main([*argv, "--out", str(run)])
+    assert exc.value.code == 130
+    monkeypatch.undo()
+    assert (run / "goal_sampler.pt").exists() and not (run / "checkpoint.pt").exists()
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exc:
+        svi.main([*argv, "--out", str(run)])
+    assert exc.value.code == 2 and "already holds a run (goal_sampler.pt)" in capsys.readouterr().err
+    svi.main([*argv, "--out", str(run), "--resume"])
+    ref = tmp_path / "ref"
+    svi.main([*argv, "--out", str(ref)])
+    for name in ("goal_sampler.pt", "goal_sampler_m1.pt", "goal_sampler_m2.pt"):
+        a = torch.load(run / name, weights_only=False)["model"]
+        b = torch.load(ref / name, weights_only=False)["model"]
+        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), name
+
+
 def test_resume_without_checkpoint_is_an_error(crowd, tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         svi.main(["--data", str(crowd[0]), "--out", str(tmp_path / "empty"), "--resume", "--no-progress"])
