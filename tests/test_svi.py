@@ -95,22 +95,27 @@ def _params(run) -> dict:
     return torch.load(run / "checkpoint.pt", weights_only=False)["model"]
 
 
+def _kill_svi_step(monkeypatch, at: int) -> None:
+    """Make SVI step ``at + 1`` raise KeyboardInterrupt (a SIGINT arriving during it)."""
+    step = pyro.infer.SVI.step
+    calls = {"n": 0}
+
+    def killed_after(self, *args, **kwargs):
+        if calls["n"] == at:
+            raise KeyboardInterrupt
+        calls["n"] += 1
+        return step(self, *args, **kwargs)
+
+    monkeypatch.setattr(pyro.infer.SVI, "step", killed_after)
+
+
 def test_resume_after_a_kill_continues_from_the_checkpoint(crowd, tmp_path, monkeypatch, capsys):
     data, cfg = crowd
     n1, kill_at = 5, 3
     argv = ["--data", str(data), "--config", str(cfg), "--phase0-steps", "0", "--phase1-steps", str(n1),
             "--phase2-steps", "2", "--no-progress"]  # phase 0's own resume is tested in test_goal_sampler.py
-    step = pyro.infer.SVI.step
-    calls = {"n": 0}
-
-    def killed_after(self, *args, **kwargs):  # SIGINT arriving during SVI step kill_at + 1
-        if calls["n"] == kill_at:
-            raise KeyboardInterrupt
-        calls["n"] += 1
-        return step(self, *args, **kwargs)
-
     run = tmp_path / "run"
-    monkeypatch.setattr(pyro.infer.SVI, "step", killed_after)
+    _kill_svi_step(monkeypatch, kill_at)
     with pytest.raises(SystemExit) as exc:
         svi.main([*argv, "--out", str(run)])
     assert exc.value.code == 130
@@ -140,17 +145,8 @@ def test_a_run_killed_in_phase_0_resumes_and_is_not_overwritten(crowd, tmp_path,
     an uninterrupted run trains), and a plain run into that directory is refused instead of silently resuming."""
     data, cfg = crowd
     argv = ["--data", str(data), "--config", str(cfg), "--phase1-steps", "2", "--phase2-steps", "2", "--no-progress"]
-    step = pyro.infer.SVI.step
-    calls = {"n": 0}
-
-    def killed_after(self, *args, **kwargs):
-        if calls["n"] == 5:
-            raise KeyboardInterrupt
-        calls["n"] += 1
-        return step(self, *args, **kwargs)
-
     run = tmp_path / "run"
-    monkeypatch.setattr(pyro.infer.SVI, "step", killed_after)
+    _kill_svi_step(monkeypatch, 5)
     with pytest.raises(SystemExit) as exc:
         svi.main([*argv, "--out", str(run)])
     assert exc.value.code == 130
