@@ -159,7 +159,10 @@ def test_a_run_killed_in_phase_0_resumes_and_is_not_overwritten(crowd, tmp_path,
     svi.main([*argv, "--out", str(run), "--resume"])
     ref = tmp_path / "ref"
     svi.main([*argv, "--out", str(ref)])
-    for name in ("goal_sampler.pt", "goal_sampler_m1.pt", "goal_sampler_m2.pt"):
+    from inference.config import TrainConfig
+    from inference.goals import member_file
+
+    for name in (member_file(m) for m in range(TrainConfig().goal.members)):  # every member of the default ensemble
         a = torch.load(run / name, weights_only=False)["model"]
         b = torch.load(ref / name, weights_only=False)["model"]
         assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), name
