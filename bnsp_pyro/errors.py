@@ -3,7 +3,8 @@
 Every problem with a user's input (a path, a file, a data spec, a config) is raised as
 :class:`DataError`, whose message is one line naming the file and the problem. The CLIs catch it,
 print ``error: <message>`` to stderr and exit with status 2, so users never see a traceback from
-deep inside numpy or torch for a bad file.
+deep inside numpy or torch for a bad file. A training run that diverges (``FloatingPointError`` from
+``inference.fit``) is printed the same way and exits with status 1.
 """
 from __future__ import annotations
 
@@ -16,7 +17,8 @@ class DataError(ValueError):
 
 
 def cli_errors(main):
-    """Decorate a CLI ``main(argv)``: turn :class:`DataError` into one line on stderr and exit 2."""
+    """Decorate a CLI ``main(argv)``: turn :class:`DataError` into one line on stderr and exit 2, a
+    ``FloatingPointError`` (diverged training) into one line and exit 1."""
 
     @functools.wraps(main)
     def wrapped(argv=None):
@@ -25,6 +27,9 @@ def cli_errors(main):
         except DataError as err:
             print(f"error: {err}", file=sys.stderr)
             raise SystemExit(2) from None
+        except FloatingPointError as err:  # training diverged (inference.fit): one line, not torch's traceback
+            print(f"error: {err}", file=sys.stderr)
+            raise SystemExit(1) from None
         except KeyboardInterrupt:
             print("interrupted", file=sys.stderr)
             raise SystemExit(130) from None

@@ -16,7 +16,8 @@ Each ``*_direction`` function returns the force per unit coefficient, so that
 
 The gradient in eq. (repulsion) is taken analytically (the reference code uses a finite difference
 with delta = 1e-3 px, ``model_repulsion.py::f_ab_fun``); norms are clamped at ``eps`` so masked slots
-(which point at the agent itself, ``r = 0``) have finite, zero gradients.
+(which point at the agent itself, ``r = 0``) have finite, zero gradients, and so do pairs of agents on the
+same spot (``|r_ij| <= eps``), which exert no force.
 
 What the authors' reference code does (read with the search tools, realcrane/
 Human-Trajectory-Forecasting-with-Explainable-Behavioral-Uncertainty, ``model_repulsion.py``; the same
@@ -196,7 +197,10 @@ def collision_directions(pos: Tensor, idx: Tensor, mask: Tensor, r_col: float,
     r = pos.unsqueeze(-2) - gather_neighbours(pos if others is None else others, idx)  # [..., A, N, 2]
     dist = _safe_norm(r, eps).unsqueeze(-1)  # [..., A, N, 1]
     out = torch.exp(-dist / r_col) * r / dist
-    return torch.where(mask.unsqueeze(-1), out, torch.zeros_like(out))
+    # Two agents on the same spot (|r| <= eps: a track annotated twice, standing) push in no direction: zero
+    # force and, through ``where``, zero gradient (1 / eps otherwise, which overflowed SVI's rollout to NaN).
+    apart = dist > eps
+    return torch.where(mask.unsqueeze(-1) & apart, out, torch.zeros_like(out))
 
 
 def in_obstacle_box(pos: Tensor, vel: Tensor, obs_pts: Tensor, obs_mask: Tensor, cfg: PhysicsConfig) -> Tensor:

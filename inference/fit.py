@@ -163,6 +163,11 @@ def fit(module, spec: PhaseSpec, ckpt: Checkpoint, set_groups: Callable, log: Ca
         st["step"] = step = step + 1
         if not torch.isfinite(torch.tensor(loss)):
             raise FloatingPointError(f"[{spec.name}] ELBO loss is {loss} at step {step}: lower the learning rate")
+        bad = next((n for n, p in module.named_parameters() if p.requires_grad and not torch.isfinite(p).all()), None)
+        if bad is not None:  # a non-finite gradient passed the clipping: stop before it reaches a checkpoint
+            raise FloatingPointError(f"[{spec.name}] parameter {bad} became non-finite at SVI step {step} (loss "
+                                     f"{loss:.4g}), stopped before it was checkpointed: lower the learning rate or "
+                                     f"check the data for degenerate tracks")
         if step % spec.eval_every == 0 or step == spec.num_steps:
             val = None
             if distributed.is_main():  # rank 0 validates; every rank takes the same decisions from its score

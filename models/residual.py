@@ -144,10 +144,17 @@ def no_residual_nll(data: ResidualBatch, sigma: float) -> float:
     return float(dist.Normal(0.0, sigma).log_prob(r).sum(-1).neg().mean())
 
 
+# Lowest residual scale, px (real misfits are 1-10 px): a crowd that the physics reproduces exactly
+# (everyone standing still on one spot) has no residual, and a Normal of scale 0 is no distribution.
+RESIDUAL_RMS_FLOOR_PX = 0.01
+
+
 @torch.no_grad()
 def residual_rms(data: ResidualBatch) -> float:
-    """Per-coordinate RMS of the residuals (px): the ML scale of the no-residual model."""
-    return float(data.residual[data.mask].pow(2).mean().sqrt())
+    """Per-coordinate RMS of the residuals (px): the ML scale of the no-residual model, at least
+    :data:`RESIDUAL_RMS_FLOOR_PX`."""
+    r = data.residual[data.mask]
+    return max(float(r.pow(2).mean().sqrt()) if r.numel() else 0.0, RESIDUAL_RMS_FLOOR_PX)
 
 
 @torch.no_grad()
