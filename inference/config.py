@@ -24,7 +24,9 @@ class TrainConfig:
     device: str = "cpu"
     threads: int = 1                # torch CPU threads (0 = torch's default). One is the safe default: on a
                                     # loaded 2-core machine two threads made small LSTM steps 50-100x slower
-    phase0_steps: int = 3000        # goal sampler (phase 0); 0 = none (forecasts then need --goals oracle)
+    phase0_steps: int = 9000        # goal sampler (phase 0); 0 = none (forecasts then need --goals oracle). 9000
+                                    # against 3000 (same seed): validation lower on eth, hotel, zara1, zara2
+                                    # (benchmarks/results/goal_steps/)
     phase0_batch_size: int = 512    # scored agents per phase-0 SVI step
     lr_phase0: float = 1e-3
     batch_size: int = 16            # windows per SVI step
