@@ -141,6 +141,19 @@ def test_gradients_finite_with_masked_self_slots():
     assert torch.isfinite(g).all() and g.abs().max() == 0
 
 
+def test_agents_standing_on_one_spot_push_nowhere_and_have_finite_gradients():
+    # a track annotated twice: two standing agents at the same position are each other's neighbours
+    pos = torch.tensor([[10.0, 20.0], [10.0, 20.0], [40.0, 20.0]], requires_grad=True)
+    vel = torch.zeros(3, 2)
+    idx, mask = neighbours(pos, vel, torch.ones(3, dtype=torch.bool), CFG)
+    assert idx[0, 0] == 1 and mask[0, 0]  # standing: every direction counts, nearest first
+    d = collision_directions(pos, idx, mask, CFG.r_col)
+    assert d[0, 0].abs().max() == 0 and d[1, 0].abs().max() == 0  # no direction, no force
+    torch.testing.assert_close(d[0, 1], math.exp(-30.0 / CFG.r_col) * torch.tensor([-1.0, 0.0]))  # others as before
+    (g,) = torch.autograd.grad((d * torch.randn_like(d)).sum(), pos)
+    assert torch.isfinite(g).all() and g.abs().max() < 1.0  # was 1 / eps = 1e6 per unit force
+
+
 # ---- properties ----------------------------------------------------------------------------------
 coords = st.floats(-150.0, 150.0, allow_nan=False, width=32)
 

@@ -194,6 +194,57 @@ def test_cli_bad_config_subprocess_exits_2_with_one_line(tmp_path):
     assert len(lines) == 1 and "unknown TrainConfig keys ['batch_sizes']" in lines[0], proc.stderr
 
 
+def test_a_crowd_standing_on_one_spot_trains_and_forecasts(tmp_path):
+    # Degenerate but legal input: four tracks that stand still on one spot (a person annotated four times).
+    # The repulsion between agents on the same spot had a gradient of 1 / eps and phase 1 crashed with NaN
+    # parameters inside torch.distributions; the zero residual then made phase 2 a Normal of scale 0.
+    for split in ("train", "val", "test"):
+        (tmp_path / split).mkdir()
+        rows = [(f, a, 1.0, 1.0) for f in range(0, 400, 10) for a in range(4)]
+        np.savetxt(tmp_path / split / "still.txt", rows, fmt=["%d", "%d", "%.4f", "%.4f"])
+    cfg = tmp_path / "tiny.json"
+    cfg.write_text(json.dumps(TINY))
+    out = tmp_path / "run"
+    svi.main(["--data", str(tmp_path), "--config", str(cfg), "--phase1-steps", "3", "--phase2-steps", "2",
+              "--out", str(out), "--no-progress"])
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert all(np.isfinite(metrics["test"][k]["ade"]) for k in ("phase1+2",))
+    assert np.isfinite(load_predictions(out / "predictions.npz").pred).all()
+
+
+def test_fit_stops_with_one_line_when_a_parameter_becomes_non_finite(tmp_path, capsys):
+    import pyro.distributions as dist
+
+    from bnsp_pyro.errors import cli_errors
+    from inference.fit import Checkpoint, PhaseSpec, fit
+
+    class Tiny(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.w = torch.nn.Parameter(torch.tensor(1.0))
+
+    tiny = Tiny()
+
+    def model(_):
+        pyro.module("tiny", tiny)
+        loc = (tiny.w - tiny.w.detach()).abs().sqrt()  # 0 (finite loss) with a NaN gradient
+        pyro.sample("x", dist.Normal(loc, 1.0), obs=torch.tensor(0.0))
+
+    spec = PhaseSpec("phaseX", model, lambda _: None, [("all",)], 0.01, lambda step: None,
+                     lambda: {"score": 0.0}, num_steps=5)
+
+    @cli_errors
+    def main(argv=None):
+        fit(tiny, spec, Checkpoint(tmp_path / "c.pt", tiny), lambda *g: None, log=lambda *a: None, progress=False)
+
+    with pytest.raises(SystemExit) as exc:
+        main([])
+    assert exc.value.code == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: [phaseX] parameter w became non-finite at SVI step 1"), err
+    assert not (tmp_path / "c.pt").exists()  # nothing non-finite was checkpointed
+
+
 # ---------------------------------------------------------------------------------------- predict
 def test_predict_writes_predictions_and_posterior(cli_run, tmp_path):
     from inference.posterior import load_posterior, select_agent
