@@ -107,7 +107,13 @@ Choices made here (each a :class:`GoalSamplerConfig` field):
   learning rate decaying geometrically to a tenth, over 3000 or 9000 steps. Validation / test best-of-20
   endpoint FDE (m) against the shipped 3000 constant-rate steps (eth 0.308 / 0.582, hotel 0.332 / 0.190):
   eth 0.307 / 0.635 and 0.304 / 0.606, hotel 0.342 / 0.187 and 0.331 / 0.197. Validation moves by at
-  most 0.01 and test does not follow it, so phase 0 is not short of training.
+  most 0.01 and test does not follow it.
+* **9000 constant-rate steps** (``TrainConfig.phase0_steps``, 3000 before ceb23c2): at one commit and seed,
+  ``benchmarks.goal_ablation --steps 3000`` against ``--steps 9000`` gave validation / test eth 0.313 / 0.630 ->
+  0.298 / 0.549, zara1 0.310 / 0.321 -> 0.302 / 0.323, hotel 0.324 / 0.193 -> 0.314 / 0.186, zara2 0.354 / 0.262
+  -> 0.348 / 0.243: validation lower on all four (``benchmarks/results/goal_steps/``). Cost: 203-223 s per
+  member at one thread in the zara1 / zara2 runs of ``benchmarks.accuracy`` (two at once), against 63-80 s for
+  3000 steps in the 8a16225 eth run.
 * Also tried, not kept: a metric frame (L = 2.2 m x the scene's local pixels per metre, so that eth's
   ~22 px/m and the others' ~45 px/m share one scale). Test FDE at the same seed and 3000 steps: eth
   0.705 against 0.602 in pixels, hotel 0.215 against 0.212, univ 0.393, zara1 0.359 (no better than
