@@ -199,7 +199,7 @@ def collision_directions(pos: Tensor, idx: Tensor, mask: Tensor, r_col: float,
     out = torch.exp(-dist / r_col) * r / dist
     # Two agents on the same spot (|r| <= eps: a track annotated twice, standing) push in no direction: zero
     # force and, through ``where``, zero gradient (1 / eps otherwise, which overflowed SVI's rollout to NaN).
-    apart = dist > eps
+    apart = r.square().sum(-1, keepdim=True) > eps * eps  # [..., A, N, 1]; not ``dist > eps`` (float rounding)
     return torch.where(mask.unsqueeze(-1) & apart, out, torch.zeros_like(out))
 
 
