@@ -24,12 +24,9 @@ def cli_errors(main):
     def wrapped(argv=None):
         try:
             return main(argv)
-        except DataError as err:
+        except (DataError, FloatingPointError) as err:  # bad input; training diverged (inference.fit)
             print(f"error: {err}", file=sys.stderr)
-            raise SystemExit(2) from None
-        except FloatingPointError as err:  # training diverged (inference.fit): one line, not torch's traceback
-            print(f"error: {err}", file=sys.stderr)
-            raise SystemExit(1) from None
+            raise SystemExit(2 if isinstance(err, DataError) else 1) from None
         except KeyboardInterrupt:
             print("interrupted", file=sys.stderr)
             raise SystemExit(130) from None

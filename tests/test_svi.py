@@ -208,7 +208,7 @@ def test_a_crowd_standing_on_one_spot_trains_and_forecasts(tmp_path):
     svi.main(["--data", str(tmp_path), "--config", str(cfg), "--phase1-steps", "3", "--phase2-steps", "2",
               "--out", str(out), "--no-progress"])
     metrics = json.loads((out / "metrics.json").read_text())
-    assert all(np.isfinite(metrics["test"][k]["ade"]) for k in ("phase1+2",))
+    assert np.isfinite(metrics["test"]["phase1+2"]["ade"])
     assert np.isfinite(load_predictions(out / "predictions.npz").pred).all()
 
 
