@@ -215,6 +215,11 @@ def rollout_batch(win: SceneWindows, grid: ObstacleGrid, goal=None, observe_futu
                         neighbour_future=nf, neighbour_future_mask=nfm)
 
 
+def _older_checkpoint(state, prefix, *args, **kwargs):
+    """Models saved before the ``goal_gain`` buffer existed forecast with gain 1: load them so."""
+    state.setdefault(prefix + "goal_gain", torch.tensor(1.0))
+
+
 class BNSP(nn.Module):
     """Holds the networks and learned distribution parameters; ``model`` and ``guide`` are siblings.
 
@@ -235,6 +240,11 @@ class BNSP(nn.Module):
         self.log_sigma_env = nn.Parameter(torch.tensor(math.log(cfg.sigma_env_init)))
         self.log_sigma_obs = nn.Parameter(torch.full((cfg.future_steps,), math.log(cfg.sigma_obs_init)))
         self.log_sigma_residual = nn.Parameter(torch.tensor(0.0))  # px, scale of the CVAE likelihood
+        # Forecast-time gain c of the goal attraction: q(k_goal_t) = Normal(c GN_mu, c GN_sigma), i.e. k_goal
+        # scaled by c. Training leaves it at 1 (phase 1 learns k_goal given the *true* endpoint);
+        # ``benchmarks.goal_gain`` measures other values with sampled goals on validation and test.
+        self.register_buffer("goal_gain", torch.tensor(1.0))
+        self._register_load_state_dict_pre_hook(_older_checkpoint)
 
     # ----------------------------------------------------------------------------- groups
     def parameter_groups(self) -> dict[str, list[nn.Parameter]]:
@@ -309,6 +319,7 @@ class BNSP(nn.Module):
         recent = hist[..., -(cfg.residual_history + 1):, :]  # [..., W, A, M+1, 2] for E4
 
         if is_guide:
+            gain = float(self.goal_gain)  # 1 except in a forecast-time measurement (benchmarks.goal_gain)
             # The per-agent networks run on the real agents only (packed rows; same numbers).
             rows = RowPacking(batch.valid)
             pk_goal = rows.pack(goal.expand(*shape, W, A, 2))
@@ -341,6 +352,8 @@ class BNSP(nn.Module):
                 if is_guide:
                     p_rows, v_rows = rows.pack(p), rows.pack(v)
                     mg, sg, hg = self.goal_net(p_rows, v_rows, pk_goal, hg)  # [..., rows]
+                    if gain != 1.0:
+                        mg, sg = gain * mg, gain * sg
                     d_goal = dist.Normal(rows.unpack(mg[..., None], pr.k_goal_mean),
                                          rows.unpack(sg[..., None], pr.k_goal_sd))  # [..., W, A, 1]
                 else:

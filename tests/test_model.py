@@ -442,6 +442,33 @@ def test_guide_rollout_equals_the_replayed_model(windows):
         torch.testing.assert_close(a, b)
 
 
+def test_goal_gain_scales_every_k_goal_draw_and_defaults_to_the_trained_model(windows):
+    """``goal_gain`` c (benchmarks.goal_gain) multiplies each k_goal draw by c at the same noise; c = 1 is the
+    trained model, and a model saved before the buffer existed loads with c = 1."""
+    from inference.forecast import forecast
+
+    win, grid, _ = windows
+    m = BNSP()
+    with torch.no_grad():  # a Goal Network whose k_goal visibly depends on the state (not the init's constant)
+        for p in m.goal_net.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    assert float(m.goal_gain) == 1.0
+    runs = {}
+    for c in (1.0, 2.0):
+        m.goal_gain.fill_(c)
+        torch.manual_seed(5)
+        runs[c] = forecast(m, win, grid, 3, residual=False, goals="oracle", record=True)  # ORACLE goals: test only
+    (p1, r1), (p2, r2) = runs[1.0], runs[2.0]
+    torch.testing.assert_close(r2["k_goal"][:, :, 0], 2 * r1["k_goal"][:, :, 0])  # first step: same state, 2x
+    assert not torch.allclose(p1, p2)  # and the rollout follows the stronger attraction
+    state = m.state_dict()
+    del state["goal_gain"]
+    old = BNSP()
+    old.goal_gain.fill_(3.0)
+    old.load_state_dict(state)
+    assert float(old.goal_gain) == 1.0
+
+
 def test_goals_drawn_once_equal_the_goal_function_chunk_by_chunk(train_split):
     """svi draws the test goals once (draw_goals) so that BNSP and the goal-line baseline share them; the
     forecast from the drawn tensor equals the forecast that calls the same goal function per chunk."""
