@@ -28,7 +28,8 @@ site               distribution                batch shape  event   plates
 =================  ==========================  ===========  ======  ==============================
 
 The guide is amortised and conditions only on what is known at prediction time (the current rolled-out
-state and the goal, never the future): ``q(k_goal_t) = Normal(GN(p, v, p_T))``,
+state and the goal, never the future): ``q(k_goal_t) = Normal(c GN(p, v, p_T))`` (both moments times the
+buffer ``goal_gain`` c: 1 as trained; ``benchmarks.goal_gain`` measures others at forecast time),
 ``q(k_col_t[j]) = Normal(CN(state_i, state_j))``, ``q(k_env) = Normal(mu_env, sigma_env)``. The residual
 latents have their own amortised guide in :mod:`models.residual` (phase 2, where the residual is
 observed); when forecasting, the guide draws them from the model's inflated prior and applies the same
