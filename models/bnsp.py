@@ -320,7 +320,7 @@ class BNSP(nn.Module):
         recent = hist[..., -(cfg.residual_history + 1):, :]  # [..., W, A, M+1, 2] for E4
 
         if is_guide:
-            gain = float(self.goal_gain)  # 1 except in a forecast-time measurement (benchmarks.goal_gain)
+            gain = self.goal_gain  # 1 except in a forecast-time measurement (benchmarks.goal_gain); x * 1.0 == x
             # The per-agent networks run on the real agents only (packed rows; same numbers).
             rows = RowPacking(batch.valid)
             pk_goal = rows.pack(goal.expand(*shape, W, A, 2))
@@ -353,8 +353,7 @@ class BNSP(nn.Module):
                 if is_guide:
                     p_rows, v_rows = rows.pack(p), rows.pack(v)
                     mg, sg, hg = self.goal_net(p_rows, v_rows, pk_goal, hg)  # [..., rows]
-                    if gain != 1.0:
-                        mg, sg = gain * mg, gain * sg
+                    mg, sg = gain * mg, gain * sg
                     d_goal = dist.Normal(rows.unpack(mg[..., None], pr.k_goal_mean),
                                          rows.unpack(sg[..., None], pr.k_goal_sd))  # [..., W, A, 1]
                 else:
