@@ -124,6 +124,27 @@ def test_goal_reducer_missing_run_exits_2_and_markdown_averages_the_selected_red
     assert "k-means: BNSP 0.2000/0.4000" in md and "k-medians: BNSP 0.1000/0.3000" in md
 
 
+def test_goal_gain_bad_arguments_exit_2_and_markdown_averages_the_gain_chosen_on_validation(tmp_path):
+    from benchmarks.goal_gain import markdown as gain_md
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    for extra in (["--gains", "0,1"], ["--gains", "one"], ["--val-windows", "0"], []):  # [] : no run in tmp_path
+        proc = subprocess.run([sys.executable, "-m", "benchmarks.goal_gain", "--runs", str(tmp_path), "--scenes", "eth",
+                               *extra], capture_output=True, text=True, env=env)
+        assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1, (extra, proc.stderr)
+
+    def split(a1, a2):  # best-of-20 ADE at c = 1 and c = 2 (FDE = 2 ADE)
+        return {"gains": {"1": {"ade": a1, "fde": 2 * a1}, "2": {"ade": a2, "fde": 2 * a2}},
+                "goal_line": {"ade": 0.5, "fde": 1.0}, "num_scored": 10}
+
+    res = {s: {"val": split(0.1, 0.2) if i % 2 else split(0.2, 0.1), "test": split(0.3, 0.1),
+               "selected": "1" if i % 2 else "2"} for i, s in enumerate(("eth", "hotel", "univ", "zara1", "zara2"))}
+    md = gain_md(res, {"command": "x", "commit": "abc", "machine": "m", "wall_time_s": 60.0, "runs": "r"})
+    # c = 2 chosen on eth, univ, zara2 (test 0.1), c = 1 on hotel, zara1 (test 0.3): (3 * 0.1 + 2 * 0.3) / 5 = 0.18.
+    assert "c selected per experiment on validation: 0.1800/0.3600" in md
+    assert "average at c = 1: 0.3000/0.6000" in md and "goal line: 0.5000/1.0000" in md
+
+
 def test_crowding_counts_other_visible_agents_within_ten_collision_radii():
     """Known answer: at the last observed frame agents 0-2 lie within 2 m (10 x 0.2 m) of each other, agent 3
     is 5 m away, agent 4 is within 2 m of agent 0 but not visible (not rolled out); only scored agents are
