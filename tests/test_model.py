@@ -449,9 +449,10 @@ def test_goal_gain_scales_every_k_goal_draw_and_defaults_to_the_trained_model(wi
 
     win, grid, _ = windows
     m = BNSP()
+    g = torch.Generator().manual_seed(0)
     with torch.no_grad():  # a Goal Network whose k_goal visibly depends on the state (not the init's constant)
         for p in m.goal_net.parameters():
-            p.add_(0.05 * torch.randn_like(p))
+            p.add_(0.05 * torch.randn(p.shape, generator=g))
     assert float(m.goal_gain) == 1.0
     runs = {}
     for c in (1.0, 2.0):
