@@ -321,7 +321,8 @@ def collect(args, runs: Path, walls: dict) -> dict:
                "baselines": baselines(SPECS[scene], args.seed, run), "paper": PAPER.get(scene), "paper_nsp_sfm": PAPER_NSP.get(scene),
                "paper_collision": PAPER_COLLISION.get(scene), "train_wall_s": walls.get(scene, metrics.get("wall_time_s")),
                "test_residual": metrics.get("test_residual"), "k_env_posterior": metrics.get("k_env_posterior"),
-               "goal_members": _goal_members(run), "run": repo_relative(run)}
+               "goal_members": _goal_members(run), "goal_gain": (metrics.get("goal_gain") or {}).get("selected"),
+               "run": repo_relative(run)}
         if scene in args.oracle_rows:
             row["oracle_settings (ORACLE)"] = {n: score_file(predict_oracle(runs, scene, n)) for n in ORACLE_SETTINGS}
         row["goal_line"] = row["baselines"]["goal-line"]
@@ -376,6 +377,17 @@ def _settings_lines(rows: dict) -> list[str]:
             "invocation): " + ". ".join(f"{', '.join(ss)}: {d}" for d, ss in desc.items())]
 
 
+def _gain_line(rows: dict) -> list[str]:
+    """The forecast-time goal gain each run chose on validation (none for tables of runs trained before it)."""
+    chosen = [(s, r["goal_gain"]) for s, r in rows.items() if r.get("goal_gain") is not None]
+    if not chosen:
+        return []
+    return ["- forecast-time goal gain c (every `k_goal` draw times c; phase 1 learns `q(k_goal)` with the true "
+            "endpoints as goals), chosen per experiment after phase 2 among `TrainConfig.goal_gains` by best-of-20 "
+            "ADE on a seeded validation subset with model goals (validation data only; 1 = the model as trained): "
+            + ", ".join(f"{s} {c:g}" for s, c in chosen)]
+
+
 def markdown(res: dict) -> str:
     rows, avg = res["rows"], res["eth_ucy_average"]
     lines = ["# Accuracy benchmark (best-of-20 ADE/FDE)", "",
@@ -390,6 +402,7 @@ def markdown(res: dict) -> str:
                 "and the last column is the forecasting pass alone (with the added members' training)"]
               if res.get("reforecast") else []),
              *_settings_lines(rows),
+             *_gain_line(rows),
              "- protocol (default): goals from our goal sampler (" + _ensemble_words(rows) + "observed positions only: each agent's history and "
              "its nearest neighbours' last two observed positions, `GoalSamplerConfig.social_neighbours`), neighbours predicted (all visible "
              "agents rolled out jointly; sample k of a scene gives each agent its k-th goal, each agent's K goals "

@@ -36,16 +36,10 @@ ETH_UCY = ("eth", "hotel", "univ", "zara1", "zara2")
 
 
 def _gain_rows(model, windows, grid, goals, gains, K, seed, chunk) -> dict:
-    from inference.forecast import forecast
+    from inference.forecast import goal_gain_scores
 
-    rows = {}
-    for c in gains:
-        model.goal_gain.fill_(c)
-        torch.manual_seed(seed)
-        pred = forecast(model, windows, grid, K, residual=True, goals=goals, chunk=chunk)
-        rows[f"{c:g}"] = dict(zip(("ade", "fde"), _best_of_k(windows, pred)))
-    model.goal_gain.fill_(1.0)
-    return rows
+    rows = goal_gain_scores(model, windows, grid, goals, gains, K, seed, chunk=chunk)
+    return {f"{r['gain']:g}": {"ade": r["ade"], "fde": r["fde"]} for r in rows}
 
 
 def scene_result(run: Path, gains: tuple[float, ...], val_windows: int, log=print) -> dict:

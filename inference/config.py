@@ -47,6 +47,12 @@ class TrainConfig:
     val_samples: int = 5            # K for validation best-of-K ADE (model goals, or oracle goals without phase 0)
     test_samples: int = 20          # K for the final test evaluation (best-of-20)
     eval_chunk: int = 32            # windows per forward pass when evaluating
+    goal_gains: tuple[float, ...] = (1.0, 1.25, 1.5, 2.0)  # forecast-time gains c on q(k_goal) (every k_goal draw
+                                    # times c; phase 1 learns it with TRUE endpoints as goals), the one with the lowest
+                                    # best-of-K ADE on validation (model goals) kept after phase 2; (1.0,) = as trained.
+                                    # Chosen so on the fe56df3 table's runs: eth 1.5, hotel 1.25, SDD 1.5, others 1
+                                    # (benchmarks/results/goal_gain/)
+    gain_val_windows: int = 192     # seeded subset of the validation split for that choice (K = test_samples)
     test_extras: bool = True        # also forecast the test split with phase 1 only and with ORACLE goals (two
                                     # more passes; benchmarks/accuracy.py turns them off on large scenes)
     model: BNSPConfig = field(default_factory=BNSPConfig)

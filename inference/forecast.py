@@ -173,3 +173,26 @@ def straight_lines_to_goals(windows: SceneWindows, goals: Callable, num_samples:
     F = windows.world.shape[2] - 8
     frac = torch.arange(1, F + 1, dtype=torch.float32)[:, None]  / F  # [F, 1]
     return last[None, :, :, None] + frac * (gw - last[None])[:, :, :, None]  # [K, W, A, F, 2]
+
+
+def goal_gain_scores(bnsp: BNSP, windows: SceneWindows, grid: ObstacleGrid, goals: torch.Tensor,
+                     gains: tuple[float, ...], num_samples: int, seed: int, chunk: int = 32, device="cpu",
+                     progress: bool = False) -> list[dict]:
+    """Best-of-K ADE/FDE of BNSP (phase 1+2, predicted neighbours) at each forecast-time goal gain c.
+
+    c is the model's buffer ``goal_gain``: the guide's ``q(k_goal_t)`` becomes ``Normal(c mu, c sigma)``
+    (``models.bnsp``). ``goals`` [K, W, A, 2] px are the same at every gain, and the rollout noise is seeded
+    the same (``torch.manual_seed(seed)`` before each forecast), so the rows differ by the gain alone. The
+    model's gain is put back afterwards. Returns ``[{"gain", "ade", "fde", "ade_mean", "fde_mean", "num_agents"}]``.
+    """
+    before = bnsp.goal_gain.clone()
+    rows = []
+    try:
+        for c in tqdm(gains, desc="goal gain", disable=not progress):
+            bnsp.goal_gain.fill_(float(c))
+            torch.manual_seed(seed)
+            pred = forecast(bnsp, windows, grid, num_samples, residual=True, goals=goals, chunk=chunk, device=device)
+            rows.append({"gain": float(c), **score(windows, pred)})
+    finally:
+        bnsp.goal_gain.copy_(before)
+    return rows

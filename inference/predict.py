@@ -70,6 +70,9 @@ def parse_args(argv=None):
     ap.add_argument("--selection", default="best-of-k", choices=["best-of-k", "per-step-oracle"])
     ap.add_argument("--neighbours", default="predicted", choices=["predicted", "ground-truth"],
                     help="ground-truth: others follow their true future (the paper's setup; an ORACLE)")
+    ap.add_argument("--goal-gain", type=float, default=None,
+                    help="forecast-time gain c on every k_goal draw (default: the run's, chosen on validation after "
+                         "phase 2, TrainConfig.goal_gains; 1 = the model as trained)")
     ap.add_argument("--no-residual", action="store_true", help="phase-1 physics only (aleatoric)")
     ap.add_argument("--no-posterior", action="store_true", help="skip posterior.nc")
     ap.add_argument("--out", help="output folder (default: the run directory)")
@@ -90,6 +93,8 @@ def main(argv=None) -> dict:
         raise DataError("--num-candidates must be >= 1")
     if args.num_candidates is not None and args.goals != "model":
         raise DataError("--num-candidates applies to --goals model only")
+    if args.goal_gain is not None and not (np.isfinite(args.goal_gain) and args.goal_gain > 0):
+        raise DataError(f"--goal-gain must be a finite number > 0, got {args.goal_gain}")
     if args.device == "cuda" and not torch.cuda.is_available():
         raise DataError("--device cuda: no CUDA device is available on this machine")
     from bnsp_pyro.runtime import tune_allocator
@@ -97,6 +102,8 @@ def main(argv=None) -> dict:
     tune_allocator()
     run = Path(args.run)
     cfg, model = load_run(run, args.device)
+    if args.goal_gain is not None:
+        model.goal_gain.fill_(args.goal_gain)
     spec = args.data or cfg.data
     out = Path(args.out) if args.out else run
     out.mkdir(parents=True, exist_ok=True)
@@ -141,7 +148,8 @@ def main(argv=None) -> dict:
     meta = {"units": windows.scenes[0].unit, "K": int(pred_np.shape[1]), "goals": args.goals,
             "neighbours": args.neighbours, "selection": args.selection, "run_id": run.name, "data": spec,
             "split": args.split, "residual": not args.no_residual, "samples_drawn": args.num_samples,
-            "collision_radius": float(windows.scenes[0].collision_radius), "seed": args.seed}
+            "collision_radius": float(windows.scenes[0].collision_radius), "seed": args.seed,
+            "goal_gain": float(model.goal_gain)}
     if args.goals == "model":
         meta["goal_candidates"] = int(args.num_candidates or cfg.goal.num_candidates)
         meta["goals_from"] = goals_from

@@ -4,8 +4,9 @@ Phase 0 trains the goal sampler (a conditional latent-variable model of the endp
 observed history, its own Pyro model/guide pair). Phase 1 (aleatoric, paper Algorithm 1): the free-running force rollout from the history to the 12
 future positions; SVI alternates the Goal Network with the Collision Network + ``mu_env, sigma_env``
 (+ the learned observation scale). Phase 2 (epistemic): the residual CVAE on one-step residuals of
-the frozen phase-1 physics, every phase-1 parameter frozen. Model selection and early stopping use
-the validation split only; the test split is touched once, at the end.
+the frozen phase-1 physics, every phase-1 parameter frozen. Then the forecast-time goal gain (every
+``k_goal`` draw times c, ``TrainConfig.goal_gains``) is chosen on validation with model goals. Model selection
+and early stopping use the validation split only; the test split is touched once, at the end.
 
 Validation (model selection) and the headline test numbers use the goal sampler's goals ("model
 goals", from the history alone). The test table also shows the same model with the true endpoint as
@@ -34,7 +35,8 @@ from bnsp_pyro.predictions import from_windows, save_predictions
 from inference import distributed
 from inference.config import TrainConfig, from_dict, load_config, to_dict
 from inference.fit import Checkpoint, PhaseSpec, fit
-from inference.forecast import draw_goals, forecast, score, straight_line_to_goal, straight_lines_to_goals
+from inference.forecast import (draw_goals, forecast, goal_gain_scores, score, straight_line_to_goal,
+                                straight_lines_to_goals)
 from inference.goals import TEST_GOALS_FILE, goals_key, member_file, model_goals, save_test_goals
 from models.goal_sampler import GoalSampler, train_goal_sampler
 from models.bnsp import BNSP, rollout_batch
@@ -72,10 +74,22 @@ def resolve(args) -> TrainConfig:
     cfg = dataclasses.replace(cfg, **{k: v for k, v in over.items() if v is not None})
     if cfg.device == "cuda" and not torch.cuda.is_available():
         raise DataError("--device cuda: no CUDA device is available on this machine")
-    for k in ("batch_size", "test_samples", "val_samples", "eval_every", "checkpoint_every"):
+    for k in ("batch_size", "test_samples", "val_samples", "eval_every", "checkpoint_every", "gain_val_windows"):
         if getattr(cfg, k) < 1:
             raise DataError(f"config: {k} must be >= 1")
+    check_goal_gains(cfg.goal_gains, "config: goal_gains")
     return cfg
+
+
+def check_goal_gains(gains, where: str) -> tuple[float, ...]:
+    """The gains as floats, or a one-line error: a non-empty list of numbers > 0."""
+    try:
+        out = tuple(float(c) for c in gains)
+    except (TypeError, ValueError):
+        raise DataError(f"{where}: expected a list of numbers, got {gains!r}") from None
+    if not out or min(out) <= 0 or not all(np.isfinite(out)):
+        raise DataError(f"{where}: expected a non-empty list of finite numbers > 0, got {list(gains)!r}")
+    return out
 
 
 def run_dir(args, cfg: TrainConfig) -> Path:
@@ -116,6 +130,55 @@ def _batcher(windows, grid, cfg: TrainConfig, device, build):
         return build(windows.index(distributed.shard(idx)).to(device))
 
     return batches
+
+
+def select_goal_gain(cfg: TrainConfig, model: BNSP, sampler: GoalSampler | None, val_w, grid, ckpt: Checkpoint,
+                     trained: dict, device, progress: bool = True, log=print) -> dict | None:
+    """After phase 2: the forecast-time goal gain c (``models.bnsp``'s buffer ``goal_gain``) with the lowest
+    best-of-K ADE (K = ``test_samples``) on a seeded subset of ``gain_val_windows`` validation windows, goals drawn
+    by the goal sampler (validation data only). Phase 1 learns ``q(k_goal)`` with every agent's true endpoint as
+    its goal, so the relaxation it finds best need not be the best with K sampled goals; c = 1 is the model as
+    trained and wins ties. Kept in the checkpoint (``phases["goal_gain"]``, and the buffer in its model), so
+    ``inference.predict`` forecasts with it; redone when the gains, the subset or the trained phases change.
+    The RNG state is put back afterwards, so the test forecast does not depend on this step.
+    Returns the record for ``metrics.json`` (None without a goal sampler: oracle goals, c = 1)."""
+    gains = check_goal_gains(cfg.goal_gains, "config: goal_gains")
+    if sampler is None:
+        model.goal_gain.fill_(1.0)
+        return None
+    key = {"gains": list(gains), "val_windows": cfg.gain_val_windows, "seed": cfg.seed, "K": cfg.test_samples,
+           **trained}
+    st = ckpt.phase_state("goal_gain")
+    if st is not None and st.get("done") and st.get("key") == key:
+        model.goal_gain.fill_(st["selected"])
+        log(f"[goal_gain] already chosen on validation: c = {st['selected']:g}; skipping")
+        return {k: st[k] for k in ("selected", "val", "val_windows", "num_scored", "elapsed_s")}
+    t0 = time.time()
+    if len(gains) == 1:
+        rows, sub_n, scored = [], 0, 0
+        chosen = gains[0]
+        log(f"[goal_gain] c = {chosen:g} (one gain in the config: nothing to choose)")
+    else:
+        sel = torch.randperm(len(val_w), generator=torch.Generator().manual_seed(cfg.seed))[:cfg.gain_val_windows]
+        sub = val_w.index(sel.sort().values)
+        sub_n, scored = len(sub), int(sub.num_scored)
+        log(f"[goal_gain] choosing c among {', '.join(f'{c:g}' for c in gains)} on {sub_n} validation windows "
+            f"({scored} scored agents), best-of-{cfg.test_samples} ADE with model goals ...")
+        rng = pyro.util.get_rng_state()
+        try:
+            goals = draw_goals(sub, model_goals(sampler, seed=cfg.seed), cfg.test_samples, chunk=cfg.eval_chunk)
+            rows = goal_gain_scores(model, sub, grid, goals, gains, cfg.test_samples, seed=cfg.seed,
+                                    chunk=cfg.eval_chunk, device=device, progress=progress)
+        finally:
+            pyro.util.set_rng_state(rng)
+        chosen = min(rows, key=lambda r: r["ade"])["gain"]  # the first (c = 1 when listed first) wins ties
+        log("[goal_gain] validation best-of-K ADE/FDE: "
+            + " | ".join(f"c={r['gain']:g}: {r['ade']:.4f}/{r['fde']:.4f}" for r in rows) + f" -> c = {chosen:g}")
+    model.goal_gain.fill_(chosen)
+    st = {"done": True, "key": key, "selected": chosen, "val": rows, "val_windows": sub_n, "num_scored": scored,
+          "elapsed_s": time.time() - t0}
+    ckpt.save("goal_gain", st)
+    return {k: st[k] for k in ("selected", "val", "val_windows", "num_scored", "elapsed_s")}
 
 
 def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=print) -> dict:
@@ -199,6 +262,8 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
 
     model = BNSP(cfg.model).to(device)
     ckpt = Checkpoint(ckpt_path, model, extra={"config": to_dict(cfg)})
+    # Phases 1-2 train (and resume) the model as it is, gain 1; the forecast-time gain is chosen after them.
+    model.goal_gain.fill_(1.0)
     fit_kw = dict(eval_every=cfg.eval_every, checkpoint_every=cfg.checkpoint_every, patience=cfg.patience)
 
     # ---------------- phase 1: aleatoric, alternating GN <-> CN + env
@@ -266,8 +331,16 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
     if not distributed.is_main():
         return {"run_dir": str(out), "rank": distributed.rank()}  # rank 0 evaluates and writes the outputs
 
+    # ---------------- forecast-time goal gain, chosen on validation
+    gain = select_goal_gain(cfg, model, sampler, val_w, grids["val"], ckpt,
+                            {"phase1_step": st1["step"], "phase2_step": st2["step"]}, device, progress, log)
+
     # ---------------- test, once
-    log(f"evaluating on test ({test_w.num_scored} scored agents, K={cfg.test_samples}, {goals_label}) ...")
+    # Seeded here, so that the test forecast of a run is the same whether it was trained in one go or resumed
+    # (a resume skips the finished phases and the RNG draws they made).
+    pyro.set_rng_seed(cfg.seed + 2)
+    log(f"evaluating on test ({test_w.num_scored} scored agents, K={cfg.test_samples}, {goals_label}"
+        + (f", goal gain c = {gain['selected']:g}" if gain is not None else "") + ") ...")
     r_test = residuals(test_w, grids["test"])
     res_err = residual_errors(model, r_test)
     # Negative ELBO per residual (an upper bound on the CVAE's NLL, nats; the whole split, in chunks of
@@ -301,7 +374,8 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
     arrays = from_windows(test_w, pred2, layout="KWA")
     meta = {"units": unit, "K": cfg.test_samples, "goals": goals_meta, "neighbours": "predicted",
             "selection": "best-of-k", "run_id": out.name, "model": "bnsp (phase 1+2)", "data": cfg.data,
-            "split": "test", "dt": 0.4, "collision_radius": float(test_w.scenes[0].collision_radius)}
+            "split": "test", "dt": 0.4, "collision_radius": float(test_w.scenes[0].collision_radius),
+            "goal_gain": float(model.goal_gain)}
     save_predictions(out / "predictions.npz", **arrays, meta=meta)
     if pred1 is not None:
         arrays1 = from_windows(test_w, pred1, layout="KWA")
@@ -315,6 +389,7 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
         "test_residual": {**res_err, "neg_elbo_per_residual_cvae": res_elbo, "nll_per_residual_no_residual": res_none},
         "phase1": {k: st1[k] for k in ("step", "best_step", "best_score", "history", "elapsed_s")},
         "phase2": {k: st2[k] for k in ("step", "best_step", "best_score", "history", "elapsed_s")},
+        "goal_gain": gain,
         "k_env_posterior": {"mean": float(model.mu_env.detach()), "sd": float(model.sigma_env.detach())},
         "sigma_obs_px": model.log_sigma_obs.exp().tolist(),
         "wall_time_s": time.time() - t_start,
@@ -340,6 +415,8 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
     log(f"  one-step residual NLL per residual on test: CVAE (negative ELBO) {res_elbo:.3f} nats, "
         f"no residual N(0, s^2) {res_none:.3f} nats")
     log(f"  q(k_env) = Normal({float(model.mu_env.detach()):.2f}, {float(model.sigma_env.detach()):.2f})")
+    if gain is not None:
+        log(f"  forecast-time goal gain c = {gain['selected']:g} (chosen on validation; 1 = as trained)")
     log(f"wrote {out / 'config.json'}, {out / 'checkpoint.pt'}, {out / 'metrics.json'}, "
         f"{out / 'predictions.npz'} ({goals_label})"
         + (f", {out / 'predictions_phase1.npz'}" if pred1 is not None else "")

@@ -533,3 +533,62 @@ def test_seed_ensemble_trains_extra_members_without_changing_phases_1_and_2(cli_
     assert (up / "checkpoint.pt").read_bytes() == phases_1_2
     g0_up = torch.load(up / "goal_sampler.pt", weights_only=False)["model"]
     assert all(torch.equal(g0_up[k], single[k]) for k in single)
+
+
+def test_goal_gain_is_chosen_on_validation_kept_in_the_checkpoint_and_used_by_predict(cli_run, tmp_path):
+    """After phase 2 the run picks the forecast-time goal gain with the lowest validation best-of-K ADE among
+    ``goal_gains`` (c = 1 first, so it wins ties); the checkpoint's model holds it, ``inference.predict`` forecasts
+    with it (``--goal-gain`` overrides), and the meta of both prediction files names it."""
+    from inference.predict import main as predict_main
+
+    proc, run = cli_run
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    gain = json.loads((run / "metrics.json").read_text())["goal_gain"]
+    rows = gain["val"]
+    assert [r["gain"] for r in rows] == [1.0, 1.25, 1.5, 2.0]
+    assert gain["num_scored"] > 0 and all(r["num_agents"] == gain["num_scored"] for r in rows)
+    assert gain["selected"] == min(rows, key=lambda r: r["ade"])["gain"]
+    assert len({r["ade"] for r in rows}) > 1  # the gain changes the forecast
+    ckpt = torch.load(run / "checkpoint.pt", weights_only=False)
+    assert ckpt["phases"]["goal_gain"]["done"] and float(ckpt["model"]["goal_gain"]) == gain["selected"]
+    assert load_predictions(run / "predictions.npz").meta["goal_gain"] == gain["selected"]
+    assert f"goal gain c = {gain['selected']:g}" in proc.stdout
+
+    preds = {}
+    for c in (None, 3.0):
+        out = tmp_path / f"gain_{c}"
+        predict_main(["--run", str(run), "--num-samples", "3", "--out", str(out), "--no-progress", "--no-posterior",
+                      *([] if c is None else ["--goal-gain", str(c)])])
+        preds[c] = load_predictions(out / "predictions.npz")
+    assert preds[None].meta["goal_gain"] == gain["selected"] and preds[3.0].meta["goal_gain"] == 3.0
+    assert not np.allclose(preds[None].pred, preds[3.0].pred)
+
+
+def test_a_resumed_finished_run_forecasts_the_test_split_exactly_as_the_run_did(cli_run, tmp_path):
+    """``--resume`` of a run whose forecasts were taken away (``benchmarks.accuracy --reforecast``) skips every
+    trained phase and the goal-gain choice, and writes the very same test forecast: the test stage is seeded."""
+    proc, run = cli_run
+    assert proc.returncode == 0
+    again = tmp_path / "again"
+    shutil.copytree(run, again)
+    for f in ("metrics.json", "predictions.npz", "predictions_phase1.npz"):
+        (again / f).unlink()
+    proc = _cli("--resume", "--out", again, "--no-progress")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "[goal_gain] already chosen on validation" in proc.stdout
+    a, b = load_predictions(run / "predictions.npz"), load_predictions(again / "predictions.npz")
+    for k in ("pred", "obs", "gt", "scene", "frame", "agent_id"):
+        assert np.array_equal(getattr(a, k), getattr(b, k)), k
+    assert {**a.meta, "run_id": "again"} == b.meta
+
+
+@pytest.mark.parametrize("gains, says", [([], "non-empty"), ([1.0, 0.0], "> 0"), (["x"], "list of numbers")])
+def test_bad_goal_gains_exit_2_with_one_line(gains, says, tmp_path, capsys):
+    cfg = tmp_path / "bad.json"
+    cfg.write_text(json.dumps({"goal_gains": gains}))
+    with pytest.raises(SystemExit) as exc:
+        svi.main(["--config", str(cfg), "--out", str(tmp_path / "run"), "--no-progress"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "goal_gains" in err[0] and says in err[0], err
+    assert not (tmp_path / "run").exists()
