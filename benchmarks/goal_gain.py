@@ -7,8 +7,10 @@ Phase 1 learns ``q(k_goal)`` with every agent's *true* endpoint as its goal (and
 validation ADE given the true endpoints). At test time the goals are the goal sampler's K guesses, so the
 relaxation towards a goal that phase 1 found best need not be the best one for best-of-K forecasts. The
 model's buffer ``goal_gain`` = c scales the guide's ``q(k_goal_t)`` to ``Normal(c mu, c sigma)``, i.e. every
-``k_goal`` draw by c (``models.bnsp``; trained runs have c = 1). Per finished run of ``benchmarks.accuracy``
-(``DIR/<scene>``, weights unchanged):
+``k_goal`` draw by c (``models.bnsp``). Runs trained before 99ac50f have c = 1; since then ``inference.svi``
+chooses c on validation after phase 2 (``TrainConfig.goal_gains``, the same measurement as step 1 below, on
+the same subset) and keeps it in the checkpoint. The gains here are absolute values of c, whatever the run
+chose. Per finished run of ``benchmarks.accuracy`` (``DIR/<scene>``, weights unchanged):
 
 1. **Validation only**: best-of-20 ADE/FDE of BNSP (phase 1+2, predicted neighbours, model goals drawn by the
    run's sampler with its seed) at each gain, on a seeded subset of ``--val-windows`` validation windows.
