@@ -436,7 +436,9 @@ def markdown(res: dict) -> str:
         lines.append(f"| ETH/UCY avg | m | not computed: {', '.join(missing)} not run | | | | 0.16/0.24 | 0.17/0.24 | | | | | | |")
     if "sdd_nsp" in rows:
         r = rows["sdd_nsp"]
-        lines += ["", "SDD (b): the same SDD model on the NSP test set (2123 samples) with the **precomputed Y-net goals** "
+        gain = rows.get("sdd", {}).get("goal_gain")
+        lines += ["", "SDD (b): the same SDD model" + (f" (goal gain c = {gain:g} included)" if gain is not None else "")
+                  + " on the NSP test set (2123 samples) with the **precomputed Y-net goals** "
                   "and **no neighbour data** (the NSP files carry no frame or track ids):", "",
                   "| experiment | BNSP (ours) | paper BNSP-SFM | paper NSP-SFM | Y-net |", "|---|---|---|---|---|",
                   f"| sdd:nsp, Y-net goals, no neighbours | **{_pair(r['bnsp'], 2)}** | 6.46/10.49 | 6.52/10.61 | 7.85/11.85 |"]

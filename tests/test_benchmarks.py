@@ -47,6 +47,9 @@ def test_markdown_states_protocol_average_and_oracles():
     assert "a seed ensemble of 3 CVAEs" in ens
     one = markdown({**res, "rows": {s: {**r, "goal_members": 1} for s, r in rows.items()}})
     assert "one CVAE, `GoalSamplerConfig.members` = 1" in one
+    assert "goal gain" not in md  # runs trained before the goal-gain step: nothing claimed
+    gains = markdown({**res, "rows": {s: {**r, "goal_gain": 1.5 if s == "eth" else 1.0} for s, r in rows.items()}})
+    assert "forecast-time goal gain c" in gains and "eth 1.5, hotel 1, univ 1" in gains
 
 
 def test_speed_flop_model_counts_the_paper_networks_by_hand():
