@@ -27,7 +27,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from benchmarks.goal_reducer import _best_of_k, run_parser, run_scenes
 from bnsp_pyro.data import load_split
@@ -46,16 +45,14 @@ def _gain_rows(model, windows, grid, goals, gains, K, seed, chunk) -> dict:
 
 def scene_result(run: Path, gains: tuple[float, ...], val_windows: int, log=print) -> dict:
     from benchmarks.provenance import repo_relative
-    from inference.forecast import straight_lines_to_goals
+    from inference.forecast import seeded_windows, straight_lines_to_goals
     from inference.goals import draw_run_goals
     from inference.predict import load_run
 
     t0 = time.time()
     cfg, model = load_run(run)
     K = cfg.test_samples
-    val = load_split(cfg.data, "val")
-    sel = torch.randperm(len(val), generator=torch.Generator().manual_seed(cfg.seed))[:val_windows].sort().values
-    val = val.index(sel)
+    val = seeded_windows(load_split(cfg.data, "val"), val_windows, cfg.seed)  # inference.svi's goal-gain subset
     out = {}
     for split, win in (("val", val), ("test", load_split(cfg.data, "test"))):
         t = time.time()

@@ -175,6 +175,13 @@ def straight_lines_to_goals(windows: SceneWindows, goals: Callable, num_samples:
     return last[None, :, :, None] + frac * (gw - last[None])[:, :, :, None]  # [K, W, A, F, 2]
 
 
+def seeded_windows(windows: SceneWindows, n: int, seed: int) -> SceneWindows:
+    """The first ``n`` windows of a ``seed``-seeded permutation, in their original order (every validation subset of
+    ``inference.svi``: one seed gives nested subsets, so model selection's 64 lie inside the goal gain's 192)."""
+    sel = torch.randperm(len(windows), generator=torch.Generator().manual_seed(seed))[:n]
+    return windows.index(sel.sort().values)
+
+
 def goal_gain_scores(bnsp: BNSP, windows: SceneWindows, grid: ObstacleGrid, goals: torch.Tensor,
                      gains: tuple[float, ...], num_samples: int, seed: int, chunk: int = 32, device="cpu",
                      progress: bool = False) -> list[dict]:

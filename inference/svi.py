@@ -35,7 +35,7 @@ from bnsp_pyro.predictions import from_windows, save_predictions
 from inference import distributed
 from inference.config import TrainConfig, from_dict, load_config, to_dict
 from inference.fit import Checkpoint, PhaseSpec, fit
-from inference.forecast import (draw_goals, forecast, goal_gain_scores, score, straight_line_to_goal,
+from inference.forecast import (draw_goals, forecast, goal_gain_scores, score, seeded_windows, straight_line_to_goal,
                                 straight_lines_to_goals)
 from inference.goals import TEST_GOALS_FILE, goals_key, member_file, model_goals, save_test_goals
 from models.goal_sampler import GoalSampler, train_goal_sampler
@@ -132,6 +132,9 @@ def _batcher(windows, grid, cfg: TrainConfig, device, build):
     return batches
 
 
+GAIN_RECORD = ("selected", "val", "val_windows", "num_scored", "elapsed_s")  # metrics.json["goal_gain"]
+
+
 def select_goal_gain(cfg: TrainConfig, model: BNSP, sampler: GoalSampler | None, val_w, grid, ckpt: Checkpoint,
                      trained: dict, device, progress: bool = True, log=print) -> dict | None:
     """After phase 2: the forecast-time goal gain c (``models.bnsp``'s buffer ``goal_gain``) with the lowest
@@ -152,15 +155,14 @@ def select_goal_gain(cfg: TrainConfig, model: BNSP, sampler: GoalSampler | None,
     if st is not None and st.get("done") and st.get("key") == key:
         model.goal_gain.fill_(st["selected"])
         log(f"[goal_gain] already chosen on validation: c = {st['selected']:g}; skipping")
-        return {k: st[k] for k in ("selected", "val", "val_windows", "num_scored", "elapsed_s")}
+        return {k: st[k] for k in GAIN_RECORD}
     t0 = time.time()
     if len(gains) == 1:
         rows, sub_n, scored = [], 0, 0
         chosen = gains[0]
         log(f"[goal_gain] c = {chosen:g} (one gain in the config: nothing to choose)")
     else:
-        sel = torch.randperm(len(val_w), generator=torch.Generator().manual_seed(cfg.seed))[:cfg.gain_val_windows]
-        sub = val_w.index(sel.sort().values)
+        sub = seeded_windows(val_w, cfg.gain_val_windows, cfg.seed)
         sub_n, scored = len(sub), int(sub.num_scored)
         log(f"[goal_gain] choosing c among {', '.join(f'{c:g}' for c in gains)} on {sub_n} validation windows "
             f"({scored} scored agents), best-of-{cfg.test_samples} ADE with model goals ...")
@@ -178,7 +180,7 @@ def select_goal_gain(cfg: TrainConfig, model: BNSP, sampler: GoalSampler | None,
     st = {"done": True, "key": key, "selected": chosen, "val": rows, "val_windows": sub_n, "num_scored": scored,
           "elapsed_s": time.time() - t0}
     ckpt.save("goal_gain", st)
-    return {k: st[k] for k in ("selected", "val", "val_windows", "num_scored", "elapsed_s")}
+    return {k: st[k] for k in GAIN_RECORD}
 
 
 def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=print) -> dict:
@@ -221,9 +223,7 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
         log(f"  {name}: {w.summary()}")
     grids = {k: grid_for_scenes(w.scenes, cfg.model.physics).to(device)
              for k, w in (("train", train_w), ("val", val_w), ("test", test_w))}
-    g = torch.Generator().manual_seed(cfg.seed)
-    val_sel = torch.randperm(len(val_w), generator=g)[:cfg.val_windows].sort().values
-    val_sub = val_w.index(val_sel)
+    val_sub = seeded_windows(val_w, cfg.val_windows, cfg.seed)
     log(f"  model selection on {len(val_sub)} validation windows ({val_sub.num_scored} scored agents)")
 
     # ---------------- phase 0: goal sampler
