@@ -1,7 +1,8 @@
 """The accuracy benchmark: ETH/UCY leave-one-out and SDD, best-of-20, our default protocol.
 
 ``python -m benchmarks.accuracy [--scenes eth,hotel,univ,zara1,zara2,sdd] [--budget default|quick|smoke]
-[--jobs N] [--runs DIR] [--out DIR] [--reuse | --reforecast] [--oracle-rows SCENES]`` (``make bench-accuracy``).
+[--jobs N] [--runs DIR] [--out DIR] [--reuse | --reforecast] [--retrain-goals SCENES] [--oracle-rows SCENES]``
+(``make bench-accuracy``).
 
 Per experiment it trains ``python -m inference.svi`` (phase 0 goal sampler, phases 1-2, selection on the
 validation split only) into ``--runs/<scene>`` and scores the test split under the **default protocol**:
@@ -30,7 +31,12 @@ It first gives each run today's test-time goal settings (``models.goal_sampler.T
 reducers, goal order; the run's old ``config.json`` goes to ``before_reforecast/``), with which phase 0's
 post-training selection picks the latent scale and the reducer again on the validation split, and today's
 seed-ensemble size (``ADDABLE_FIELDS``: ``members``; the missing members are trained, exactly as a fresh run
-would train them); the markdown names every setting that changed.
+would train them); the markdown names every setting that changed. ``--retrain-goals SCENES`` keeps the named
+finished runs' phases 1-2 and trains their phase 0 again with today's goal-sampler configuration (every
+``GoalSamplerConfig`` field, trained ones included; the old sampler files go to ``before_reforecast/``), then forecasts
+as ``--reforecast`` does: phases 1-2 never read the goal sampler (phase 1 trains and selects with the true endpoints),
+so they are the runs' own, while the goals, the goal gain and every score are this commit's. The other scenes follow
+``--reuse`` / ``--reforecast`` / neither, as given.
 Writes ``--out/accuracy.json`` and ``--out/accuracy.md``.
 """
 from __future__ import annotations
@@ -85,6 +91,9 @@ def parse_args(argv=None):
     ap.add_argument("--reforecast", action="store_true",
                     help="keep the finished runs' trained weights but forecast and score them again with this code "
                          "(their earlier outputs move to <run>/before_reforecast/; training is not redone)")
+    ap.add_argument("--retrain-goals", default="",
+                    help="comma list of scenes whose finished runs keep phases 1-2 but train phase 0 (the goal "
+                         "sampler) again with today's goal configuration, then forecast and score again")
     ap.add_argument("--test-extras", action="store_true",
                     help="also forecast with phase 1 only and with ORACLE goals (two more test passes)")
     ap.add_argument("--oracle-rows", default="",
@@ -103,6 +112,10 @@ def parse_args(argv=None):
         raise DataError("--reuse scores the runs' existing forecasts, --reforecast redoes them: pass one")
     args.scenes = scenes
     args.oracle_rows = [s.strip() for s in args.oracle_rows.split(",") if s.strip()]
+    args.retrain_goals = [s.strip() for s in args.retrain_goals.split(",") if s.strip()]
+    bad = [s for s in args.retrain_goals if s not in scenes]
+    if bad:
+        raise DataError(f"--retrain-goals: {bad} not among --scenes")
     bad = [s for s in args.oracle_rows if s not in scenes]
     if bad:
         raise DataError(f"--oracle-rows: {bad} not among --scenes")
@@ -130,10 +143,14 @@ FORECAST_OUTPUTS = ("metrics.json", "predictions.npz", "predictions_phase1.npz",
                     "baselines")
 
 
-def set_aside_forecasts(run: Path) -> Path:
+def set_aside_forecasts(run: Path, retrain_goals: bool = False) -> Path:
     """``--reforecast``: move a finished run's forecasts and scores to ``run/before_reforecast/`` (replacing
-    an earlier set there), so that ``inference.svi --resume`` finds every phase trained and only forecasts."""
+    an earlier set there), so that ``inference.svi --resume`` finds every phase trained and only forecasts.
+    ``retrain_goals`` (``--retrain-goals``): the goal sampler's files go there too and the run takes today's whole
+    goal configuration, so that ``--resume`` trains phase 0 again (as a fresh run would) and keeps phases 1-2."""
     import shutil
+
+    from inference.goals import member_file
 
     old = run / "before_reforecast"
     if old.exists():
@@ -143,33 +160,44 @@ def set_aside_forecasts(run: Path) -> Path:
         if (run / name).exists():
             shutil.move(str(run / name), str(old / name))
     shutil.copy2(run / "config.json", old / "config.json")
-    refresh_test_time_settings(run / "config.json")
+    if retrain_goals:
+        members = _goal_members(run)
+        for m in range(members):
+            if (run / member_file(m)).exists():
+                shutil.move(str(run / member_file(m)), str(old / member_file(m)))
+    refresh_test_time_settings(run / "config.json", every_field=retrain_goals)
     return old
 
 
-def _goal_diff(before: dict, after: dict) -> dict:
+def _goal_diff(before: dict, after: dict, every_field: bool = False) -> dict:
     """``{field: [before, after]}`` of the goal settings a trained run can take (``TEST_TIME_FIELDS`` and
-    ``ADDABLE_FIELDS``) that differ; a ``members`` missing from an older config counts as 1."""
-    from models.goal_sampler import ADDABLE_FIELDS, TEST_TIME_FIELDS
+    ``ADDABLE_FIELDS``; with ``every_field`` every ``GoalSamplerConfig`` field: a retrained phase 0) that differ,
+    each missing from an older config read as its value then (``inference.config.from_dict``: ``members`` 1)."""
+    import dataclasses
 
-    before = {"members": 1, **before}
-    return {f: [before.get(f), after.get(f)] for f in (*TEST_TIME_FIELDS, *ADDABLE_FIELDS)
-            if before.get(f) != after.get(f)}
+    from inference.config import from_dict, to_dict
+    from models.goal_sampler import ADDABLE_FIELDS, GoalSamplerConfig, TEST_TIME_FIELDS
+
+    before = to_dict(from_dict({"goal": before}))["goal"] if before else {"members": 1}
+    before = json.loads(json.dumps(before))
+    fields = [f.name for f in dataclasses.fields(GoalSamplerConfig)] if every_field else (*TEST_TIME_FIELDS, *ADDABLE_FIELDS)
+    return {f: [before.get(f), after.get(f)] for f in fields if before.get(f) != after.get(f)}
 
 
-def refresh_test_time_settings(cfg_path: Path) -> None:
+def refresh_test_time_settings(cfg_path: Path, every_field: bool = False) -> None:
     """Give a trained run today's test-time goal settings: the ``GoalSamplerConfig`` fields that no trained
     weight depends on (``models.goal_sampler.TEST_TIME_FIELDS``: candidates, reducers and their iterations,
     the goal order) take the shipped defaults in the run's ``config.json``; ``inference.svi --resume`` then
     re-selects the latent scale and the reducer on the validation split with them. So does the seed ensemble's
     size (``ADDABLE_FIELDS``: ``members``), whose missing members ``--resume`` trains (seeds seed + m, from the
-    run's training split; the trained phase-0 member and phases 1-2 stay as they are)."""
+    run's training split; the trained phase-0 member and phases 1-2 stay as they are). ``every_field``: every goal
+    field takes today's value (``--retrain-goals``, whose phase 0 is trained again)."""
     from inference.config import TrainConfig, to_dict
 
     saved = json.loads(cfg_path.read_text())
     today = json.loads(json.dumps(to_dict(TrainConfig())["goal"]))  # tuples as the saved JSON lists
     goal = dict(saved.get("goal") or {})
-    changes = _goal_diff(goal, today)
+    changes = _goal_diff(goal, today, every_field)
     if changes:
         goal.update({f: after for f, (_, after) in changes.items()})
         tmp = cfg_path.with_name(f".{cfg_path.name}.{os.getpid()}.tmp")
@@ -182,7 +210,7 @@ def goal_settings_changes(run: Path) -> dict:
     before, now = run / "before_reforecast" / "config.json", run / "config.json"
     if not before.exists():
         return {}
-    return _goal_diff(*(json.loads(p.read_text()).get("goal") or {} for p in (before, now)))
+    return _goal_diff(*(json.loads(p.read_text()).get("goal") or {} for p in (before, now)), every_field=True)
 
 
 def train_all(args, runs: Path) -> dict[str, float]:
@@ -190,12 +218,16 @@ def train_all(args, runs: Path) -> dict[str, float]:
     todo = []
     for scene in args.scenes:
         run = runs / scene
-        if getattr(args, "reforecast", False):
+        retrain = scene in getattr(args, "retrain_goals", [])
+        if getattr(args, "reforecast", False) or retrain:
+            flag = "--retrain-goals" if retrain else "--reforecast"
             if not _finished(run):
-                raise DataError(f"{run}: --reforecast needs a finished run (metrics.json and predictions.npz); "
-                                "to finish an interrupted one, run again without --reforecast")
-            print(f"[{scene}] reforecasting the trained run {run} (earlier outputs -> {set_aside_forecasts(run)})")
-        if args.reuse and _finished(run):
+                raise DataError(f"{run}: {flag} needs a finished run (metrics.json and predictions.npz); "
+                                f"to finish an interrupted one, run again without {flag}")
+            what = "training phase 0 again and reforecasting" if retrain else "reforecasting"
+            print(f"[{scene}] {what} the trained run {run} (earlier outputs -> "
+                  f"{set_aside_forecasts(run, retrain_goals=retrain)})")
+        elif args.reuse and _finished(run):
             print(f"[{scene}] reusing the finished run {run}")
             continue
         if (run / "checkpoint.pt").exists() and not _finished(run):
@@ -310,12 +342,15 @@ def collect(args, runs: Path, walls: dict) -> dict:
     rows = {}
     for scene in args.scenes:
         run = runs / scene
+        retrained = scene in getattr(args, "retrain_goals", [])
         metrics = json.loads((run / "metrics.json").read_text())
         print(f"[{scene}] scoring the forecast and the baselines (cv, cv-sampled, goal-line) ...", flush=True)
         bnsp = score_file(run / "predictions.npz")
         test = metrics["test"]
         row = {"scene": scene, "data": SPECS[scene], "units": bnsp["units"], "bnsp": bnsp,
-               "reforecast_goal_settings": goal_settings_changes(run) if getattr(args, "reforecast", False) else {},
+               "reforecast_goal_settings": goal_settings_changes(run) if retrained or getattr(args, "reforecast", False)
+               else {},
+               "goal_sampler_retrained": retrained,
                "bnsp_phase1": test.get("phase1"),
                "oracle_goals (ORACLE)": test.get("phase1+2 with oracle goals (oracle)"),
                "baselines": baselines(SPECS[scene], args.seed, run), "paper": PAPER.get(scene), "paper_nsp_sfm": PAPER_NSP.get(scene),
@@ -372,9 +407,19 @@ def _settings_lines(rows: dict) -> list[str]:
     desc = {}
     for s, ch in changed.items():
         desc.setdefault("; ".join(f"`{f}` {a} -> {b}" for f, (a, b) in ch.items()), []).append(s)
-    return ["- goal settings given to the trained runs by `--reforecast` (today's defaults; the reducer "
+    return ["- goal settings given to the trained runs by `--reforecast` / `--retrain-goals` (today's defaults; the reducer "
             "re-selected on the validation split; `members`: the added seed-ensemble members trained in this "
             "invocation): " + ". ".join(f"{', '.join(ss)}: {d}" for d, ss in desc.items())]
+
+
+def _retrained_lines(rows: dict) -> list[str]:
+    """The runs whose phase 0 ``--retrain-goals`` trained again in this invocation (none: no line)."""
+    ss = [s for s, r in rows.items() if r.get("goal_sampler_retrained")]
+    if not ss:
+        return []
+    return [f"- `--retrain-goals`: {', '.join(ss)}: phases 1-2 are the earlier runs' (they never read the goal sampler: "
+            "phase 1 trains and selects with the true endpoints), phase 0 was trained again here with this commit's "
+            "goal configuration (changes below), and their last column is that training with the forecasting pass"]
 
 
 def _gain_line(rows: dict) -> list[str]:
@@ -401,6 +446,7 @@ def markdown(res: dict) -> str:
                 "here (except added seed-ensemble members, below); the forecasts and every score are this commit's, "
                 "and the last column is the forecasting pass alone (with the added members' training)"]
               if res.get("reforecast") else []),
+             *_retrained_lines(rows),
              *_settings_lines(rows),
              *_gain_line(rows),
              "- protocol (default): goals from our goal sampler (" + _ensemble_words(rows) + "observed positions only: each agent's history and "
@@ -480,7 +526,7 @@ def main(argv=None) -> dict:
     res = collect(args, runs, walls)
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                             cwd=str(REPO_ROOT)).stdout.strip()
-    res.update(commit=commit, budget=args.budget, reforecast=bool(args.reforecast), budget_overrides=BUDGETS[args.budget],
+    res.update(commit=commit, budget=args.budget, reforecast=bool(args.reforecast), retrain_goals=args.retrain_goals, budget_overrides=BUDGETS[args.budget],
                command="python -m benchmarks.accuracy " + " ".join(argv if argv is not None else sys.argv[1:]),
                machine=f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}, torch {torch.__version__}",
                wall_time_s=time.time() - t0)

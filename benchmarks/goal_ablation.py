@@ -30,7 +30,9 @@ How far the numbers move by chance (``--seeds``, ``--draws``):
 Variants (:data:`VARIANTS`, each a set of ``GoalSamplerConfig`` fields over the shipped defaults):
 ``history`` (the endpoint from the agent's own history only), ``neighbours`` (the default: the history
 code also reads the 8 nearest agents' last two observed positions), ``neighbours4`` and ``neighbours16``
-(4 or 16 of them), ``wide`` (the default with every hidden layer 256 wide and a 128-dim history code).
+(4 or 16 of them), ``wide`` (the default with every hidden layer 256 wide and a 128-dim history code),
+``noscale`` (no scale augmentation, ``scale_augment`` 0, the default before it), ``scale2`` and ``scale14`` (scale
+factors from 0.5 to 2 and from 0.71 to 1.41, the default; ``benchmarks/results/goal_scale/``).
 Every process uses one torch thread. Writes ``OUT/goal_ablation.json`` and ``OUT/goal_ablation.md``
 (default OUT ``benchmarks/results``).
 """
@@ -52,6 +54,7 @@ from bnsp_pyro.errors import DataError, cli_errors
 
 VARIANTS = {"history": {"social_neighbours": 0}, "neighbours": {}, "neighbours4": {"social_neighbours": 4},
             "neighbours16": {"social_neighbours": 16},
+            "noscale": {"scale_augment": 0.0}, "scale2": {"scale_augment": 0.6931}, "scale14": {"scale_augment": 0.3466},
             "wide": {"hist_hidden": (256, 256), "enc_hidden": (256, 256), "dec_hidden": (256, 256), "feat_dim": 128}}
 SPECS = {"eth": "eth_ucy:eth", "hotel": "eth_ucy:hotel", "univ": "eth_ucy:univ", "zara1": "eth_ucy:zara1",
          "zara2": "eth_ucy:zara2", "sdd": "sdd", "synthetic": "synthetic"}

@@ -97,6 +97,9 @@ def from_dict(d: dict, where: str = "config") -> TrainConfig:
         goal = d["goal"]
     if isinstance(goal, dict) and "members" not in goal and all(k in goal for k in _SAVED_GOAL_KEYS):
         d = {**d, "goal": {**goal, "members": 1}}  # saved before seed ensembles existed: one goal sampler
+        goal = d["goal"]
+    if isinstance(goal, dict) and "scale_augment" not in goal and all(k in goal for k in _SAVED_GOAL_KEYS):
+        d = {**d, "goal": {**goal, "scale_augment": 0.0}}  # saved before scale augmentation existed: trained without
     return _build(TrainConfig, d, where)
 
 

@@ -99,6 +99,19 @@ def _file_sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+def sampler_fingerprint(sampler) -> list[str]:
+    """SHA-256 of each seed-ensemble member's weights and buffers (the head, then :attr:`pool`), by value: equal
+    for the same trained sampler however often its file was written again (JSON-serialisable)."""
+    out = []
+    for m in (sampler, *sampler.pool):
+        h = hashlib.sha256()
+        for k, v in sorted(m.state_dict().items()):
+            h.update(k.encode())
+            h.update(v.detach().cpu().contiguous().numpy().tobytes())
+        out.append(h.hexdigest())
+    return out
+
+
 def goals_key(run: Path, windows, cfg: GoalSamplerConfig, num_samples: int, seed: int, chunk: int,
               num_candidates: int | None = None) -> dict:
     """Everything the goals drawn by :func:`draw_run_goals` depend on (JSON-serialisable)."""

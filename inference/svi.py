@@ -37,7 +37,7 @@ from inference.config import TrainConfig, from_dict, load_config, to_dict
 from inference.fit import Checkpoint, PhaseSpec, fit
 from inference.forecast import (draw_goals, forecast, goal_gain_scores, score, seeded_windows, straight_line_to_goal,
                                 straight_lines_to_goals)
-from inference.goals import TEST_GOALS_FILE, goals_key, member_file, model_goals, save_test_goals
+from inference.goals import TEST_GOALS_FILE, goals_key, member_file, model_goals, sampler_fingerprint, save_test_goals
 from models.goal_sampler import GoalSampler, train_goal_sampler
 from models.bnsp import BNSP, rollout_batch
 from models.residual import (no_residual_nll, residual_errors, residual_guide, residual_model, residual_neg_elbo,
@@ -142,7 +142,8 @@ def select_goal_gain(cfg: TrainConfig, model: BNSP, sampler: GoalSampler | None,
     by the goal sampler (validation data only). Phase 1 learns ``q(k_goal)`` with every agent's true endpoint as
     its goal, so the relaxation it finds best need not be the best with K sampled goals; c = 1 is the model as
     trained and wins ties. Kept in the checkpoint (``phases["goal_gain"]``, and the buffer in its model), so
-    ``inference.predict`` forecasts with it; redone when the gains, the subset or the trained phases change.
+    ``inference.predict`` forecasts with it; redone when the gains, the subset, the trained phases or the goal
+    sampler (its weights, :func:`inference.goals.sampler_fingerprint`) change.
     The RNG state is put back afterwards, so the test forecast does not depend on this step.
     Returns the record for ``metrics.json`` (None without a goal sampler: oracle goals, c = 1)."""
     gains = check_goal_gains(cfg.goal_gains, "config: goal_gains")
@@ -150,7 +151,7 @@ def select_goal_gain(cfg: TrainConfig, model: BNSP, sampler: GoalSampler | None,
         model.goal_gain.fill_(1.0)
         return None
     key = {"gains": list(gains), "val_windows": cfg.gain_val_windows, "seed": cfg.seed, "K": cfg.test_samples,
-           **trained}
+           **trained, "goal_samplers": sampler_fingerprint(sampler)}
     st = ckpt.phase_state("goal_gain")
     if st is not None and st.get("done") and st.get("key") == key:
         model.goal_gain.fill_(st["selected"])

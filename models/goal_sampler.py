@@ -139,6 +139,20 @@ Choices made here (each a :class:`GoalSamplerConfig` field):
   scene above); ``"goal": {"members": 1}`` trains and forecasts with one sampler. In the 8a16225 accuracy
   table's own runs the three also beat their first member alone on every test scene (goal-line FDE, ETH/UCY
   average 0.348 against 0.370; README).
+* **Scale augmentation** (``scale_augment`` a = ln(2) / 2, on by default): every training step multiplies each agent's
+  offsets from its last observed position (its history, its true endpoint, its neighbours' offsets;
+  :func:`scale_about_last`) by its own ``s = exp(u)``, ``u ~ Uniform(-a, a)``, so s lies between 0.71 and 1.41: the same
+  walk at another speed, or in an image with another number of pixels per metre (eth's image has about 22 px/m against
+  about 45 in the others, and the leave-one-out test scene is always unseen). Unlike the speed-relative frame above,
+  which removes the scale from the input altogether, the network still reads the speed; it only stops trusting one
+  scene's typical pixel step. ``python -m benchmarks.goal_ablation --scenes eth,hotel,univ,zara1,zara2 --variants
+  neighbours,scale2,scale14 --steps 3000 --jobs 2`` (phase 0 alone, one seed, 26 min; ``benchmarks/results/goal_scale/``),
+  best-of-20 endpoint FDE in m, validation / test, none -> a = ln(2) / 2: eth 0.313 / 0.630 -> 0.297 / 0.555, hotel
+  0.324 / 0.193 -> 0.324 / 0.196, univ 0.278 / 0.387 -> 0.269 / 0.395, zara1 0.310 / 0.321 -> 0.303 / 0.317, zara2
+  0.354 / 0.262 -> 0.345 / 0.259; average 0.316 / 0.358 -> 0.307 / 0.345. Validation is lower on every scene (the
+  single-seed sd of that average was 0.002, ``benchmarks/results/goal_seeds/``); a = ln 2 (s from 0.5 to 2) averaged
+  0.314 / 0.344, worse on validation (zara1 0.328), so the narrower range is the default. Runs saved before this field
+  existed load as 0 (``inference.config.from_dict``) and ``benchmarks.accuracy --retrain-goals`` gives them today's.
 * No scene map: the endpoint depends on the histories only. The walkable maps of ETH/UCY are coarse, and
   the test scene is unseen in leave-one-out. On eth's test split 18% of the true endpoints (and 12% of
   the last observed positions) fall on cells the oracle map marks unwalkable, so filtering candidates by
@@ -206,6 +220,10 @@ class GoalSamplerConfig:
             the one a single sampler would be) and :meth:`GoalSampler.sample` pools their candidates, each
             member drawing ``num_candidates`` (module docstring). 1 = one sampler; runs saved before this field
             existed load as 1.
+        scale_augment: a, training-time scale augmentation (module docstring): each training agent's offsets from
+            its last observed position (history, endpoint, neighbours: :func:`scale_about_last`) times
+            ``s = exp(u)``, ``u ~ Uniform(-a, a)`` drawn afresh every step (default ln(2) / 2: s between 0.71 and
+            1.41); 0 = none (runs saved before this field existed load as 0).
     """
 
     hist_hidden: tuple = (128, 128)
@@ -235,6 +253,7 @@ class GoalSamplerConfig:
     social_neighbours: int = 8
     nbr_hidden: tuple = (64, 64)
     members: int = 3
+    scale_augment: float = 0.3466  # ln(2) / 2: s in [0.71, 1.41]
 
 
 # GoalSamplerConfig fields read only at sampling time or by the post-training selection (latent scale, reducer),
@@ -809,6 +828,24 @@ def kmeans(x: Tensor, k: int, iters: int, generator: torch.Generator | None = No
 
 
 # ----------------------------------------------------------------------------------- data and training
+def scale_about_last(hist: Tensor, goal: Tensor, nbr: Tensor | None, s: Tensor) -> tuple:
+    """Scale augmentation (``GoalSamplerConfig.scale_augment``): every offset from each agent's last observed
+    position times that agent's ``s`` (its history, its endpoint and its neighbours' offsets), the last observed
+    position itself unchanged: the same walk at another speed, or in an image with another pixels-per-metre.
+
+    Args:
+        hist: [..., H, 2] px; goal: [..., 2] px; nbr: [..., M, 2, 2] px offsets from the last observed position, or
+            None; s: [...] positive factors.
+
+    Returns:
+        (hist, goal, nbr) scaled (nbr None when given None).
+    """
+    o = hist[..., -1:, :]
+    hist = o + s[..., None, None] * (hist - o)
+    goal = o[..., 0, :] + s[..., None] * (goal - o[..., 0, :])
+    return hist, goal, None if nbr is None else nbr * s[..., None, None, None]
+
+
 def goal_batches(windows: SceneWindows) -> tuple[Tensor, Tensor, Tensor]:
     """Training data of the goal sampler.
 
@@ -925,8 +962,13 @@ def train_goal_sampler(train: SceneWindows, val: SceneWindows, cfg: GoalSamplerC
         epoch, k = divmod(step, per_epoch)
         perm = torch.randperm(rows, generator=torch.Generator().manual_seed(seed * 100003 + epoch))
         i = distributed.shard(perm[k * rows_per_batch:(k + 1) * rows_per_batch])
-        return GoalBatch(data.hist[i].to(dev), data.valid[i].to(dev), data.goal[i].to(dev), rows,
-                         None if data.nbr is None else data.nbr[i].to(dev),
+        hist, goal, nb = data.hist[i], data.goal[i], None if data.nbr is None else data.nbr[i]
+        if cfg.scale_augment > 0:
+            g = torch.Generator().manual_seed(seed * 100003 + 7919 * step + 1)  # the step's own draw (resume)
+            s = torch.exp((2 * torch.rand(hist.shape[:2], generator=g) - 1) * cfg.scale_augment)  # [R, per_row]
+            hist, goal, nb = scale_about_last(hist, goal, nb, s)
+        return GoalBatch(hist.to(dev), data.valid[i].to(dev), goal.to(dev), rows,
+                         None if nb is None else nb.to(dev),
                          None if data.nbr is None else data.nbr_mask[i].to(dev))
 
     val_sub = validation_subset(val, val_agents, seed)

@@ -251,6 +251,46 @@ def test_reforecast_sets_the_forecasts_aside_and_needs_finished_runs(tmp_path):
         parse_args(["--scenes", "hotel", "--reforecast", "--reuse"])
 
 
+def test_retrain_goals_sets_the_goal_sampler_aside_with_the_forecasts_and_takes_todays_goal_config(tmp_path):
+    """``--retrain-goals``: the forecasts and every member's sampler file go aside (``--resume`` then trains phase 0
+    again and keeps phases 1-2: checkpoint.pt stays), the run takes today's whole goal configuration (trained fields
+    too), the change is reported, and the named scenes must be among --scenes and hold finished runs."""
+    import dataclasses
+    import json
+
+    from benchmarks.accuracy import _retrained_lines, goal_settings_changes, parse_args, set_aside_forecasts, train_all
+    from bnsp_pyro.errors import DataError
+    from inference.config import TrainConfig, from_dict, to_dict
+    from inference.goals import member_file
+
+    today = TrainConfig()
+    trained = dataclasses.replace(today, lr_phase1=today.lr_phase1 * 3, goal=dataclasses.replace(
+        today.goal, z_dim=today.goal.z_dim + 1, scale_augment=today.goal.scale_augment + 0.25, members=2))
+    run = tmp_path / "eth"
+    run.mkdir()
+    for name in ("checkpoint.pt", member_file(0), member_file(1), "metrics.json", "predictions.npz", "test_goals.npz"):
+        (run / name).write_text(name)
+    (run / "config.json").write_text(json.dumps(to_dict(trained), indent=2))
+    old = set_aside_forecasts(run, retrain_goals=True)
+    assert sorted(p.name for p in run.iterdir()) == ["before_reforecast", "checkpoint.pt", "config.json"]
+    assert (old / member_file(0)).read_text() == member_file(0) and (old / member_file(1)).exists()
+    now = from_dict(json.loads((run / "config.json").read_text()))
+    assert now == dataclasses.replace(trained, goal=today.goal)  # phases 1-2 settings kept, every goal field today's
+    changes = goal_settings_changes(run)
+    assert changes["z_dim"] == [trained.goal.z_dim, today.goal.z_dim]
+    assert changes["scale_augment"] == [trained.goal.scale_augment, today.goal.scale_augment]
+    assert changes["members"] == [2, today.goal.members] if today.goal.members != 2 else "members" not in changes
+    assert _retrained_lines({"eth": {"goal_sampler_retrained": True}, "sdd": {}})[0].startswith(
+        "- `--retrain-goals`: eth: phases 1-2 are the earlier runs'")
+    assert _retrained_lines({"sdd": {}}) == []
+    args = parse_args(["--scenes", "eth,sdd", "--retrain-goals", "eth", "--reuse", "--runs", str(tmp_path)])
+    assert args.retrain_goals == ["eth"]
+    with pytest.raises(DataError, match="--retrain-goals needs a finished run"):
+        train_all(args, tmp_path)  # set aside above: no longer finished
+    with pytest.raises(DataError, match=r"--retrain-goals: \['hotel'\] not among --scenes"):
+        parse_args(["--scenes", "eth", "--retrain-goals", "hotel"])
+
+
 def test_goal_ablation_seeds_draws_and_the_seed_ensemble(tmp_path):
     """``--seeds 0,1 --draws 2 --jobs 2``: one row per seed with its own steps and seed, every row scored on the
     common validation subset and twice on the test, one pooled ensemble row per (scene, variant), and the

@@ -307,6 +307,10 @@ def test_social_sampler_trains_and_older_configs_mean_history_only(tmp_path):
     assert from_dict(d).goal.social_neighbours == 0
     del d["goal"]["members"]  # saved before seed ensembles existed: one sampler, whatever today's default
     assert from_dict(d).goal.members == 1
+    assert TrainConfig().goal.scale_augment > 0 and from_dict(d).goal.scale_augment > 0
+    del d["goal"]["scale_augment"]  # saved before scale augmentation existed: trained without it
+    assert from_dict(d).goal.scale_augment == 0.0
+    assert from_dict({"goal": {"z_dim": 8}}).goal.scale_augment == TrainConfig().goal.scale_augment
     # a user's config naming only some goal fields keeps the default neighbour code
     assert from_dict({"goal": {"members": 2}}).goal == dataclasses.replace(TrainConfig().goal, members=2)
 
@@ -431,3 +435,43 @@ def test_load_goal_sampler_needs_every_member(tmp_path):
     gs = load_goal_sampler(tmp_path, cfg)
     assert len(gs.pool) == 2 and not any(p.requires_grad for m in (gs, *gs.pool) for p in m.parameters())
     assert len(load_goal_sampler(tmp_path, dataclasses.replace(SMALL, members=1)).pool) == 0
+
+
+def test_scale_augmentation_scales_offsets_about_the_last_observed_position():
+    """``scale_about_last``: a constant-velocity walker scaled by s is the constant-velocity walker at s times the
+    speed from the same last position (history, endpoint and neighbour offsets all times s)."""
+    from models.goal_sampler import neighbour_offsets, scale_about_last
+
+    pos, valid = toy(W=3, A=4)
+    hist, goal = pos[:, :, :H_OBS], pos[:, :, -1]
+    nbr, mask = neighbour_offsets(hist, valid, 3)
+    s = torch.tensor([0.5, 1.0, 2.0])[:, None].expand(3, 4)
+    h2, g2, n2 = scale_about_last(hist, goal, nbr, s)
+    o = hist[:, :, -1]
+    assert torch.equal(h2[:, :, -1], o)
+    step = (hist[:, :, -1] - hist[:, :, -2]) * s[..., None]
+    px = dict(atol=1e-3, rtol=1e-5)  # float32 positions of a few hundred px
+    torch.testing.assert_close(h2[:, :, 1:] - h2[:, :, :-1], step[:, :, None].expand(-1, -1, H_OBS - 1, -1), **px)
+    torch.testing.assert_close(g2, o + F * step, **px)  # still the constant-velocity endpoint, at the new speed
+    torch.testing.assert_close(n2, nbr * s[..., None, None, None])
+    torch.testing.assert_close(scale_about_last(hist, goal, None, torch.ones(3, 4))[1], goal)
+    assert scale_about_last(hist, goal, None, s)[2] is None
+
+
+def test_scale_augmented_phase0_trains_reproducibly_and_differs_from_unaugmented(tmp_path):
+    import dataclasses
+
+    from bnsp_pyro.data import load_split
+    from models.goal_sampler import train_goal_sampler
+
+    win = load_split("synthetic", "val")
+    train, val = win.index(slice(0, 40)), win.index(slice(40, 60))
+    kw = dict(steps=4, batch_size=64, lr=1e-2, seed=0, log=lambda *a: None, progress=False, eval_every=2,
+              val_agents=100, val_candidates=50)
+    aug = dataclasses.replace(SMALL, scale_augment=0.69)
+    a, _ = train_goal_sampler(train, val, aug, **kw)
+    b, _ = train_goal_sampler(train, val, aug, **kw)
+    c, _ = train_goal_sampler(train, val, SMALL, **kw)
+    for (k, x), y, z in zip(a.state_dict().items(), b.state_dict().values(), c.state_dict().values()):
+        assert torch.equal(x, y), k  # the augmentation draws from its own seeded generator per step
+    assert any(not torch.equal(x, z) for x, z in zip(a.state_dict().values(), c.state_dict().values()))

@@ -517,20 +517,35 @@ def test_seed_ensemble_trains_extra_members_without_changing_phases_1_and_2(cli_
 
     # A trained run with one sampler (the default run, any extra members taken away), its goal.members raised
     # to 2 and resumed: it trains the missing member only, and that is the very member the fresh two-member run
-    # trained (its own seed and initial weights); nothing trained before changes.
+    # trained (its own seed and initial weights); nothing trained before changes. The forecast-time goal gain is
+    # chosen again: it depends on the goals, which now come from both members.
     up = tmp_path / "upgraded"
     shutil.copytree(out0, up)
     for f in up.glob("goal_sampler_m*.pt"):
         f.unlink()
     saved = json.loads((up / "config.json").read_text())
     (up / "config.json").write_text(json.dumps({**saved, "goal": {**saved["goal"], "members": 2}}))
-    phases_1_2 = (up / "checkpoint.pt").read_bytes()
+    before = torch.load(up / "checkpoint.pt", weights_only=False)
     proc = _cli("--resume", "--out", up, "--no-progress")
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "ensemble member 2 of 2 (seed 1)" in proc.stdout
     added = torch.load(up / "goal_sampler_m1.pt", weights_only=False)["model"]
     assert added.keys() == g1.keys() and all(torch.equal(added[k], g1[k]) for k in g1)
-    assert (up / "checkpoint.pt").read_bytes() == phases_1_2
+    after = torch.load(up / "checkpoint.pt", weights_only=False)
+    def same(x, y) -> bool:  # nested dicts / lists of tensors and plain values
+        if isinstance(x, torch.Tensor):
+            return isinstance(y, torch.Tensor) and torch.equal(x, y)
+        if isinstance(x, dict):
+            return isinstance(y, dict) and x.keys() == y.keys() and all(same(x[k], y[k]) for k in x)
+        if isinstance(x, (list, tuple)):
+            return type(x) is type(y) and len(x) == len(y) and all(same(u, v) for u, v in zip(x, y))
+        return x == y
+
+    assert all(same(after["phases"][p], before["phases"][p]) for p in ("phase1", "phase2"))
+    assert after["model"].keys() == before["model"].keys()
+    assert all(torch.equal(after["model"][k], before["model"][k]) for k in before["model"] if k != "goal_gain")
+    assert "[goal_gain] choosing c" in proc.stdout  # redone for the new goals (the key holds the samplers' weights)
+    assert after["phases"]["goal_gain"]["key"]["goal_samplers"] != before["phases"]["goal_gain"]["key"]["goal_samplers"]
     g0_up = torch.load(up / "goal_sampler.pt", weights_only=False)["model"]
     assert all(torch.equal(g0_up[k], single[k]) for k in single)
 
