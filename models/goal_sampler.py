@@ -151,7 +151,12 @@ Choices made here (each a :class:`GoalSamplerConfig` field):
   0.324 / 0.193 -> 0.324 / 0.196, univ 0.278 / 0.387 -> 0.269 / 0.395, zara1 0.310 / 0.321 -> 0.303 / 0.317, zara2
   0.354 / 0.262 -> 0.345 / 0.259; average 0.316 / 0.358 -> 0.307 / 0.345. Validation is lower on every scene (the
   single-seed sd of that average was 0.002, ``benchmarks/results/goal_seeds/``); a = ln 2 (s from 0.5 to 2) averaged
-  0.314 / 0.344, worse on validation (zara1 0.328), so the narrower range is the default. Runs saved before this field
+  0.314 / 0.344, worse on validation (zara1 0.328), so the narrower range is the default. On SDD (px, the same
+  ablation with ``--scenes sdd --variants noscale,scale14 --jobs 1``, ``benchmarks/results/goal_scale_sdd/``): 11.38 /
+  13.13 -> 11.12 / 12.71. At the shipped 9000 steps and three members (the a5a2d43 accuracy table's runs, phase 0
+  trained again by ``benchmarks.accuracy --retrain-goals``) the members' own validation endpoint FDE is no longer
+  lower everywhere (univ and zara2 slightly worse), while the whole forecaster's validation best-of-20 ADE at the
+  chosen goal gain (the goal-gain step's rows) is lower on all five scenes, by 0.0003-0.0008 m. Runs saved before this field
   existed load as 0 (``inference.config.from_dict``) and ``benchmarks.accuracy --retrain-goals`` gives them today's.
 * No scene map: the endpoint depends on the histories only. The walkable maps of ETH/UCY are coarse, and
   the test scene is unseen in leave-one-out. On eth's test split 18% of the true endpoints (and 12% of
