@@ -146,7 +146,8 @@ Choices made here (each a :class:`GoalSamplerConfig` field):
   about 45 in the others, and the leave-one-out test scene is always unseen). Unlike the speed-relative frame above,
   which removes the scale from the input altogether, the network still reads the speed; it only stops trusting one
   scene's typical pixel step. ``python -m benchmarks.goal_ablation --scenes eth,hotel,univ,zara1,zara2 --variants
-  neighbours,scale2,scale14 --steps 3000 --jobs 2`` (phase 0 alone, one seed, 26 min; ``benchmarks/results/goal_scale/``),
+  neighbours,scale2,scale14 --steps 3000 --jobs 2`` at 4e1b23a, where ``neighbours`` had no augmentation (today
+  ``--variants noscale,scale2,scale14``; phase 0 alone, one seed, 26 min; ``benchmarks/results/goal_scale/``),
   best-of-20 endpoint FDE in m, validation / test, none -> a = ln(2) / 2: eth 0.313 / 0.630 -> 0.297 / 0.555, hotel
   0.324 / 0.193 -> 0.324 / 0.196, univ 0.278 / 0.387 -> 0.269 / 0.395, zara1 0.310 / 0.321 -> 0.303 / 0.317, zara2
   0.354 / 0.262 -> 0.345 / 0.259; average 0.316 / 0.358 -> 0.307 / 0.345. Validation is lower on every scene (the
