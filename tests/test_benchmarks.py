@@ -279,7 +279,7 @@ def test_retrain_goals_sets_the_goal_sampler_aside_with_the_forecasts_and_takes_
     changes = goal_settings_changes(run)
     assert changes["z_dim"] == [trained.goal.z_dim, today.goal.z_dim]
     assert changes["scale_augment"] == [trained.goal.scale_augment, today.goal.scale_augment]
-    assert changes["members"] == [2, today.goal.members] if today.goal.members != 2 else "members" not in changes
+    assert changes.get("members") == (None if today.goal.members == 2 else [2, today.goal.members])
     assert _retrained_lines({"eth": {"goal_sampler_retrained": True}, "sdd": {}})[0].startswith(
         "- `--retrain-goals`: eth: phases 1-2 are the earlier runs'")
     assert _retrained_lines({"sdd": {}}) == []
