@@ -357,7 +357,7 @@ def collect(args, runs: Path, walls: dict) -> dict:
                "paper_collision": PAPER_COLLISION.get(scene), "train_wall_s": walls.get(scene, metrics.get("wall_time_s")),
                "test_residual": metrics.get("test_residual"), "k_env_posterior": metrics.get("k_env_posterior"),
                "goal_members": _goal_members(run), "goal_gain": (metrics.get("goal_gain") or {}).get("selected"),
-               "run": repo_relative(run)}
+               "velocity_steps": _velocity_steps(metrics), "run": repo_relative(run)}
         if scene in args.oracle_rows:
             row["oracle_settings (ORACLE)"] = {n: score_file(predict_oracle(runs, scene, n)) for n in ORACLE_SETTINGS}
         row["goal_line"] = row["baselines"]["goal-line"]
@@ -422,15 +422,31 @@ def _retrained_lines(rows: dict) -> list[str]:
             "goal configuration (changes below), and their last column is that training with the forecasting pass"]
 
 
+def _velocity_steps(metrics: dict) -> int | None:
+    """The initial-velocity window n the run forecast with (1 for runs chosen before it existed; None without a
+    goal-gain record)."""
+    rec = metrics.get("goal_gain")
+    return None if not rec else int(rec.get("velocity_steps", 1))
+
+
 def _gain_line(rows: dict) -> list[str]:
-    """The forecast-time goal gain each run chose on validation (none for tables of runs trained before it)."""
-    chosen = [(s, r["goal_gain"]) for s, r in rows.items() if r.get("goal_gain") is not None]
+    """The forecast-time goal gain (and initial-velocity window) each run chose on validation (none for tables of
+    runs trained before it)."""
+    chosen = [(s, r["goal_gain"], r.get("velocity_steps") or 1) for s, r in rows.items()
+              if r.get("goal_gain") is not None]
     if not chosen:
         return []
+    if all(n == 1 for _, _, n in chosen):
+        return ["- forecast-time goal gain c (every `k_goal` draw times c; phase 1 learns `q(k_goal)` with the true "
+                "endpoints as goals), chosen per experiment after phase 2 among `TrainConfig.goal_gains` by best-of-20 "
+                "ADE on a seeded validation subset with model goals (validation data only; 1 = the model as trained): "
+                + ", ".join(f"{s} {c:g}" for s, c, _ in chosen)]
     return ["- forecast-time goal gain c (every `k_goal` draw times c; phase 1 learns `q(k_goal)` with the true "
-            "endpoints as goals), chosen per experiment after phase 2 among `TrainConfig.goal_gains` by best-of-20 "
-            "ADE on a seeded validation subset with model goals (validation data only; 1 = the model as trained): "
-            + ", ".join(f"{s} {c:g}" for s, c in chosen)]
+            "endpoints as goals) and initial velocity n (the rollout starts at the mean velocity of the last n "
+            "observed steps; phase 1 is trained with n = 1), chosen together per experiment after phase 2 among "
+            "`TrainConfig.goal_gains` x `TrainConfig.velocity_steps` by best-of-20 ADE on a seeded validation subset "
+            "with model goals (validation data only; c = 1, n = 1 = the model as trained): "
+            + ", ".join(f"{s} c = {c:g}, n = {n}" for s, c, n in chosen)]
 
 
 def markdown(res: dict) -> str:
@@ -482,8 +498,9 @@ def markdown(res: dict) -> str:
         lines.append(f"| ETH/UCY avg | m | not computed: {', '.join(missing)} not run | | | | 0.16/0.24 | 0.17/0.24 | | | | | | |")
     if "sdd_nsp" in rows:
         r = rows["sdd_nsp"]
-        gain = rows.get("sdd", {}).get("goal_gain")
-        lines += ["", "SDD (b): the same SDD model" + (f" (goal gain c = {gain:g} included)" if gain is not None else "")
+        gain, vn = rows.get("sdd", {}).get("goal_gain"), rows.get("sdd", {}).get("velocity_steps") or 1
+        chosen = "" if gain is None else f" (goal gain c = {gain:g}" + (f", initial velocity n = {vn}" if vn != 1 else "")
+        lines += ["", "SDD (b): the same SDD model" + (chosen + " included)" if chosen else "")
                   + " on the NSP test set (2123 samples) with the **precomputed Y-net goals** "
                   "and **no neighbour data** (the NSP files carry no frame or track ids):", "",
                   "| experiment | BNSP (ours) | paper BNSP-SFM | paper NSP-SFM | Y-net |", "|---|---|---|---|---|",

@@ -10,7 +10,7 @@ model's buffer ``goal_gain`` = c scales the guide's ``q(k_goal_t)`` to ``Normal(
 ``k_goal`` draw by c (``models.bnsp``). Runs trained before 99ac50f have c = 1; since then ``inference.svi``
 chooses c on validation after phase 2 (``TrainConfig.goal_gains``, the same measurement as step 1 below, on
 the same subset) and keeps it in the checkpoint. The gains here are absolute values of c, whatever the run
-chose. Per finished run of ``benchmarks.accuracy`` (``DIR/<scene>``, weights unchanged):
+chose; the initial-velocity window n is the run's own (``TrainConfig.velocity_steps``, chosen with c). Per finished run of ``benchmarks.accuracy`` (``DIR/<scene>``, weights unchanged):
 
 1. **Validation only**: best-of-20 ADE/FDE of BNSP (phase 1+2, predicted neighbours, model goals drawn by the
    run's sampler with its seed) at each gain, on a seeded subset of ``--val-windows`` validation windows.

@@ -12,10 +12,14 @@ goals for every row below) and forecasts the split with them:
   bearing only; or ``unordered`` (the same k-means centres in k-means order).
   An agent's own best-of-K numbers cannot change with the order; the joint scene samples, and so the
   collision rate, do.
-* ``velocity_steps`` n: a **test-time intervention** for diagnosis only: the rollout's initial velocity
+* ``velocity_steps`` n: a **test-time intervention**: the rollout's initial velocity
   ``(p^{H-1} - p^{H-2}) / dt`` is replaced by the mean of the last n observed steps
-  ``(p^{H-1} - p^{H-1-n}) / (n dt)`` (the model was trained with n = 1; the goals are drawn before, from
-  the unchanged history). It tests whether a noisy last step is what bends the paths.
+  ``(p^{H-1} - p^{H-1-n}) / (n dt)`` (the model's buffer ``velocity_steps``; the model was trained with n = 1, and
+  ``inference.svi`` now chooses n with the goal gain on validation, ``TrainConfig.velocity_steps``; the goals are
+  drawn before, from the unchanged history). It tests whether a noisy last step is what bends the paths.
+  The JSON files in ``benchmarks/results/goal_line_gap*/`` (b766dd7) were measured with an earlier form of it,
+  which replaced the second-to-last observed position itself, so that the networks' warm-up saw it too; today only
+  the rollout's starting velocity changes.
 
 Per row: best-of-20 ADE/FDE of BNSP (phase 1+2) and of the straight lines to the same goals, both by the
 agents' observed speed, and the collision rate of both (0.2 m discs, sample ``k`` of every agent together).
@@ -46,25 +50,14 @@ SPEED_BINS = ((0.0, 0.1), (0.1, 0.3), (0.3, 0.8), (0.8, float("inf")))  # world 
 
 
 @contextlib.contextmanager
-def initial_velocity_steps(n: int):
-    """Within the block, rollouts start from the mean velocity of the last ``n`` observed steps."""
-    import models.bnsp as mb
-
-    if n == 1:
-        yield
-        return
-    orig = mb.fill_history
-
-    def fill(pos, mask):
-        h = orig(pos, mask).clone()
-        h[..., -2, :] = h[..., -1, :] - (h[..., -1, :] - h[..., -1 - n, :]) / n
-        return h
-
-    mb.fill_history = fill
+def initial_velocity_steps(model, n: int):
+    """Within the block, ``model``'s rollouts start from the mean velocity of the last ``n`` observed steps."""
+    before = model.velocity_steps.clone()
+    model.velocity_steps.fill_(n)
     try:
         yield
     finally:
-        mb.fill_history = orig
+        model.velocity_steps.copy_(before)
 
 
 def _per_agent(windows, pred_world):
@@ -132,7 +125,7 @@ def main(argv=None) -> dict:
         line_col = _collisions(windows, line, radius)
         for n in args.velocity_steps:
             torch.manual_seed(cfg.seed)
-            with initial_velocity_steps(n):
+            with initial_velocity_steps(model, n):
                 pred = forecast(model, windows, grid, K, residual=True, goals=g, chunk=args.chunk)
             ab, fb, _ = _per_agent(windows, pred)
             bins = []

@@ -52,6 +52,10 @@ class TrainConfig:
                                     # best-of-K ADE on validation (model goals) kept after phase 2; (1.0,) = as trained.
                                     # Chosen so on the fe56df3 table's runs: eth 1.5, hotel 1.25, SDD 1.5, others 1
                                     # (benchmarks/results/goal_gain/)
+    velocity_steps: tuple[int, ...] = (1, 2, 4)  # forecast-time window n of the rollout's initial velocity (the mean
+                                    # of the last n observed steps; trained with n = 1), chosen with the gain: the
+                                    # (c, n) pair with the lowest best-of-K ADE on the same validation subset;
+                                    # (1,) = as trained
     gain_val_windows: int = 192     # seeded subset of the validation split for that choice (K = test_samples)
     test_extras: bool = True        # also forecast the test split with phase 1 only and with ORACLE goals (two
                                     # more passes; benchmarks/accuracy.py turns them off on large scenes)

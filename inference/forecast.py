@@ -184,22 +184,30 @@ def seeded_windows(windows: SceneWindows, n: int, seed: int) -> SceneWindows:
 
 def goal_gain_scores(bnsp: BNSP, windows: SceneWindows, grid: ObstacleGrid, goals: torch.Tensor,
                      gains: tuple[float, ...], num_samples: int, seed: int, chunk: int = 32, device="cpu",
-                     progress: bool = False) -> list[dict]:
-    """Best-of-K ADE/FDE of BNSP (phase 1+2, predicted neighbours) at each forecast-time goal gain c.
+                     progress: bool = False, velocity_steps: tuple[int, ...] | None = None) -> list[dict]:
+    """Best-of-K ADE/FDE of BNSP (phase 1+2, predicted neighbours) at each forecast-time goal gain c and, if
+    ``velocity_steps`` is given, each initial-velocity window n (every pair, gains outer).
 
-    c is the model's buffer ``goal_gain``: the guide's ``q(k_goal_t)`` becomes ``Normal(c mu, c sigma)``
-    (``models.bnsp``). ``goals`` [K, W, A, 2] px are the same at every gain, and the rollout noise is seeded
-    the same (``torch.manual_seed(seed)`` before each forecast), so the rows differ by the gain alone. The
-    model's gain is put back afterwards. Returns ``[{"gain", "ade", "fde", "ade_mean", "fde_mean", "num_agents"}]``.
+    c is the model's buffer ``goal_gain``: the guide's ``q(k_goal_t)`` becomes ``Normal(c mu, c sigma)``; n its
+    buffer ``velocity_steps``: the rollout starts at the mean velocity of the last n observed steps
+    (``models.bnsp``). ``goals`` [K, W, A, 2] px are the same in every row, and the rollout noise is seeded
+    the same (``torch.manual_seed(seed)`` before each forecast), so the rows differ by c and n alone. The
+    model's buffers are put back afterwards.
+    Returns ``[{"gain", "velocity_steps", "ade", "fde", "ade_mean", "fde_mean", "num_agents"}]`` (n = the model's
+    own when ``velocity_steps`` is None).
     """
-    before = bnsp.goal_gain.clone()
+    before, before_n = bnsp.goal_gain.clone(), bnsp.velocity_steps.clone()
+    steps = tuple(velocity_steps) if velocity_steps is not None else (int(before_n),)
+    pairs = [(float(c), int(n)) for c in gains for n in steps]
     rows = []
     try:
-        for c in tqdm(gains, desc="goal gain", disable=not progress):
-            bnsp.goal_gain.fill_(float(c))
+        for c, n in tqdm(pairs, desc="goal gain", disable=not progress):
+            bnsp.goal_gain.fill_(c)
+            bnsp.velocity_steps.fill_(n)
             torch.manual_seed(seed)
             pred = forecast(bnsp, windows, grid, num_samples, residual=True, goals=goals, chunk=chunk, device=device)
-            rows.append({"gain": float(c), **score(windows, pred)})
+            rows.append({"gain": c, "velocity_steps": n, **score(windows, pred)})
     finally:
         bnsp.goal_gain.copy_(before)
+        bnsp.velocity_steps.copy_(before_n)
     return rows

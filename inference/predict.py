@@ -73,6 +73,9 @@ def parse_args(argv=None):
     ap.add_argument("--goal-gain", type=float, default=None,
                     help="forecast-time gain c on every k_goal draw (default: the run's, chosen on validation after "
                          "phase 2, TrainConfig.goal_gains; 1 = the model as trained)")
+    ap.add_argument("--velocity-steps", type=int, default=None,
+                    help="forecast-time initial velocity: the mean of the last n observed steps (default: the run's, "
+                         "chosen on validation with the gain, TrainConfig.velocity_steps; 1 = the model as trained)")
     ap.add_argument("--no-residual", action="store_true", help="phase-1 physics only (aleatoric)")
     ap.add_argument("--no-posterior", action="store_true", help="skip posterior.nc")
     ap.add_argument("--out", help="output folder (default: the run directory)")
@@ -95,6 +98,8 @@ def main(argv=None) -> dict:
         raise DataError("--num-candidates applies to --goals model only")
     if args.goal_gain is not None and not (np.isfinite(args.goal_gain) and args.goal_gain > 0):
         raise DataError(f"--goal-gain must be a finite number > 0, got {args.goal_gain}")
+    if args.velocity_steps is not None and not 1 <= args.velocity_steps <= 7:
+        raise DataError(f"--velocity-steps must be between 1 and 7 (8 observed positions), got {args.velocity_steps}")
     if args.device == "cuda" and not torch.cuda.is_available():
         raise DataError("--device cuda: no CUDA device is available on this machine")
     from bnsp_pyro.runtime import tune_allocator
@@ -104,6 +109,8 @@ def main(argv=None) -> dict:
     cfg, model = load_run(run, args.device)
     if args.goal_gain is not None:
         model.goal_gain.fill_(args.goal_gain)
+    if args.velocity_steps is not None:
+        model.velocity_steps.fill_(args.velocity_steps)
     spec = args.data or cfg.data
     out = Path(args.out) if args.out else run
     out.mkdir(parents=True, exist_ok=True)
@@ -149,7 +156,7 @@ def main(argv=None) -> dict:
             "neighbours": args.neighbours, "selection": args.selection, "run_id": run.name, "data": spec,
             "split": args.split, "residual": not args.no_residual, "samples_drawn": args.num_samples,
             "collision_radius": float(windows.scenes[0].collision_radius), "seed": args.seed,
-            "goal_gain": float(model.goal_gain)}
+            "goal_gain": float(model.goal_gain), "velocity_steps": int(model.velocity_steps)}
     if args.goals == "model":
         meta["goal_candidates"] = int(args.num_candidates or cfg.goal.num_candidates)
         meta["goals_from"] = goals_from

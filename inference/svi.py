@@ -5,7 +5,8 @@ observed history, its own Pyro model/guide pair). Phase 1 (aleatoric, paper Algo
 future positions; SVI alternates the Goal Network with the Collision Network + ``mu_env, sigma_env``
 (+ the learned observation scale). Phase 2 (epistemic): the residual CVAE on one-step residuals of
 the frozen phase-1 physics, every phase-1 parameter frozen. Then the forecast-time goal gain (every
-``k_goal`` draw times c, ``TrainConfig.goal_gains``) is chosen on validation with model goals. Model selection
+``k_goal`` draw times c, ``TrainConfig.goal_gains``) and the initial velocity's window (the mean of the last n
+observed steps, ``TrainConfig.velocity_steps``) are chosen together on validation with model goals. Model selection
 and early stopping use the validation split only; the test split is touched once, at the end.
 
 Validation (model selection) and the headline test numbers use the goal sampler's goals ("model
@@ -28,6 +29,7 @@ import pyro
 import torch
 
 from bnsp_pyro.data import experiment_name, load_split
+from bnsp_pyro.data.batch import H_OBS as H
 from bnsp_pyro.data.paths import REPO_ROOT
 from bnsp_pyro.errors import DataError, cli_errors
 from bnsp_pyro.obstacles import grid_for_scenes
@@ -78,6 +80,7 @@ def resolve(args) -> TrainConfig:
         if getattr(cfg, k) < 1:
             raise DataError(f"config: {k} must be >= 1")
     check_goal_gains(cfg.goal_gains, "config: goal_gains")
+    check_velocity_choices(cfg.velocity_steps, "config: velocity_steps")
     return cfg
 
 
@@ -89,6 +92,20 @@ def check_goal_gains(gains, where: str) -> tuple[float, ...]:
         raise DataError(f"{where}: expected a list of numbers, got {gains!r}") from None
     if not out or min(out) <= 0 or not all(np.isfinite(out)):
         raise DataError(f"{where}: expected a non-empty list of finite numbers > 0, got {list(gains)!r}")
+    return out
+
+
+def check_velocity_choices(steps, where: str) -> tuple[int, ...]:
+    """The initial-velocity windows as ints, or a one-line error: a non-empty list of integers in 1..7."""
+    try:
+        out = tuple(int(n) for n in steps)
+        if any(int(n) != n for n in steps):
+            raise ValueError
+    except (TypeError, ValueError):
+        raise DataError(f"{where}: expected a list of integers, got {steps!r}") from None
+    if not out or min(out) < 1 or max(out) > H - 1:
+        raise DataError(f"{where}: expected a non-empty list of integers between 1 and {H - 1} ({H} observed "
+                        f"positions), got {list(steps)!r}")
     return out
 
 
@@ -132,54 +149,67 @@ def _batcher(windows, grid, cfg: TrainConfig, device, build):
     return batches
 
 
-GAIN_RECORD = ("selected", "val", "val_windows", "num_scored", "elapsed_s")  # metrics.json["goal_gain"]
+GAIN_RECORD = ("selected", "velocity_steps", "val", "val_windows", "num_scored", "elapsed_s")  # metrics.json["goal_gain"]
 
 
 def select_goal_gain(cfg: TrainConfig, model: BNSP, sampler: GoalSampler | None, val_w, grid, ckpt: Checkpoint,
                      trained: dict, device, progress: bool = True, log=print) -> dict | None:
-    """After phase 2: the forecast-time goal gain c (``models.bnsp``'s buffer ``goal_gain``) with the lowest
-    best-of-K ADE (K = ``test_samples``) on a seeded subset of ``gain_val_windows`` validation windows, goals drawn
-    by the goal sampler (validation data only). Phase 1 learns ``q(k_goal)`` with every agent's true endpoint as
-    its goal, so the relaxation it finds best need not be the best with K sampled goals; c = 1 is the model as
-    trained and wins ties. Kept in the checkpoint (``phases["goal_gain"]``, and the buffer in its model), so
-    ``inference.predict`` forecasts with it; redone when the gains, the subset, the trained phases or the goal
-    sampler (its weights, :func:`inference.goals.sampler_fingerprint`) change.
+    """After phase 2: the forecast-time goal gain c (``models.bnsp``'s buffer ``goal_gain``) and initial-velocity
+    window n (buffer ``velocity_steps``) with the lowest best-of-K ADE (K = ``test_samples``) on a seeded subset of
+    ``gain_val_windows`` validation windows, goals drawn by the goal sampler (validation data only), over every pair
+    of ``goal_gains`` x ``velocity_steps``. Phase 1 learns ``q(k_goal)`` with every agent's true endpoint as its
+    goal, so the relaxation it finds best need not be the best with K sampled goals; and it starts from the last
+    observed step, whose noise a slow walker's forecast carries forward. (c, n) = (1, 1) is the model as trained
+    and wins ties (earlier pairs win ties: gains first, then n, in the config's order). Kept in the checkpoint
+    (``phases["goal_gain"]``, and the buffers in its model), so ``inference.predict`` forecasts with them; redone
+    when the choices, the subset, the trained phases or the goal sampler (its weights,
+    :func:`inference.goals.sampler_fingerprint`) change.
     The RNG state is put back afterwards, so the test forecast does not depend on this step.
     Returns the record for ``metrics.json`` (None without a goal sampler: oracle goals, c = 1)."""
     gains = check_goal_gains(cfg.goal_gains, "config: goal_gains")
+    steps = check_velocity_choices(cfg.velocity_steps, "config: velocity_steps")
     if sampler is None:
         model.goal_gain.fill_(1.0)
+        model.velocity_steps.fill_(1)
         return None
     key = {"gains": list(gains), "val_windows": cfg.gain_val_windows, "seed": cfg.seed, "K": cfg.test_samples,
            **trained, "goal_samplers": sampler_fingerprint(sampler)}
+    if steps != (1,):  # a run chosen before the velocity window existed keeps its record while it is (1,)
+        key["velocity_steps"] = list(steps)
     st = ckpt.phase_state("goal_gain")
     if st is not None and st.get("done") and st.get("key") == key:
+        st = {"velocity_steps": 1, **st}  # recorded before the velocity window existed: n = 1
         model.goal_gain.fill_(st["selected"])
-        log(f"[goal_gain] already chosen on validation: c = {st['selected']:g}; skipping")
+        model.velocity_steps.fill_(st["velocity_steps"])
+        log(f"[goal_gain] already chosen on validation: c = {st['selected']:g}, n = {st['velocity_steps']}; skipping")
         return {k: st[k] for k in GAIN_RECORD}
     t0 = time.time()
-    if len(gains) == 1:
+    if len(gains) * len(steps) == 1:
         rows, sub_n, scored = [], 0, 0
-        chosen = gains[0]
-        log(f"[goal_gain] c = {chosen:g} (one gain in the config: nothing to choose)")
+        chosen, chosen_n = gains[0], steps[0]
+        log(f"[goal_gain] c = {chosen:g}, n = {chosen_n} (one choice in the config: nothing to choose)")
     else:
         sub = seeded_windows(val_w, cfg.gain_val_windows, cfg.seed)
         sub_n, scored = len(sub), int(sub.num_scored)
-        log(f"[goal_gain] choosing c among {', '.join(f'{c:g}' for c in gains)} on {sub_n} validation windows "
-            f"({scored} scored agents), best-of-{cfg.test_samples} ADE with model goals ...")
+        log(f"[goal_gain] choosing c among {', '.join(f'{c:g}' for c in gains)} and the initial velocity over n "
+            f"among {', '.join(map(str, steps))} last steps on {sub_n} validation windows ({scored} scored agents), "
+            f"best-of-{cfg.test_samples} ADE with model goals ...")
         rng = pyro.util.get_rng_state()
         try:
             goals = draw_goals(sub, model_goals(sampler, seed=cfg.seed), cfg.test_samples, chunk=cfg.eval_chunk)
             rows = goal_gain_scores(model, sub, grid, goals, gains, cfg.test_samples, seed=cfg.seed,
-                                    chunk=cfg.eval_chunk, device=device, progress=progress)
+                                    chunk=cfg.eval_chunk, device=device, progress=progress, velocity_steps=steps)
         finally:
             pyro.util.set_rng_state(rng)
-        chosen = min(rows, key=lambda r: r["ade"])["gain"]  # the first (c = 1 when listed first) wins ties
+        best = min(rows, key=lambda r: r["ade"])  # the first ((1, 1) when listed first) wins ties
+        chosen, chosen_n = best["gain"], best["velocity_steps"]
         log("[goal_gain] validation best-of-K ADE/FDE: "
-            + " | ".join(f"c={r['gain']:g}: {r['ade']:.4f}/{r['fde']:.4f}" for r in rows) + f" -> c = {chosen:g}")
+            + " | ".join(f"c={r['gain']:g},n={r['velocity_steps']}: {r['ade']:.4f}/{r['fde']:.4f}" for r in rows)
+            + f" -> c = {chosen:g}, n = {chosen_n}")
     model.goal_gain.fill_(chosen)
-    st = {"done": True, "key": key, "selected": chosen, "val": rows, "val_windows": sub_n, "num_scored": scored,
-          "elapsed_s": time.time() - t0}
+    model.velocity_steps.fill_(chosen_n)
+    st = {"done": True, "key": key, "selected": chosen, "velocity_steps": chosen_n, "val": rows, "val_windows": sub_n,
+          "num_scored": scored, "elapsed_s": time.time() - t0}
     ckpt.save("goal_gain", st)
     return {k: st[k] for k in GAIN_RECORD}
 
@@ -265,6 +295,7 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
     ckpt = Checkpoint(ckpt_path, model, extra={"config": to_dict(cfg)})
     # Phases 1-2 train (and resume) the model as it is, gain 1; the forecast-time gain is chosen after them.
     model.goal_gain.fill_(1.0)
+    model.velocity_steps.fill_(1)
     fit_kw = dict(eval_every=cfg.eval_every, checkpoint_every=cfg.checkpoint_every, patience=cfg.patience)
 
     # ---------------- phase 1: aleatoric, alternating GN <-> CN + env
@@ -341,7 +372,8 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
     # (a resume skips the finished phases and the RNG draws they made).
     pyro.set_rng_seed(cfg.seed + 2)
     log(f"evaluating on test ({test_w.num_scored} scored agents, K={cfg.test_samples}, {goals_label}"
-        + (f", goal gain c = {gain['selected']:g}" if gain is not None else "") + ") ...")
+        + (f", goal gain c = {gain['selected']:g}, initial velocity over n = {gain['velocity_steps']} step(s)"
+           if gain is not None else "") + ") ...")
     r_test = residuals(test_w, grids["test"])
     res_err = residual_errors(model, r_test)
     # Negative ELBO per residual (an upper bound on the CVAE's NLL, nats; the whole split, in chunks of
@@ -376,7 +408,7 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
     meta = {"units": unit, "K": cfg.test_samples, "goals": goals_meta, "neighbours": "predicted",
             "selection": "best-of-k", "run_id": out.name, "model": "bnsp (phase 1+2)", "data": cfg.data,
             "split": "test", "dt": 0.4, "collision_radius": float(test_w.scenes[0].collision_radius),
-            "goal_gain": float(model.goal_gain)}
+            "goal_gain": float(model.goal_gain), "velocity_steps": int(model.velocity_steps)}
     save_predictions(out / "predictions.npz", **arrays, meta=meta)
     if pred1 is not None:
         arrays1 = from_windows(test_w, pred1, layout="KWA")
@@ -417,7 +449,8 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
         f"no residual N(0, s^2) {res_none:.3f} nats")
     log(f"  q(k_env) = Normal({float(model.mu_env.detach()):.2f}, {float(model.sigma_env.detach()):.2f})")
     if gain is not None:
-        log(f"  forecast-time goal gain c = {gain['selected']:g} (chosen on validation; 1 = as trained)")
+        log(f"  forecast-time goal gain c = {gain['selected']:g}, initial velocity over the last n = "
+            f"{gain['velocity_steps']} observed step(s) (chosen on validation; c = 1, n = 1 = as trained)")
     log(f"wrote {out / 'config.json'}, {out / 'checkpoint.pt'}, {out / 'metrics.json'}, "
         f"{out / 'predictions.npz'} ({goals_label})"
         + (f", {out / 'predictions_phase1.npz'}" if pred1 is not None else "")

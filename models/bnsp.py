@@ -36,6 +36,11 @@ observed); when forecasting, the guide draws them from the model's inflated prio
 residual, so guide and model roll out identical states. ``sigma_obs_t`` (one per future step) is fixed at 1 px as in the paper or learned by maximum likelihood:
 the paper fixes the likelihood scale at 1, which in pixels makes the KL terms vanish against the
 data term (``learn_sigma_obs``, off by default: see ``BNSPConfig.sigma_obs_init``).
+
+The rollout starts from the last observed position and velocity ``v = (p^{H-1} - p^{H-1-n}) / (n dt)``, the mean
+velocity of the last n observed steps, n = the buffer ``velocity_steps``: 1 as trained (the last step), another
+value only at forecast time (``inference.svi`` chooses c and n together on validation after phase 2). The networks'
+warm-up and the CVAE's recent positions see the observed history unchanged.
 """
 from __future__ import annotations
 
@@ -216,9 +221,18 @@ def rollout_batch(win: SceneWindows, grid: ObstacleGrid, goal=None, observe_futu
                         neighbour_future=nf, neighbour_future_mask=nfm)
 
 
+def check_velocity_steps(n: int, history: int = H_OBS) -> int:
+    """``n`` if the initial velocity can average the last n steps of ``history`` observed positions, else ValueError."""
+    if not 1 <= n <= history - 1:
+        raise ValueError(f"velocity_steps must be between 1 and {history - 1} ({history} observed positions), got {n}")
+    return n
+
+
 def _older_checkpoint(state, prefix, *args, **kwargs):
-    """Models saved before the ``goal_gain`` buffer existed forecast with gain 1: load them so."""
+    """Models saved before the ``goal_gain`` / ``velocity_steps`` buffers existed forecast with gain 1 from the
+    last observed step: load them so."""
     state.setdefault(prefix + "goal_gain", torch.tensor(1.0))
+    state.setdefault(prefix + "velocity_steps", torch.tensor(1))
 
 
 class BNSP(nn.Module):
@@ -245,6 +259,8 @@ class BNSP(nn.Module):
         # scaled by c. Training leaves it at 1 (phase 1 learns k_goal given the *true* endpoint);
         # ``benchmarks.goal_gain`` measures other values with sampled goals on validation and test.
         self.register_buffer("goal_gain", torch.tensor(1.0))
+        # Forecast-time window n of the initial velocity (mean of the last n observed steps); 1 = as trained.
+        self.register_buffer("velocity_steps", torch.tensor(1))
         self._register_load_state_dict_pre_hook(_older_checkpoint)
 
     # ----------------------------------------------------------------------------- groups
@@ -316,7 +332,8 @@ class BNSP(nn.Module):
         valid = batch.valid.expand(*shape, W, A)
         goal = batch.goal
         p = hist[..., -1, :]
-        v = (hist[..., -1, :] - hist[..., -2, :]) / pc.dt
+        n = check_velocity_steps(int(self.velocity_steps), hist.shape[-2])  # 1 except at forecast time
+        v = (hist[..., -1, :] - hist[..., -1 - n, :]) / (n * pc.dt)
         recent = hist[..., -(cfg.residual_history + 1):, :]  # [..., W, A, M+1, 2] for E4
 
         if is_guide:

@@ -50,6 +50,11 @@ def test_markdown_states_protocol_average_and_oracles():
     assert "goal gain" not in md  # runs trained before the goal-gain step: nothing claimed
     gains = markdown({**res, "rows": {s: {**r, "goal_gain": 1.5 if s == "eth" else 1.0} for s, r in rows.items()}})
     assert "forecast-time goal gain c" in gains and "eth 1.5, hotel 1, univ 1" in gains
+    assert "initial velocity" not in gains  # every run at n = 1 (or chosen before n existed): the gain alone
+    both = markdown({**res, "rows": {s: {**r, "goal_gain": 1.5 if s == "eth" else 1.0,
+                                         "velocity_steps": 4 if s == "hotel" else 1} for s, r in rows.items()}})
+    assert "`TrainConfig.goal_gains` x `TrainConfig.velocity_steps`" in both
+    assert "eth c = 1.5, n = 1, hotel c = 1, n = 4, univ c = 1, n = 1" in both
 
 
 def test_speed_flop_model_counts_the_paper_networks_by_hand():

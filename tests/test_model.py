@@ -470,6 +470,58 @@ def test_goal_gain_scales_every_k_goal_draw_and_defaults_to_the_trained_model(wi
     assert float(old.goal_gain) == 1.0
 
 
+def test_velocity_steps_start_the_rollout_at_the_mean_velocity_of_the_last_n_observed_steps(windows):
+    """``velocity_steps`` n (chosen at forecast time, 1 as trained): the first step's goal force is
+    ``k_goal ((p^T - p) / (T dt) - v)`` with ``v = (p^{H-1} - p^{H-1-n}) / (n dt)``; a walker whose last four steps
+    are one straight constant-velocity line forecasts the same at n = 1, 2 and 4; n outside 1..7 is refused; a
+    model saved before the buffer existed loads with n = 1."""
+    from models.bnsp import check_velocity_steps
+
+    m = BNSP()
+    rb = _batch(windows).without_future()
+    pc, hist, valid = m.cfg.physics, rb.hist, rb.valid
+    assert int(m.velocity_steps) == 1
+    firsts = {}
+    for n in (1, 2, 4, 7):
+        m.velocity_steps.fill_(n)
+        rec = {}
+        pyro.set_rng_seed(0)
+        with torch.no_grad():
+            m.guide(rb, record=rec)
+        v = (hist[..., -1, :] - hist[..., -1 - n, :]) / (n * pc.dt)
+        want = physics.goal_direction(hist[..., -1, :], v, rb.goal, rb.goal_steps.clamp(min=1.0), pc.dt)
+        got = rec["F_goal"][0] / rec["k_goal"][0][..., None]
+        torch.testing.assert_close(got[valid], want[valid], rtol=1e-4, atol=1e-3)
+        firsts[n] = got[valid]
+    assert not torch.allclose(firsts[1], firsts[4])  # the synthetic walkers' last steps are not one straight line
+
+    # Last four steps on one straight line at the last step's velocity: n = 1, 2, 4 give the same rollout.
+    d = hist[..., -1, :] - hist[..., -2, :]
+    straight = hist.clone()
+    for j in range(1, 5):
+        straight[..., -1 - j, :] = hist[..., -1, :] - j * d
+    rs = dataclasses.replace(rb, hist=straight)
+    outs = {}
+    for n in (1, 2, 4):
+        m.velocity_steps.fill_(n)
+        pyro.set_rng_seed(1)
+        with torch.no_grad():
+            outs[n] = m.guide(rs)
+    torch.testing.assert_close(outs[2], outs[1], rtol=1e-4, atol=1e-3)
+    torch.testing.assert_close(outs[4], outs[1], rtol=1e-4, atol=1e-3)
+
+    m.velocity_steps.fill_(8)
+    with pytest.raises(ValueError, match="between 1 and 7"):
+        m.guide(rb)
+    assert check_velocity_steps(7) == 7
+    state = m.state_dict()
+    del state["velocity_steps"]
+    old = BNSP()
+    old.velocity_steps.fill_(4)
+    old.load_state_dict(state)
+    assert int(old.velocity_steps) == 1
+
+
 def test_goals_drawn_once_equal_the_goal_function_chunk_by_chunk(train_split):
     """svi draws the test goals once (draw_goals) so that BNSP and the goal-line baseline share them; the
     forecast from the drawn tensor equals the forecast that calls the same goal function per chunk."""

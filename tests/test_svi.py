@@ -551,32 +551,39 @@ def test_seed_ensemble_trains_extra_members_without_changing_phases_1_and_2(cli_
 
 
 def test_goal_gain_is_chosen_on_validation_kept_in_the_checkpoint_and_used_by_predict(cli_run, tmp_path):
-    """After phase 2 the run picks the forecast-time goal gain with the lowest validation best-of-K ADE among
-    ``goal_gains`` (c = 1 first, so it wins ties); the checkpoint's model holds it, ``inference.predict`` forecasts
-    with it (``--goal-gain`` overrides), and the meta of both prediction files names it."""
+    """After phase 2 the run picks the forecast-time goal gain c and initial-velocity window n with the lowest
+    validation best-of-K ADE among ``goal_gains`` x ``velocity_steps`` ((1, 1) first, so it wins ties); the
+    checkpoint's model holds them, ``inference.predict`` forecasts with them (``--goal-gain`` and
+    ``--velocity-steps`` override), and the meta of both prediction files names them."""
     from inference.predict import main as predict_main
 
     proc, run = cli_run
     assert proc.returncode == 0, proc.stderr[-2000:]
     gain = json.loads((run / "metrics.json").read_text())["goal_gain"]
     rows = gain["val"]
-    assert [r["gain"] for r in rows] == [1.0, 1.25, 1.5, 2.0]
+    assert [(r["gain"], r["velocity_steps"]) for r in rows] == [(c, n) for c in (1.0, 1.25, 1.5, 2.0) for n in (1, 2, 4)]
     assert gain["num_scored"] > 0 and all(r["num_agents"] == gain["num_scored"] for r in rows)
-    assert gain["selected"] == min(rows, key=lambda r: r["ade"])["gain"]
-    assert len({r["ade"] for r in rows}) > 1  # the gain changes the forecast
+    best = min(rows, key=lambda r: r["ade"])
+    assert (gain["selected"], gain["velocity_steps"]) == (best["gain"], best["velocity_steps"])
+    assert len({r["ade"] for r in rows if r["velocity_steps"] == 1}) > 1  # the gain changes the forecast
+    assert len({r["ade"] for r in rows if r["gain"] == 1.0}) > 1  # and so does the initial velocity
     ckpt = torch.load(run / "checkpoint.pt", weights_only=False)
     assert ckpt["phases"]["goal_gain"]["done"] and float(ckpt["model"]["goal_gain"]) == gain["selected"]
-    assert load_predictions(run / "predictions.npz").meta["goal_gain"] == gain["selected"]
-    assert f"goal gain c = {gain['selected']:g}" in proc.stdout
+    assert int(ckpt["model"]["velocity_steps"]) == gain["velocity_steps"]
+    meta = load_predictions(run / "predictions.npz").meta
+    assert (meta["goal_gain"], meta["velocity_steps"]) == (gain["selected"], gain["velocity_steps"])
+    assert f"goal gain c = {gain['selected']:g}, initial velocity over n = {gain['velocity_steps']}" in proc.stdout
 
     preds = {}
-    for c in (None, 3.0):
-        out = tmp_path / f"gain_{c}"
+    for over in ((), ("--goal-gain", "3.0"), ("--velocity-steps", "7")):
+        out = tmp_path / f"over_{'_'.join(over)}"
         predict_main(["--run", str(run), "--num-samples", "3", "--out", str(out), "--no-progress", "--no-posterior",
-                      *([] if c is None else ["--goal-gain", str(c)])])
-        preds[c] = load_predictions(out / "predictions.npz")
-    assert preds[None].meta["goal_gain"] == gain["selected"] and preds[3.0].meta["goal_gain"] == 3.0
-    assert not np.allclose(preds[None].pred, preds[3.0].pred)
+                      *over])
+        preds[over] = load_predictions(out / "predictions.npz")
+    base, by_gain, by_n = preds.values()
+    assert (base.meta["goal_gain"], base.meta["velocity_steps"]) == (gain["selected"], gain["velocity_steps"])
+    assert by_gain.meta["goal_gain"] == 3.0 and by_n.meta["velocity_steps"] == 7
+    assert not np.allclose(base.pred, by_gain.pred) and not np.allclose(base.pred, by_n.pred)
 
 
 def test_a_resumed_finished_run_forecasts_the_test_split_exactly_as_the_run_did(cli_run, tmp_path):
@@ -595,6 +602,19 @@ def test_a_resumed_finished_run_forecasts_the_test_split_exactly_as_the_run_did(
     for k in ("pred", "obs", "gt", "scene", "frame", "agent_id"):
         assert np.array_equal(getattr(a, k), getattr(b, k)), k
     assert {**a.meta, "run_id": "again"} == b.meta
+
+
+@pytest.mark.parametrize("steps, says", [([], "non-empty"), ([1, 8], "between 1 and 7"), ([1, 1.5], "integers"),
+                                         (["x"], "integers")])
+def test_bad_velocity_steps_exit_2_with_one_line(steps, says, tmp_path, capsys):
+    cfg = tmp_path / "bad.json"
+    cfg.write_text(json.dumps({"velocity_steps": steps}))
+    with pytest.raises(SystemExit) as exc:
+        svi.main(["--config", str(cfg), "--out", str(tmp_path / "run"), "--no-progress"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "velocity_steps" in err[0] and says in err[0], err
+    assert not (tmp_path / "run").exists()
 
 
 @pytest.mark.parametrize("gains, says", [([], "non-empty"), ([1.0, 0.0], "> 0"), (["x"], "list of numbers")])
