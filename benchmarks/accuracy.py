@@ -133,9 +133,16 @@ def _finished(run: Path) -> bool:
     return (run / "metrics.json").exists() and (run / "predictions.npz").exists()
 
 
+def _started(run: Path) -> bool:
+    """A run that ``inference.svi --resume`` continues: phases 1-2's checkpoint, or only phase 0's (killed in phase 0)."""
+    from inference.goals import member_file
+
+    return (run / "checkpoint.pt").exists() or (run / member_file(0)).exists()
+
+
 def _launch(cmd: list[str], log: Path) -> subprocess.Popen:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
-    fh = open(log, "w")
+    fh = open(log, "a" if "--resume" in cmd else "w")  # a resumed run's log keeps what came before
     return subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, env=env, cwd=str(REPO_ROOT))
 
 
@@ -230,8 +237,8 @@ def train_all(args, runs: Path) -> dict[str, float]:
         elif args.reuse and _finished(run):
             print(f"[{scene}] reusing the finished run {run}")
             continue
-        if (run / "checkpoint.pt").exists() and not _finished(run):
-            cmd_extra = ["--resume"]  # an interrupted run continues from its last checkpoint
+        if _started(run) and not _finished(run):
+            cmd_extra = ["--resume"]  # an interrupted run continues from its last checkpoint (phase 0's included)
         elif run.exists() and _finished(run):
             raise DataError(f"{run}: already holds a finished run; pass --reuse, or remove it to retrain")
         else:

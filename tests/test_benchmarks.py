@@ -202,6 +202,33 @@ def test_goal_ablation_trains_each_variant_and_scores_validation_and_test(tmp_pa
         assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1 and says in proc.stderr
 
 
+def test_train_all_resumes_a_run_killed_in_phase_0_and_appends_to_its_log(tmp_path, monkeypatch):
+    """A run with only phase 0's goal sampler file (killed before phases 1-2 wrote checkpoint.pt) is resumed with
+    ``--resume`` (``inference.svi`` refuses to start over it without); a run never started is trained afresh."""
+    import benchmarks.accuracy as acc
+
+    launched = []
+
+    class Done:
+        returncode = 0
+
+        def poll(self):
+            return 0
+
+    def fake_launch(cmd, log):
+        launched.append(cmd)
+        return Done()
+
+    monkeypatch.setattr(acc, "_launch", fake_launch)
+    monkeypatch.setattr(acc.time, "sleep", lambda s: None)
+    (tmp_path / "hotel").mkdir()
+    (tmp_path / "hotel" / "goal_sampler.pt").write_text("phase 0's member 0")
+    args = acc.parse_args(["--scenes", "hotel,eth", "--runs", str(tmp_path), "--out", str(tmp_path / "out")])
+    acc.train_all(args, tmp_path)
+    by_scene = {c[c.index("--out") + 1]: c for c in launched}
+    assert "--resume" in by_scene[str(tmp_path / "hotel")] and "--resume" not in by_scene[str(tmp_path / "eth")]
+
+
 def test_reforecast_sets_the_forecasts_aside_and_needs_finished_runs(tmp_path):
     """``--reforecast`` keeps the trained weights, moves the forecasts and scores aside (so that
     ``inference.svi --resume`` only forecasts), refuses unfinished runs, and cannot go with ``--reuse``."""
