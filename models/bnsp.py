@@ -332,7 +332,8 @@ class BNSP(nn.Module):
         valid = batch.valid.expand(*shape, W, A)
         goal = batch.goal
         p = hist[..., -1, :]
-        n = check_velocity_steps(int(self.velocity_steps), hist.shape[-2])  # 1 except at forecast time
+        # 1 except at forecast time; a meta-device model (shapes only, no values) takes the shapes of n = 1
+        n = 1 if self.velocity_steps.is_meta else check_velocity_steps(int(self.velocity_steps), hist.shape[-2])
         v = (hist[..., -1, :] - hist[..., -1 - n, :]) / (n * pc.dt)
         recent = hist[..., -(cfg.residual_history + 1):, :]  # [..., W, A, M+1, 2] for E4
 

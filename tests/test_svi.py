@@ -25,7 +25,7 @@ pytestmark = pytest.mark.filterwarnings("ignore:.*requires_grad=False")
 # seed, simulated seconds per split: enough for 16-50 20-frame windows each
 SPLITS = {"train": (1, 30.0), "val": (2, 16.0), "test": (3, 16.0)}
 TINY = {"phase0_steps": 12, "phase0_batch_size": 64, "batch_size": 4, "val_windows": 4, "val_samples": 1, "test_samples": 2, "eval_every": 2,
-        "checkpoint_every": 1, "eval_chunk": 16}
+        "checkpoint_every": 1, "eval_chunk": 16, "gain_val_windows": 48}
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}  # threads thrash on a busy 2-core box
 
 
@@ -512,7 +512,8 @@ def test_seed_ensemble_trains_extra_members_without_changing_phases_1_and_2(cli_
     assert not all(torch.equal(g0[k], g1[k]) for k in g0 if g0[k].is_floating_point())
     a = torch.load(out / "checkpoint.pt", weights_only=False)["model"]
     b = torch.load(out0 / "checkpoint.pt", weights_only=False)["model"]
-    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    chosen = ("goal_gain", "velocity_steps")  # forecast-time choices, made on validation with each run's own goals
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a if k not in chosen)
     assert not np.array_equal(load_predictions(out / "predictions.npz").pred, load_predictions(out0 / "predictions.npz").pred)
 
     # A trained run with one sampler (the default run, any extra members taken away), its goal.members raised
@@ -543,7 +544,7 @@ def test_seed_ensemble_trains_extra_members_without_changing_phases_1_and_2(cli_
 
     assert all(same(after["phases"][p], before["phases"][p]) for p in ("phase1", "phase2"))
     assert after["model"].keys() == before["model"].keys()
-    assert all(torch.equal(after["model"][k], before["model"][k]) for k in before["model"] if k != "goal_gain")
+    assert all(torch.equal(after["model"][k], before["model"][k]) for k in before["model"] if k not in chosen)
     assert "[goal_gain] choosing c" in proc.stdout  # redone for the new goals (the key holds the samplers' weights)
     assert after["phases"]["goal_gain"]["key"]["goal_samplers"] != before["phases"]["goal_gain"]["key"]["goal_samplers"]
     g0_up = torch.load(up / "goal_sampler.pt", weights_only=False)["model"]
