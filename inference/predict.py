@@ -98,8 +98,10 @@ def main(argv=None) -> dict:
         raise DataError("--num-candidates applies to --goals model only")
     if args.goal_gain is not None and not (np.isfinite(args.goal_gain) and args.goal_gain > 0):
         raise DataError(f"--goal-gain must be a finite number > 0, got {args.goal_gain}")
-    if args.velocity_steps is not None and not 1 <= args.velocity_steps <= 7:
-        raise DataError(f"--velocity-steps must be between 1 and 7 (8 observed positions), got {args.velocity_steps}")
+    if args.velocity_steps is not None:
+        from inference.svi import check_velocity_choices
+
+        check_velocity_choices([args.velocity_steps], "--velocity-steps")
     if args.device == "cuda" and not torch.cuda.is_available():
         raise DataError("--device cuda: no CUDA device is available on this machine")
     from bnsp_pyro.runtime import tune_allocator

@@ -605,26 +605,16 @@ def test_a_resumed_finished_run_forecasts_the_test_split_exactly_as_the_run_did(
     assert {**a.meta, "run_id": "again"} == b.meta
 
 
-@pytest.mark.parametrize("steps, says", [([], "non-empty"), ([1, 8], "between 1 and 7"), ([1, 1.5], "integers"),
-                                         (["x"], "integers")])
-def test_bad_velocity_steps_exit_2_with_one_line(steps, says, tmp_path, capsys):
+@pytest.mark.parametrize("key, value, says", [
+    ("goal_gains", [], "non-empty"), ("goal_gains", [1.0, 0.0], "> 0"), ("goal_gains", ["x"], "list of numbers"),
+    ("velocity_steps", [], "non-empty"), ("velocity_steps", [1, 8], "between 1 and 7"),
+    ("velocity_steps", [1, 1.5], "integers"), ("velocity_steps", ["x"], "integers")])
+def test_bad_forecast_time_choices_exit_2_with_one_line(key, value, says, tmp_path, capsys):
     cfg = tmp_path / "bad.json"
-    cfg.write_text(json.dumps({"velocity_steps": steps}))
+    cfg.write_text(json.dumps({key: value}))
     with pytest.raises(SystemExit) as exc:
         svi.main(["--config", str(cfg), "--out", str(tmp_path / "run"), "--no-progress"])
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "velocity_steps" in err[0] and says in err[0], err
-    assert not (tmp_path / "run").exists()
-
-
-@pytest.mark.parametrize("gains, says", [([], "non-empty"), ([1.0, 0.0], "> 0"), (["x"], "list of numbers")])
-def test_bad_goal_gains_exit_2_with_one_line(gains, says, tmp_path, capsys):
-    cfg = tmp_path / "bad.json"
-    cfg.write_text(json.dumps({"goal_gains": gains}))
-    with pytest.raises(SystemExit) as exc:
-        svi.main(["--config", str(cfg), "--out", str(tmp_path / "run"), "--no-progress"])
-    assert exc.value.code == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "goal_gains" in err[0] and says in err[0], err
+    assert len(err) == 1 and key in err[0] and says in err[0], err
     assert not (tmp_path / "run").exists()
