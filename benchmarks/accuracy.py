@@ -45,7 +45,6 @@ import argparse
 import json
 import math
 import os
-import platform
 import subprocess
 import sys
 import time
@@ -53,11 +52,11 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from benchmarks.provenance import repo_relative
 from bnsp_pyro.data.paths import REPO_ROOT
 from bnsp_pyro.errors import DataError, cli_errors
+from bnsp_pyro.runtime import machine
 
 SPECS = {"eth": "eth_ucy:eth", "hotel": "eth_ucy:hotel", "univ": "eth_ucy:univ", "zara1": "eth_ucy:zara1",
          "zara2": "eth_ucy:zara2", "sdd": "sdd"}
@@ -322,9 +321,20 @@ def score_file(path: Path) -> dict:
     from inference.evaluate import evaluate_predictions
 
     r = evaluate_predictions(load_predictions(path))
-    keys = ("agents", "ade", "fde", "ade_mean", "fde_mean", "collision", "collision_gt", "cov50", "cov80", "cov95", "nll_kde")
+    keys = ("agents", "ade", "fde", "ade_mean", "fde_mean", "collision", "collision_gt", "cov50", "cov80", "cov95", "nll_kde",
+            "ade_se", "fde_se")
     return {**{k: r["all"][k] for k in keys},
             "K": r["K"], "units": r["units"], "labels": r["labels"], "file": repo_relative(path)}
+
+
+def paired_goal_line(run: Path) -> dict:
+    """BNSP minus the goal-line baseline (same goals, same rows), best-of-20 ADE/FDE with window-bootstrap
+    standard errors (:func:`inference.evaluate.paired_difference`)."""
+    from bnsp_pyro.predictions import load_predictions
+    from inference.evaluate import paired_difference
+
+    return paired_difference(load_predictions(run / "predictions.npz"),
+                             load_predictions(run / "baselines" / "goal-line" / "predictions.npz"))
 
 
 def _goal_members(run: Path) -> int:
@@ -364,10 +374,12 @@ def collect(args, runs: Path, walls: dict) -> dict:
                "paper_collision": PAPER_COLLISION.get(scene), "train_wall_s": walls.get(scene, metrics.get("wall_time_s")),
                "test_residual": metrics.get("test_residual"), "k_env_posterior": metrics.get("k_env_posterior"),
                "goal_members": _goal_members(run), "goal_gain": (metrics.get("goal_gain") or {}).get("selected"),
-               "velocity_steps": _velocity_steps(metrics), "run": repo_relative(run)}
+               "velocity_steps": _velocity_steps(metrics), "run": repo_relative(run),
+               "trained_on": metrics.get("machine")}
         if scene in args.oracle_rows:
             row["oracle_settings (ORACLE)"] = {n: score_file(predict_oracle(runs, scene, n)) for n in ORACLE_SETTINGS}
         row["goal_line"] = row["baselines"]["goal-line"]
+        row["bnsp_minus_goal_line"] = paired_goal_line(run)
         row["goal_line_independent_draws"] = test.get("goal sampler + straight line")
         rows[scene] = row
         print(f"[{scene}] BNSP {bnsp['ade']:.3f}/{bnsp['fde']:.3f} {bnsp['units']}; goal line "
@@ -383,6 +395,11 @@ def collect(args, runs: Path, walls: dict) -> dict:
     if len(done) == len(ETH_UCY):
         avg = {k: float(np.mean([_get(rows[s], k) for s in done])) for k in
                ("bnsp.ade", "bnsp.fde", "goal_line.ade", "goal_line.fde", "cv.ade", "cv.fde", "cvs.ade", "cvs.fde")}
+        # independent test sets: the standard error of a mean of five is sqrt(sum se^2) / 5
+        avg.update({k: float(np.sqrt(np.sum([_get(rows[s], k) ** 2 for s in done])) / len(done))
+                    for k in ("bnsp.ade_se", "bnsp.fde_se", "bnsp_minus_goal_line.ade_se", "bnsp_minus_goal_line.fde_se")})
+        avg.update({k: float(np.mean([_get(rows[s], k) for s in done]))
+                    for k in ("bnsp_minus_goal_line.ade", "bnsp_minus_goal_line.fde")})
     return {"rows": rows, "eth_ucy_average": avg}
 
 
@@ -400,6 +417,31 @@ def _pair(d, digits=3) -> str:
         return "n/a"
     a, f = (d["ade"], d["fde"]) if isinstance(d, dict) else d
     return f"{a:.{digits}f}/{f:.{digits}f}"
+
+
+def _trained_on_line(rows: dict, here: str) -> list[str]:
+    """Where the runs were trained (their ``metrics.json``), when that is known and not only this machine."""
+    where = {}
+    for s, r in rows.items():
+        if r.get("trained_on"):
+            where.setdefault(r["trained_on"], []).append(s)
+    if not where or set(where) == {here}:
+        return []
+    return ["- runs trained on: " + "; ".join(f"{m} ({', '.join(ss)})" for m, ss in where.items())]
+
+
+def _se_pair(d, digits=3) -> str:
+    """``ade_se/fde_se`` of a scored row; n/a for results scored before standard errors existed."""
+    if not d or d.get("ade_se") is None or d.get("fde_se") is None:
+        return "n/a"
+    return f"{d['ade_se']:.{digits}f}/{d['fde_se']:.{digits}f}"
+
+
+def _diff(d, digits=3) -> str:
+    """``+0.008 (0.001)``: a paired ADE difference and its standard error; n/a where not scored."""
+    if not d:
+        return "n/a"
+    return f"{d['ade']:+.{digits}f} ({d['ade_se']:.{digits}f})"
 
 
 def _pct(x) -> str:
@@ -460,6 +502,7 @@ def markdown(res: dict) -> str:
     rows, avg = res["rows"], res["eth_ucy_average"]
     lines = ["# Accuracy benchmark (best-of-20 ADE/FDE)", "",
              f"- commit `{res['commit']}`, budget `{res['budget']}`, command `{res['command']}`",
+             *_trained_on_line(rows, res["machine"]),
              f"- machine: {res['machine']}; this invocation {res['wall_time_s'] / 60:.1f} min; training + test of the "
              f"experiments {sum((r.get('train_wall_s') or 0) for r in rows.values()) / 60:.0f} min in all (last column; "
              "one torch thread each, experiments run concurrently (`--jobs`) and beside other work on the same cores, so they are not clean timings; "
@@ -483,26 +526,39 @@ def markdown(res: dict) -> str:
              "samples per step (calibrated = 0.95); NLL: KDE negative log-likelihood per position (nats, per unit^2).",
              "- paper: BNSP-SFM (NSP-SFM) from Tables 3 and 2; the authors score with ground-truth neighbour futures "
              "and select checkpoints on the test set, so the protocols differ.", "",
-             "| scene | units | BNSP (ours) | goal sampler + straight line | CV | CV sampled | paper BNSP-SFM | paper NSP-SFM "
-             "| collision ours | collision GT | collision paper | cov95 | NLL (KDE) | train+test min |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "- s.e.: the window-bootstrap standard error of BNSP's best-of-20 ADE/FDE (whole test windows resampled, 2000 "
+             "seeded replicates; `inference.evaluate`): how far a test set of as many windows drawn afresh would move it. "
+             "BNSP - line: BNSP's best-of-20 ADE minus the straight lines' to the same goals, on the same agents, and the "
+             "standard error of that paired difference (negative = the physics wins). The average's standard errors "
+             "combine the five as independent (sqrt(sum se^2) / 5). Neither includes the variation from training: "
+             "retrained on another CPU, the same seeds give other weights (README, Reproducibility).", "",
+             "| scene | units | BNSP (ours) | s.e. | goal sampler + straight line | BNSP - line ADE (s.e.) | CV | CV sampled "
+             "| paper BNSP-SFM | paper NSP-SFM | collision ours | collision GT | collision paper | cov95 | NLL (KDE) "
+             "| train+test min |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for s in [*ETH_UCY, "sdd"]:
         if s not in rows:
             continue
         r = rows[s]
         dig = 2 if r["units"] == "px" else 3
-        lines.append(f"| {s} | {r['units']} | **{_pair(r['bnsp'], dig)}** | {_pair(r['goal_line'], dig)} | "
+        lines.append(f"| {s} | {r['units']} | **{_pair(r['bnsp'], dig)}** | {_se_pair(r['bnsp'], dig)} | "
+                     f"{_pair(r['goal_line'], dig)} | {_diff(r.get('bnsp_minus_goal_line'), dig)} | "
                      f"{_pair(r['baselines']['cv'], dig)} | {_pair(r['baselines']['cv-sampled'], dig)} | "
                      f"{_pair(r['paper'], 2)} | {_pair(r['paper_nsp_sfm'], 2)} | {_pct(r['bnsp']['collision'])} | "
                      f"{_pct(r['bnsp']['collision_gt'])} | {_pct(r['paper_collision'])} | {r['bnsp']['cov95']:.3f} | "
                      f"{r['bnsp']['nll_kde']:.2f} | {(r['train_wall_s'] or float('nan')) / 60:.1f} |")
     if avg:
-        lines.append(f"| **ETH/UCY avg** | m | **{avg['bnsp.ade']:.3f}/{avg['bnsp.fde']:.3f}** | "
-                     f"{avg['goal_line.ade']:.3f}/{avg['goal_line.fde']:.3f} | {avg['cv.ade']:.3f}/{avg['cv.fde']:.3f} | "
+        se = {"ade_se": avg.get("bnsp.ade_se"), "fde_se": avg.get("bnsp.fde_se")}
+        diff = ({"ade": avg["bnsp_minus_goal_line.ade"], "ade_se": avg["bnsp_minus_goal_line.ade_se"]}
+                if "bnsp_minus_goal_line.ade" in avg else None)
+        lines.append(f"| **ETH/UCY avg** | m | **{avg['bnsp.ade']:.3f}/{avg['bnsp.fde']:.3f}** | {_se_pair(se, 3)} | "
+                     f"{avg['goal_line.ade']:.3f}/{avg['goal_line.fde']:.3f} | {_diff(diff, 3)} | "
+                     f"{avg['cv.ade']:.3f}/{avg['cv.fde']:.3f} | "
                      f"{avg['cvs.ade']:.3f}/{avg['cvs.fde']:.3f} | 0.16/0.24 | 0.17/0.24 | | | | | | |")
     else:
         missing = [s for s in ETH_UCY if s not in rows]
-        lines.append(f"| ETH/UCY avg | m | not computed: {', '.join(missing)} not run | | | | 0.16/0.24 | 0.17/0.24 | | | | | | |")
+        lines.append(f"| ETH/UCY avg | m | not computed: {', '.join(missing)} not run | | | | | | 0.16/0.24 | 0.17/0.24 "
+                     "| | | | | | |")
     if "sdd_nsp" in rows:
         r = rows["sdd_nsp"]
         gain, vn = rows.get("sdd", {}).get("goal_gain"), rows.get("sdd", {}).get("velocity_steps") or 1
@@ -552,7 +608,7 @@ def main(argv=None) -> dict:
                             cwd=str(REPO_ROOT)).stdout.strip()
     res.update(commit=commit, budget=args.budget, reforecast=bool(args.reforecast), retrain_goals=args.retrain_goals, budget_overrides=BUDGETS[args.budget],
                command="python -m benchmarks.accuracy " + " ".join(argv if argv is not None else sys.argv[1:]),
-               machine=f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}, torch {torch.__version__}",
+               machine=machine(),
                wall_time_s=time.time() - t0)
     (out / "accuracy.json").write_text(json.dumps(res, indent=2, default=float))
     (out / "accuracy.md").write_text(markdown(res))

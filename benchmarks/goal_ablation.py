@@ -41,8 +41,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -51,6 +49,7 @@ import numpy as np
 import torch
 
 from bnsp_pyro.errors import DataError, cli_errors
+from bnsp_pyro.runtime import machine
 
 VARIANTS = {"history": {"social_neighbours": 0}, "neighbours": {}, "neighbours4": {"social_neighbours": 4},
             "neighbours16": {"social_neighbours": 16},
@@ -296,8 +295,7 @@ def main(argv=None) -> list[dict]:
         r.pop("_state")
     meta = {"commit": git_commit(), "steps": steps, "seeds": seeds, "draws": args.draws, "wall_time_s": time.time() - t0,
             "command": "python -m benchmarks.goal_ablation " + " ".join(argv if argv is not None else sys.argv[1:]),
-            "machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}, "
-                       f"torch {torch.__version__}, {args.jobs} job(s) of 1 thread"}
+            "machine": f"{machine()}, {args.jobs} job(s) of 1 thread"}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "goal_ablation.json").write_text(json.dumps({"meta": meta, "rows": rows, "ensembles": ensembles}, indent=1))

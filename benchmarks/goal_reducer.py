@@ -33,6 +33,7 @@ from bnsp_pyro.data import load_split
 from bnsp_pyro.errors import DataError, cli_errors
 from benchmarks.goal_line_gap import _collisions, _per_agent
 from bnsp_pyro.obstacles import grid_for_scenes
+from bnsp_pyro.runtime import machine
 
 REDUCERS = ("kmeans", "kmedians")
 
@@ -132,9 +133,7 @@ def run_scenes(name: str, scene_result, runs: Path, scenes: list[str], args, arg
     """The shared body of the trained-run benchmarks (``goal_reducer``, ``goal_candidates``): check that every
     run exists, call ``scene_result(runs / scene, *extra)`` per scene (``--jobs`` processes of ``--threads``
     threads each), then write ``OUT/<name>.json`` (meta + scenes) and ``OUT/<name>.md`` (``markdown``)."""
-    import os
-    import platform
-
+        
     from benchmarks.provenance import git_commit, repo_relative
 
     torch.set_num_threads(args.threads)
@@ -152,8 +151,7 @@ def run_scenes(name: str, scene_result, runs: Path, scenes: list[str], args, arg
         results = {s: scene_result(runs / s, *extra) for s in scenes}
     meta = {"commit": git_commit(), "runs": repo_relative(runs), "scenes": scenes, "wall_time_s": time.time() - t0,
             "command": f"python -m benchmarks.{name} " + " ".join(argv if argv is not None else sys.argv[1:]),
-            "machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}, "
-                       f"torch {torch.__version__}, {args.threads} thread(s)"}
+            "machine": f"{machine()}, {args.threads} thread(s)"}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / f"{name}.json").write_text(json.dumps({"meta": meta, "scenes": results}, indent=1))

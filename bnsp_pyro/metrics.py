@@ -13,16 +13,59 @@ Glossary: ``N`` scored agents, ``K`` samples per agent, ``F`` future steps (12),
 * Collision rate (paper Sec. 4.3): agents are discs of radius ``r`` (0.2 m ETH/UCY, 7.5 px SDD); a pair
   collides when their centre distance falls below ``2 r`` at any step; per window
   ``rate = collisions / (N (N - 1) / 2)`` with ``N`` the valid agents of the window.
+* Standard error of a mean over agents (:func:`cluster_bootstrap_se`): the agents of one window share
+  their scene, their neighbours and their samples, so they are not independent draws. The bootstrap
+  resamples whole windows with replacement and recomputes the agent-weighted mean; its standard deviation
+  over the replicates is the standard error of the test-set estimate (how far a test set of as many
+  windows drawn afresh would move the number; not the variation from training, which a retraining shows).
 """
 from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 COLLISION_RADIUS_M = 0.2    # paper Sec. 4.3, ETH/UCY (metres)
 COLLISION_RADIUS_PX = 7.5   # paper Sec. 4.3, SDD (pixels)
 _CHUNK_ELEMS = 1 << 24      # max float elements of one [.., pairs, F, 2] block (64 MiB float32)
+
+
+def cluster_bootstrap_se(values, cluster, reps: int = 2000, seed: int = 0) -> np.ndarray:
+    """Window-bootstrap standard error of the mean of each column of ``values`` over its rows.
+
+    Args:
+        values: float [N] or [N, M] per-agent numbers (e.g. best-of-K ADE, or a paired difference of two
+            forecasts' ADE; the standard error of a difference accounts for their correlation).
+        cluster: int [N] window of each row (rows of one window are resampled together); ``None`` treats
+            every row as its own window.
+        reps: bootstrap replicates (seeded: the same inputs give the same number).
+
+    Returns:
+        float64 [M] (or a 0-d array for 1-d ``values``): the standard deviation over ``reps`` replicates of
+        ``sum_w c_w S_w / sum_w c_w n_w``, where ``c ~ Multinomial(G, 1/G)`` counts how often each of the G
+        windows is drawn, ``S_w`` its rows' column sums and ``n_w`` its rows. NaN with fewer than two windows.
+    """
+    v = np.asarray(values, dtype=np.float64)
+    flat = v.reshape(v.shape[0], -1)  # [N, M]
+    if cluster is None:
+        cluster = np.arange(flat.shape[0])
+    _, group = np.unique(np.asarray(cluster), return_inverse=True)
+    group = group.reshape(-1)
+    G = int(group.max(initial=-1)) + 1
+    if G < 2:
+        return np.full(v.shape[1:], np.nan)
+    S = np.zeros((G, flat.shape[1]))
+    np.add.at(S, group, flat)
+    n = np.bincount(group, minlength=G).astype(np.float64)  # [G]
+    rng = np.random.default_rng(seed)
+    means = []
+    step = max(1, (1 << 22) // G)  # replicates per block: at most ~4M counts in memory
+    for s in range(0, reps, step):
+        c = rng.multinomial(G, np.full(G, 1.0 / G), size=min(step, reps - s)).astype(np.float64)  # [r, G]
+        means.append((c @ S) / (c @ n)[:, None])  # [r, M]
+    se = np.concatenate(means).std(0, ddof=1)
+    return se.reshape(v.shape[1:])
 
 
 def default_collision_radius(unit: str) -> float:

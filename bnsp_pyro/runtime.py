@@ -34,3 +34,31 @@ def tune_allocator(trim_mib: int = 1024, mmap_mib: int = 32, top_pad_mib: int = 
             ok = False
     _done["ok"] = ok
     return ok
+
+
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``, else :func:`platform.processor`), or ``unknown``.
+
+    Recorded beside trained runs and benchmark tables: the same seeds give other weights on another CPU
+    (its floating-point kernels differ, and SVI amplifies the differences), so a number is reproducible
+    bit for bit only on the same kind of CPU."""
+    import platform
+
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.lower().startswith("model name"):
+                    return line.split(":", 1)[1].strip() or "unknown"
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def machine() -> str:
+    """``x86_64 (AMD EPYC), 2 cores, Python 3.11.7, torch 2.13.0+cpu``: where a run or a benchmark ran."""
+    import platform
+
+    import torch
+
+    return (f"{platform.machine()} ({cpu_model()}), {os.cpu_count()} cores, Python {platform.python_version()}, "
+            f"torch {torch.__version__}")

@@ -22,6 +22,13 @@ the K samples, Hotelling predictive region; :func:`inference.diagnostics.central
 step (Trajectron++'s sample-based NLL, nats, density per unit^2 of the file's units). A calibrated
 forecaster has ``covXX`` = XX%; lower NLL is better.
 
+Uncertainty of the estimate: ``ade_se``/``fde_se`` are window-bootstrap standard errors of the best-of-K
+ADE/FDE (whole windows resampled with replacement, 2000 seeded replicates; every row is its own window in
+a file without frame ids; :func:`bnsp_pyro.metrics.cluster_bootstrap_se`). The mean over files gets
+``sqrt(sum se^2) / n`` (independent test sets). :func:`paired_difference` gives the standard error of the
+difference between two forecasts of the same rows (e.g. BNSP against the straight lines to the same goals),
+which is much smaller than either's, since both see the same hard and easy windows.
+
 Results that use the future (oracle goals, per-step oracle selection) are flagged ``ORACLE``.
 """
 from __future__ import annotations
@@ -36,10 +43,12 @@ import numpy as np
 import torch
 
 from bnsp_pyro.errors import DataError, cli_errors
-from bnsp_pyro.metrics import ade_fde, collision_rate, default_collision_radius
+from bnsp_pyro.metrics import ade_fde, cluster_bootstrap_se, collision_rate, default_collision_radius
 from bnsp_pyro.predictions import Predictions, load_predictions
 
 METRICS = ("ade", "fde", "ade_mean", "fde_mean", "collision", "collision_gt", "cov50", "cov80", "cov95", "nll_kde")
+SE_METRICS = ("ade_se", "fde_se")  # window-bootstrap standard errors of ade and fde
+BOOTSTRAP_REPS = 2000
 COVERAGE_LEVELS = (0.5, 0.8, 0.95)
 PROGRESS_ROWS = 50_000  # print a progress line before evaluating a file this large (rows)
 
@@ -120,7 +129,8 @@ def evaluate_predictions(p: Predictions) -> dict:
         ``labels``, ``scenes`` (list of rows) and ``all`` (the pooled row). A row holds ``scene``,
         ``agents``, ``K``, ``windows`` (with >= 2 agents), ``ade``, ``fde``, ``ade_mean``, ``fde_mean``,
         ``collision``, ``collision_gt`` (fractions; NaN where not available), ``cov50``, ``cov80``,
-        ``cov95`` (coverage fractions) and ``nll_kde`` (nats), NaN for K < 3.
+        ``cov95`` (coverage fractions) and ``nll_kde`` (nats), NaN for K < 3, and ``ade_se``, ``fde_se``
+        (window-bootstrap standard errors; NaN with fewer than two windows).
     """
     units = str(p.meta.get("units", "m"))
     radius = float(p.meta.get("collision_radius", default_collision_radius(units)))
@@ -132,11 +142,15 @@ def evaluate_predictions(p: Predictions) -> dict:
     else:
         col = col_gt = np.zeros(0)
         gscene = np.zeros(0, dtype=str)
+    cluster = window_ids(p)
 
     def row(name: str, agents: np.ndarray, wins: np.ndarray) -> dict:
         r = {"scene": name, "agents": int(agents.sum()), "K": p.num_samples,
              "windows": int((~np.isnan(col[wins])).sum()) if has_frames else 0}
         r.update({k: float(v[agents].mean()) if agents.any() else math.nan for k, v in per.items()})
+        se = (cluster_bootstrap_se(np.stack([per["ade"][agents], per["fde"][agents]], 1), cluster[agents],
+                                   BOOTSTRAP_REPS) if agents.any() else np.full(2, math.nan))
+        r.update(ade_se=float(se[0]), fde_se=float(se[1]))
         r["collision"] = _nanmean(col[wins]) if has_frames else math.nan
         r["collision_gt"] = _nanmean(col_gt[wins]) if has_frames else math.nan
         return r
@@ -163,13 +177,53 @@ def evaluate_predictions(p: Predictions) -> dict:
             "scenes": scenes, "all": pooled}
 
 
+def window_ids(p: Predictions) -> np.ndarray:
+    """int64 [N] the window of each row (rows sharing ``(scene, frame)``), or the row itself without frame ids."""
+    if len(p) > 0 and bool((p.frame >= 0).all()):
+        return group_windows(p.scene, p.frame, p.agent_id, p.path)[0]
+    return np.arange(len(p))
+
+
+def paired_difference(a: Predictions, b: Predictions) -> dict:
+    """Best-of-K ADE/FDE of ``a`` minus ``b`` on the same rows, with window-bootstrap standard errors.
+
+    The rows are matched on ``(scene, frame, agent_id)``; both files must hold the same rows (any order).
+
+    Returns:
+        ``{"ade", "fde", "ade_se", "fde_se", "agents"}`` (a minus b: negative = ``a`` better).
+
+    Raises:
+        DataError: the files do not hold the same rows.
+    """
+    if len(a) != len(b):
+        raise DataError(f"{a.path} ({len(a)} rows) and {b.path} ({len(b)} rows): not the same rows, cannot pair them")
+    codes = np.unique(np.concatenate([a.scene, b.scene]))
+    ia, ib = (np.lexsort((p.agent_id, p.frame, np.searchsorted(codes, p.scene))) for p in (a, b))
+    ka, kb = (np.stack([np.searchsorted(codes, p.scene)[i], p.frame[i], p.agent_id[i]], 1) for p, i in ((a, ia), (b, ib)))
+    if not np.array_equal(ka, kb) or (len(ka) > 1 and not (np.diff(ka, axis=0) != 0).any(1).all()):
+        raise DataError(f"{a.path} and {b.path}: not the same rows (scene, frame, agent_id), cannot pair them")
+    ma = ade_fde(torch.from_numpy(a.pred[ia]), torch.from_numpy(a.gt[ia]))
+    mb = ade_fde(torch.from_numpy(b.pred[ib]), torch.from_numpy(b.gt[ib]))
+    if not np.allclose(a.gt[ia], b.gt[ib], atol=1e-4):
+        raise DataError(f"{a.path} and {b.path}: the same rows hold different ground truth, cannot pair them")
+    d = np.stack([(ma["ade_per_agent"] - mb["ade_per_agent"]).numpy(),
+                  (ma["fde_per_agent"] - mb["fde_per_agent"]).numpy()], 1)  # [N, 2]
+    se = cluster_bootstrap_se(d, window_ids(a)[ia], BOOTSTRAP_REPS)
+    return {"ade": float(d[:, 0].mean()), "fde": float(d[:, 1].mean()), "ade_se": float(se[0]),
+            "fde_se": float(se[1]), "agents": int(d.shape[0])}
+
+
 def average_over_files(results: list[dict]) -> dict:
-    """Unweighted mean of each file's pooled row (the five-scene average)."""
+    """Unweighted mean of each file's pooled row (the five-scene average); ``ade_se``/``fde_se`` combine the
+    files' standard errors as independent: ``sqrt(sum se^2) / n``."""
     avg = {"scene": "mean", "files": len(results), "agents": sum(r["all"]["agents"] for r in results),
            "K": sorted({r["K"] for r in results})}
     for k in METRICS:
         vals = np.array([r["all"][k] for r in results], dtype=np.float64)
         avg[k] = math.nan if np.isnan(vals).any() else float(vals.mean())
+    for k in SE_METRICS:
+        vals = np.array([r["all"].get(k, math.nan) for r in results], dtype=np.float64)
+        avg[k] = float(np.sqrt((vals ** 2).sum()) / len(vals)) if len(vals) else math.nan
     avg["units"] = sorted({r["units"] for r in results})
     avg["oracle"] = any(r["oracle"] for r in results)
     return avg
@@ -183,14 +237,15 @@ def _fmt(v, pct=False) -> str:
 
 def format_table(rows: list[dict], first: str = "scene") -> str:
     head = (f"{first:<16} {'agents':>7} {'K':>4} {'ADE':>7} {'FDE':>7} {'ADEmean':>8} {'FDEmean':>8} "
-            f"{'col%':>6} {'col%gt':>7} {'cov50':>6} {'cov80':>6} {'cov95':>6} {'NLLkde':>7}")
+            f"{'col%':>6} {'col%gt':>7} {'cov50':>6} {'cov80':>6} {'cov95':>6} {'NLLkde':>7} {'ADEse':>6} {'FDEse':>6}")
     lines = [head, "-" * len(head)]
     for r in rows:
         k = r["K"] if not isinstance(r["K"], list) else "/".join(map(str, r["K"]))
         lines.append(f"{str(r['scene'])[:16]:<16} {r['agents']:>7} {k:>4} {_fmt(r['ade']):>7} {_fmt(r['fde']):>7} "
                      f"{_fmt(r['ade_mean']):>8} {_fmt(r['fde_mean']):>8} {_fmt(r['collision'], True):>6} "
                      f"{_fmt(r['collision_gt'], True):>7} {_fmt(r['cov50']):>6} {_fmt(r['cov80']):>6} "
-                     f"{_fmt(r['cov95']):>6} {_fmt(r['nll_kde']):>7}")
+                     f"{_fmt(r['cov95']):>6} {_fmt(r['nll_kde']):>7} {_fmt(r.get('ade_se', math.nan)):>6} "
+                     f"{_fmt(r.get('fde_se', math.nan)):>6}")
     return "\n".join(lines)
 
 

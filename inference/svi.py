@@ -34,6 +34,7 @@ from bnsp_pyro.data.paths import REPO_ROOT
 from bnsp_pyro.errors import DataError, cli_errors
 from bnsp_pyro.obstacles import grid_for_scenes
 from bnsp_pyro.predictions import from_windows, save_predictions
+from bnsp_pyro.runtime import machine
 from inference import distributed
 from inference.config import TrainConfig, from_dict, load_config, to_dict
 from inference.fit import Checkpoint, PhaseSpec, fit
@@ -426,6 +427,7 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
         "k_env_posterior": {"mean": float(model.mu_env.detach()), "sd": float(model.sigma_env.detach())},
         "sigma_obs_px": model.log_sigma_obs.exp().tolist(),
         "wall_time_s": time.time() - t_start,
+        "machine": machine(),  # this invocation's (a resumed run's earlier phases may have run elsewhere)
     }
     (out / "metrics.json").write_text(json.dumps(result, indent=2))
     log("")

@@ -55,6 +55,20 @@ def test_markdown_states_protocol_average_and_oracles():
                                          "velocity_steps": 4 if s == "hotel" else 1} for s, r in rows.items()}})
     assert "`TrainConfig.goal_gains` x `TrainConfig.velocity_steps`" in both
     assert "eth c = 1.5, n = 1, hotel c = 1, n = 4, univ c = 1, n = 1" in both
+    # standard errors and the paired difference to the goal lines; n/a for rows scored before they existed
+    assert "| **0.200/0.350** | n/a | 0.220/0.350 | n/a |" in md
+    se_rows = {s: {**r, "bnsp": {**r["bnsp"], "ade_se": 0.012, "fde_se": 0.03},
+                   "bnsp_minus_goal_line": {"ade": -0.02, "ade_se": 0.004}, "trained_on": "cpu B" if s == "eth" else "cpu A"}
+               for s, r in rows.items()}
+    se_avg = {"bnsp.ade": 0.22, "bnsp.fde": 0.35, "goal_line.ade": 0.24, "goal_line.fde": 0.35, "cv.ade": 0.5,
+              "cv.fde": 1.1, "cvs.ade": 0.4, "cvs.fde": 0.8, "bnsp.ade_se": 0.006, "bnsp.fde_se": 0.01,
+              "bnsp_minus_goal_line.ade": -0.02, "bnsp_minus_goal_line.ade_se": 0.002}
+    md_se = markdown({**res, "rows": se_rows, "eth_ucy_average": se_avg, "machine": "cpu A"})
+    assert "| **0.200/0.350** | 0.012/0.030 | 0.220/0.350 | -0.020 (0.004) |" in md_se
+    assert "| **0.220/0.350** | 0.006/0.010 | 0.240/0.350 | -0.020 (0.002) |" in md_se
+    assert "runs trained on: cpu B (eth); cpu A (hotel, univ, zara1, zara2)" in md_se
+    assert "runs trained on" not in markdown({**res, "rows": {s: {**r, "trained_on": "cpu A"} for s, r in se_rows.items()},
+                                              "eth_ucy_average": se_avg, "machine": "cpu A"})
 
 
 def test_speed_flop_model_counts_the_paper_networks_by_hand():

@@ -104,3 +104,30 @@ def test_collision_rate_chunked_equals_brute_force(monkeypatch):
     monkeypatch.setattr(metrics, "_CHUNK_ELEMS", 40)  # force many small chunks
     c = collision_rate(traj, valid, 0.4)
     assert torch.equal(c["collisions"], want)
+
+
+def test_cluster_bootstrap_se_is_the_standard_error_and_resamples_whole_windows():
+    """Known answers: for independent rows the bootstrap standard error of a mean is sd / sqrt(N); rows that
+    share a window move together, so copying every row twice into its window leaves the standard error of
+    the windows, not one sqrt(2) smaller; seeded; fewer than two windows give NaN."""
+    import numpy as np
+
+    g = np.random.default_rng(0)
+    x = g.normal(size=(400, 2)) * np.array([1.0, 3.0])
+    se = metrics.cluster_bootstrap_se(x, None, reps=4000)
+    expect = x.std(0, ddof=1) / np.sqrt(400)
+    np.testing.assert_allclose(se, expect, rtol=0.08)
+    twice = metrics.cluster_bootstrap_se(np.repeat(x, 2, 0), np.repeat(np.arange(400), 2), reps=4000)
+    np.testing.assert_allclose(twice, expect, rtol=0.08)
+    as_rows = metrics.cluster_bootstrap_se(np.repeat(x, 2, 0), None, reps=4000)  # wrongly independent rows
+    np.testing.assert_allclose(as_rows, expect / np.sqrt(2), rtol=0.08)
+    np.testing.assert_array_equal(metrics.cluster_bootstrap_se(x[:, 0], None, reps=500),
+                                  metrics.cluster_bootstrap_se(x[:, 0], None, reps=500))
+    assert metrics.cluster_bootstrap_se(x[:, 0], None).shape == ()
+    # windows of unequal size: the agent-weighted mean, whose replicates use each drawn window's rows
+    y = np.array([0.0, 0.0, 0.0, 10.0])
+    se_y = metrics.cluster_bootstrap_se(y, np.array([0, 0, 0, 1]), reps=4000)
+    # two windows (3 rows of 0, 1 row of 10): replicate means 0 (p 1/4), 2.5 (p 1/2) or 10 (p 1/4)
+    vals, p = np.array([0.0, 2.5, 10.0]), np.array([0.25, 0.5, 0.25])
+    assert abs(float(se_y) - np.sqrt((p * (vals - (p * vals).sum()) ** 2).sum())) < 0.25
+    assert np.isnan(metrics.cluster_bootstrap_se(y, np.zeros(4, dtype=int)))

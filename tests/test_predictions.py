@@ -185,3 +185,35 @@ def test_evaluate_reports_calibration_of_a_known_gaussian_predictive(tmp_path):
     one = dict(a, pred=a["pred"][:, :1])
     r = evaluate_predictions(load_predictions(save_predictions(tmp_path / "k1.npz", **one, meta=META)))
     assert np.isnan(r["all"]["cov95"]) and np.isnan(r["all"]["nll_kde"])
+
+
+def test_evaluate_standard_errors_and_the_paired_difference_of_two_forecasts(tmp_path):
+    """Each row carries window-bootstrap standard errors; a forecast paired with itself differs by exactly 0
+    (whatever the row order of the second file), one whose errors are all 1.5 times as large is worse by
+    half the best-of-K ADE, and files of other rows cannot be paired (one-line DataError)."""
+    from bnsp_pyro.errors import DataError
+    from inference.evaluate import average_over_files, evaluate_predictions, paired_difference
+
+    a = _arrays(n=40, k=4, seed=1)
+    a["frame"] = np.repeat(np.arange(10) * 10, 4)  # 10 windows of 4 agents
+    a["scene"] = ["biwi_eth"] * 40
+    pa = load_predictions(save_predictions(tmp_path / "a.npz", **a, meta=META))
+    r = evaluate_predictions(pa)
+    assert r["all"]["ade_se"] > 0 and r["all"]["fde_se"] > 0
+    avg = average_over_files([r, r])
+    assert abs(avg["ade_se"] - r["all"]["ade_se"] / np.sqrt(2)) < 1e-12
+    perm = np.random.default_rng(0).permutation(40)
+    b = {k: (np.asarray(v)[perm] if k != "scene" else [v[i] for i in perm]) for k, v in a.items()}
+    pb = load_predictions(save_predictions(tmp_path / "b.npz", **b, meta=META))
+    d = paired_difference(pa, pb)
+    assert d == {"ade": 0.0, "fde": 0.0, "ade_se": 0.0, "fde_se": 0.0, "agents": 40}
+    # every sample of every agent 1.5 times as far from the truth
+    worse = dict(a, pred=a["gt"][:, None] + (a["pred"] - a["gt"][:, None]) * 1.5)
+    pw = load_predictions(save_predictions(tmp_path / "w.npz", **worse, meta=META))
+    d = paired_difference(pw, pa)
+    assert d["ade"] > 0 and d["fde"] > 0 and d["ade_se"] > 0
+    assert abs(d["ade"] - 0.5 * r["all"]["ade"]) < 1e-6  # the best-of-K ADE scales with the errors
+    other = dict(a, agent_id=a["agent_id"] + 1000)
+    po = load_predictions(save_predictions(tmp_path / "o.npz", **other, meta=META))
+    with pytest.raises(DataError, match="not the same rows"):
+        paired_difference(pa, po)

@@ -69,6 +69,9 @@ def test_cli_trains_both_phases_and_writes_the_run(cli_run, crowd):
     assert metrics["goals"] == "model" and metrics["phase1"]["step"] == 2 and metrics["phase2"]["step"] == 2
     for key in ("phase1", "phase1+2"):
         assert np.isfinite(metrics["test"][key]["ade"])
+    from bnsp_pyro.runtime import cpu_model
+
+    assert f"({cpu_model()})" in metrics["machine"] and "torch" in metrics["machine"]  # weights depend on the CPU
     pred = load_predictions(out / "predictions.npz")
     assert pred.meta["goals"] == "model" and pred.meta["K"] == TINY["test_samples"]
     assert pred.pred.shape[1] == TINY["test_samples"]
