@@ -133,7 +133,6 @@ def run_scenes(name: str, scene_result, runs: Path, scenes: list[str], args, arg
     """The shared body of the trained-run benchmarks (``goal_reducer``, ``goal_candidates``): check that every
     run exists, call ``scene_result(runs / scene, *extra)`` per scene (``--jobs`` processes of ``--threads``
     threads each), then write ``OUT/<name>.json`` (meta + scenes) and ``OUT/<name>.md`` (``markdown``)."""
-        
     from benchmarks.provenance import git_commit, repo_relative
 
     torch.set_num_threads(args.threads)
