@@ -190,24 +190,31 @@ def _goal_diff(before: dict, after: dict, every_field: bool = False) -> dict:
     return {f: [before.get(f), after.get(f)] for f in fields if before.get(f) != after.get(f)}
 
 
+TEST_TIME_TRAIN_FIELDS = ("velocity_rule",)  # TrainConfig fields no trained weight depends on
+
+
 def refresh_test_time_settings(cfg_path: Path, every_field: bool = False) -> None:
     """Give a trained run today's test-time goal settings: the ``GoalSamplerConfig`` fields that no trained
     weight depends on (``models.goal_sampler.TEST_TIME_FIELDS``: candidates, reducers and their iterations,
     the goal order) take the shipped defaults in the run's ``config.json``; ``inference.svi --resume`` then
     re-selects the latent scale and the reducer on the validation split with them. So does the seed ensemble's
     size (``ADDABLE_FIELDS``: ``members``), whose missing members ``--resume`` trains (seeds seed + m, from the
-    run's training split; the trained phase-0 member and phases 1-2 stay as they are). ``every_field``: every goal
+    run's training split; the trained phase-0 member and phases 1-2 stay as they are), and the rule that picks the
+    forecast's initial velocity (``TEST_TIME_TRAIN_FIELDS``: ``velocity_rule``). ``every_field``: every goal
     field takes today's value (``--retrain-goals``, whose phase 0 is trained again)."""
     from inference.config import TrainConfig, to_dict
 
     saved = json.loads(cfg_path.read_text())
-    today = json.loads(json.dumps(to_dict(TrainConfig())["goal"]))  # tuples as the saved JSON lists
+    today_all = json.loads(json.dumps(to_dict(TrainConfig())))  # tuples as the saved JSON lists
+    today = today_all["goal"]
     goal = dict(saved.get("goal") or {})
     changes = _goal_diff(goal, today, every_field)
-    if changes:
+    # the forecast's own rule for the initial velocity (TrainConfig.velocity_rule) is a test-time setting too
+    rule = {f: today_all[f] for f in TEST_TIME_TRAIN_FIELDS if saved.get(f) != today_all[f]}
+    if changes or rule:
         goal.update({f: after for f, (_, after) in changes.items()})
         tmp = cfg_path.with_name(f".{cfg_path.name}.{os.getpid()}.tmp")
-        tmp.write_text(json.dumps({**saved, "goal": goal}, indent=2))
+        tmp.write_text(json.dumps({**saved, **rule, "goal": goal}, indent=2))
         os.replace(tmp, cfg_path)
 
 
@@ -373,8 +380,7 @@ def collect(args, runs: Path, walls: dict) -> dict:
                "baselines": baselines(SPECS[scene], args.seed, run), "paper": PAPER.get(scene), "paper_nsp_sfm": PAPER_NSP.get(scene),
                "paper_collision": PAPER_COLLISION.get(scene), "train_wall_s": walls.get(scene, metrics.get("wall_time_s")),
                "test_residual": metrics.get("test_residual"), "k_env_posterior": metrics.get("k_env_posterior"),
-               "goal_members": _goal_members(run), "goal_gain": (metrics.get("goal_gain") or {}).get("selected"),
-               "velocity_steps": _velocity_steps(metrics), "run": repo_relative(run),
+               "goal_members": _goal_members(run), **_forecast_choice(metrics), "run": repo_relative(run),
                "trained_on": metrics.get("machine")}
         if scene in args.oracle_rows:
             row["oracle_settings (ORACLE)"] = {n: score_file(predict_oracle(runs, scene, n)) for n in ORACLE_SETTINGS}
@@ -385,8 +391,14 @@ def collect(args, runs: Path, walls: dict) -> dict:
         print(f"[{scene}] BNSP {bnsp['ade']:.3f}/{bnsp['fde']:.3f} {bnsp['units']}; goal line "
               f"{row['goal_line']['ade']:.3f}/{row['goal_line']['fde']:.3f}", flush=True)
         if scene == "sdd":
-            nsp = score_file(predict_nsp(runs))
+            nsp_file = predict_nsp(runs)
+            nsp = score_file(nsp_file)
+            from bnsp_pyro.predictions import load_predictions
+
+            nsp_meta = load_predictions(nsp_file).meta
             rows["sdd_nsp"] = {"scene": "sdd_nsp", "data": "sdd:nsp", "units": nsp["units"], "bnsp": nsp,
+                               "goal_gain": nsp_meta.get("goal_gain"), "velocity_steps": nsp_meta.get("velocity_steps"),
+                               "velocity_rule": nsp_meta.get("velocity_rule"),
                                "goals": "ynet (precomputed Y-net goals)", "neighbours": "none (the NSP files carry no ids)",
                                "paper": PAPER["sdd_nsp"], "paper_nsp_sfm": PAPER_NSP["sdd_nsp"], "run": repo_relative(run)}
             print(f"[sdd_nsp] BNSP with Y-net goals, no neighbours {nsp['ade']:.2f}/{nsp['fde']:.2f} px", flush=True)
@@ -471,20 +483,47 @@ def _retrained_lines(rows: dict) -> list[str]:
             "goal configuration (changes below), and their last column is that training with the forecasting pass"]
 
 
-def _velocity_steps(metrics: dict) -> int | None:
-    """The initial-velocity window n the run forecast with (1 for runs chosen before it existed; None without a
-    goal-gain record)."""
+def _forecast_choice(metrics: dict) -> dict:
+    """The goal gain c and initial-velocity window n the run's test forecast used, and how they were chosen:
+    ``velocity_rule`` "history" (n from the test histories' backtest, ``history_backtest`` its errors by n, c from
+    validation at that n; ``validation_choice`` = the pair validation alone chose) or "validation" (the pair chosen
+    on validation; n = 1 for runs chosen before the window existed). All None without a goal-gain record."""
     rec = metrics.get("goal_gain")
-    return None if not rec else int(rec.get("velocity_steps", 1))
+    if not rec:
+        return {"goal_gain": None, "velocity_steps": None, "velocity_rule": None}
+    val = {"goal_gain": rec.get("selected"), "velocity_steps": int(rec.get("velocity_steps", 1))}
+    test = rec.get("test")
+    if not test:
+        return {**val, "velocity_rule": "validation"}
+    return {"goal_gain": test["goal_gain"], "velocity_steps": int(test["velocity_steps"]),
+            "velocity_rule": test["rule"], "history_backtest": test.get("backtest"), "validation_choice": val}
 
 
 def _gain_line(rows: dict) -> list[str]:
-    """The forecast-time goal gain (and initial-velocity window) each run chose on validation (none for tables of
-    runs trained before it)."""
+    """The forecast-time goal gain (and initial-velocity window) of each run's test forecast, and how they were
+    chosen (none for tables of runs trained before the gain existed)."""
     chosen = [(s, r["goal_gain"], r.get("velocity_steps") or 1) for s, r in rows.items()
               if r.get("goal_gain") is not None]
     if not chosen:
         return []
+    by_history = {s: r for s, r in rows.items() if r.get("velocity_rule") == "history"}
+    if by_history:
+        def bt(r):
+            return ", ".join(f"{k}: {v:.4f}" for k, v in (r.get("history_backtest") or {}).items())
+
+        return ["- forecast-time initial velocity n (the rollout starts at the mean velocity of the last n observed "
+                "steps; phase 1 is trained with n = 1) and goal gain c (every `k_goal` draw times c; phase 1 learns "
+                "`q(k_goal)` with the true endpoints as goals), `TrainConfig.velocity_rule = \"history\"`: **n from "
+                "the test split's own observed histories** (the window among `TrainConfig.velocity_steps` that best "
+                "predicts each fully observed history's last two positions from one and two steps before, "
+                "`inference.forecast.history_backtest`, mean error in world units; no future read), then **c chosen "
+                "on validation at that n** (best-of-20 ADE on a seeded validation subset with model goals, validation "
+                "data only; c = 1, n = 1 = the model as trained): "
+                + "; ".join(f"{s} n = {n} (backtest by n: {bt(rows[s])}), c = {c:g}"
+                            + (f" (validation alone: c = {rows[s]['validation_choice']['goal_gain']:g}, n = "
+                               f"{rows[s]['validation_choice']['velocity_steps']})" if s in by_history else
+                               " (runs forecast before the rule: the pair chosen on validation)")
+                            for s, c, n in chosen)]
     if all(n == 1 for _, _, n in chosen):
         return ["- forecast-time goal gain c (every `k_goal` draw times c; phase 1 learns `q(k_goal)` with the true "
                 "endpoints as goals), chosen per experiment after phase 2 among `TrainConfig.goal_gains` by best-of-20 "
@@ -561,8 +600,11 @@ def markdown(res: dict) -> str:
                      "| | | | | | |")
     if "sdd_nsp" in rows:
         r = rows["sdd_nsp"]
-        gain, vn = rows.get("sdd", {}).get("goal_gain"), rows.get("sdd", {}).get("velocity_steps") or 1
+        src = r if r.get("goal_gain") is not None else rows.get("sdd", {})  # older rows: the SDD run's own choice
+        gain, vn = src.get("goal_gain"), src.get("velocity_steps") or 1
         chosen = "" if gain is None else f" (goal gain c = {gain:g}" + (f", initial velocity n = {vn}" if vn != 1 else "")
+        if r.get("velocity_rule") == "history":
+            chosen += ", n from the NSP test histories' backtest, c from validation at that n"
         lines += ["", "SDD (b): the same SDD model" + (chosen + " included)" if chosen else "")
                   + " on the NSP test set (2123 samples) with the **precomputed Y-net goals** "
                   "and **no neighbour data** (the NSP files carry no frame or track ids):", "",

@@ -56,6 +56,14 @@ class TrainConfig:
                                     # of the last n observed steps; trained with n = 1), chosen with the gain: the
                                     # (c, n) pair with the lowest best-of-K ADE on the same validation subset;
                                     # (1,) = as trained
+    velocity_rule: str = "history"  # how the forecast picks n (and c) for a split: "history" = the window whose
+                                    # extrapolation inside that split's own observed histories errs least
+                                    # (inference.forecast.history_backtest; no future read), then the gain with the
+                                    # lowest validation ADE at that n; "validation" = the (c, n) pair chosen on
+                                    # validation (runs saved before this field existed load as "validation")
+    phase1_velocity_steps: int = 1  # window n of the initial velocity phase 1 trains and validates with (the
+                                    # rollout's first velocity = mean of the last n observed steps); 1 = the paper's
+                                    # last step. The forecast-time n is then chosen among ``velocity_steps``
     gain_val_windows: int = 192     # seeded subset of the validation split for that choice (K = test_samples)
     test_extras: bool = True        # also forecast the test split with phase 1 only and with ORACLE goals (two
                                     # more passes; benchmarks/accuracy.py turns them off on large scenes)
@@ -104,6 +112,9 @@ def from_dict(d: dict, where: str = "config") -> TrainConfig:
         goal = d["goal"]
     if isinstance(goal, dict) and "scale_augment" not in goal and all(k in goal for k in _SAVED_GOAL_KEYS):
         d = {**d, "goal": {**goal, "scale_augment": 0.0}}  # saved before scale augmentation existed: trained without
+    if isinstance(d, dict) and "velocity_rule" not in d and isinstance(goal, dict) \
+            and all(k in goal for k in _SAVED_GOAL_KEYS):
+        d = {**d, "velocity_rule": "validation"}  # saved before the history rule existed: forecast as it was
     return _build(TrainConfig, d, where)
 
 

@@ -11,7 +11,7 @@ from typing import Callable
 import torch
 from tqdm.auto import tqdm
 
-from bnsp_pyro.data.batch import SceneWindows
+from bnsp_pyro.data.batch import H_OBS, SceneWindows
 from bnsp_pyro.metrics import ade_fde
 from bnsp_pyro.obstacles import ObstacleGrid
 from bnsp_pyro.predictions import from_windows, model_to_world
@@ -211,3 +211,85 @@ def goal_gain_scores(bnsp: BNSP, windows: SceneWindows, grid: ObstacleGrid, goal
         bnsp.goal_gain.copy_(before)
         bnsp.velocity_steps.copy_(before_n)
     return rows
+
+
+BACKTEST_HORIZONS = (1, 2)  # steps ahead each observed position is predicted from, inside the history
+BACKTEST_TIE = 1e-6  # relative and absolute (world units): closer backtest errors are a tie
+
+
+def history_backtest(windows: SceneWindows, choices: tuple[int, ...]) -> dict[int, float]:
+    """How well each initial-velocity window n extrapolates **inside the observed histories** (no future read).
+
+    Every agent observed at all H history frames predicts its own observed positions ``p^j``, j = H-2 and H-1,
+    from ``p^{j-h} + h v_n``, h in :data:`BACKTEST_HORIZONS`, ``v_n`` = the mean displacement of the n steps up
+    to ``p^{j-h}`` (the rollout's initial velocity, one and two steps before the last observed frame). Returns
+    ``{n: mean error}`` (world units, those of the metrics) pooled over those agents, windows and (j, h). On a split whose tracks
+    are annotated smoothly (UCY's interpolated splines) the one-step velocity extrapolates best; on jittery
+    annotations a longer window averages the noise out (README, "The initial velocity from the test histories").
+
+    Raises:
+        ValueError: a window too long for the backtest (n > H - 4), or no agent with a whole history.
+    """
+    H = H_OBS
+    longest = H - 1 - max(BACKTEST_HORIZONS) - 1  # p^{j-h-n} must exist for j = H-2: n <= H - 4
+    bad = [n for n in choices if not 1 <= int(n) <= longest]
+    if bad:
+        raise ValueError(f"history backtest: initial-velocity windows {bad} do not fit in {H} observed positions "
+                         f"(at most {longest})")
+    full = windows.mask[:, :, :H].all(-1)  # [W, A] observed at every history frame (what is known at prediction)
+    if not bool(full.any()):
+        raise ValueError("history backtest: no agent is observed at every history frame")
+    x = windows.world[:, :, :H][full].double()  # [N, H, 2] world units, those of every reported error
+    out = {}
+    for n in choices:
+        errs = []
+        for j in (H - 2, H - 1):
+            for h in BACKTEST_HORIZONS:
+                a = j - h
+                v = (x[:, a] - x[:, a - n]) / n
+                errs.append((x[:, j] - (x[:, a] + h * v)).norm(dim=-1).mean())
+        out[int(n)] = float(torch.stack(errs).mean())
+    return out
+
+
+def history_velocity_window(windows: SceneWindows, choices: tuple[int, ...]) -> tuple[int, dict[int, float]]:
+    """The window n of :func:`history_backtest` with the smallest error; the first of ``choices`` within
+    :data:`BACKTEST_TIE` of the smallest wins (exact tracks tie up to float32 rounding)."""
+    scores = history_backtest(windows, choices)
+    low = min(scores.values())
+    best = next(n for n in choices if scores[int(n)] <= low * (1 + BACKTEST_TIE) + BACKTEST_TIE)
+    return int(best), scores
+
+
+def gain_at_window(rows: list[dict], n: int) -> float:
+    """The goal gain c with the lowest validation best-of-K ADE among ``rows`` (``goal_gain_scores``) at window n
+    (the first such row wins ties)."""
+    at = [r for r in rows if int(r["velocity_steps"]) == int(n)]
+    if not at:
+        raise ValueError(f"no validation score at initial-velocity window n = {n}")
+    return float(min(at, key=lambda r: r["ade"])["gain"])
+
+
+VELOCITY_RULES = ("history", "validation")
+
+
+def apply_velocity_rule(bnsp: BNSP, windows: SceneWindows, rule: str, rows: list[dict],
+                        choices: tuple[int, ...]) -> dict | None:
+    """Set the forecast-time initial-velocity window n and goal gain c for forecasting ``windows``.
+
+    ``rule`` ``"validation"``: leave the model's buffers as they are (the (c, n) pair chosen together on validation
+    after phase 2) and return None. ``"history"``: n = :func:`history_velocity_window` on ``windows``' own observed
+    histories (their future is never read), c = :func:`gain_at_window` of the validation ``rows`` at that n (without
+    rows, a run with one configured choice, the buffers stay). Returns ``{"rule", "velocity_steps", "goal_gain",
+    "backtest"}`` for the record.
+    """
+    if rule not in VELOCITY_RULES:
+        raise ValueError(f"unknown velocity rule {rule!r} (choose from {', '.join(VELOCITY_RULES)})")
+    if rule == "validation":
+        return None
+    n, scores = history_velocity_window(windows, tuple(choices))
+    if rows:
+        bnsp.goal_gain.fill_(gain_at_window(rows, n))
+        bnsp.velocity_steps.fill_(n)
+    return {"rule": rule, "velocity_steps": int(bnsp.velocity_steps), "goal_gain": float(bnsp.goal_gain),
+            "backtest": {str(k): v for k, v in scores.items()}}

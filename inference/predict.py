@@ -32,6 +32,12 @@ from inference.posterior import build_posterior, save_posterior
 from models.bnsp import BNSP
 
 
+def validation_gain_rows(run: Path) -> list[dict]:
+    """The run's validation scores of every (c, n) pair (``phases["goal_gain"]["val"]``; [] when none were taken)."""
+    state = torch.load(Path(run) / "checkpoint.pt", map_location="cpu", weights_only=False)
+    return list((state.get("phases", {}).get("goal_gain") or {}).get("val") or [])
+
+
 def load_run(run: Path, device="cpu"):
     """(TrainConfig, BNSP with the run's trained parameters) from a run directory."""
     run = Path(run)
@@ -119,6 +125,17 @@ def main(argv=None) -> dict:
     t0 = time.time()
     windows = load_split(spec, args.split)
     grid = grid_for_scenes(windows.scenes, cfg.model.physics)
+    velocity = None
+    if args.goal_gain is None and args.velocity_steps is None:
+        # The run's rule (TrainConfig.velocity_rule): with "history", n from this split's own observed histories
+        # and c chosen on validation at that n, exactly as the run's own test forecast chose them.
+        from inference.forecast import apply_velocity_rule
+
+        velocity = apply_velocity_rule(model, windows, cfg.velocity_rule, validation_gain_rows(run),
+                                       cfg.velocity_steps)
+        if velocity is not None:
+            print(f"initial velocity over n = {velocity['velocity_steps']} step(s) (this split's history backtest), "
+                  f"goal gain c = {velocity['goal_gain']:g} (validation, at that n)")
     goals_from = None
     if args.goals == "model":
         from inference.goals import draw_run_goals  # the run's goal sampler (phase 0)
@@ -158,7 +175,9 @@ def main(argv=None) -> dict:
             "neighbours": args.neighbours, "selection": args.selection, "run_id": run.name, "data": spec,
             "split": args.split, "residual": not args.no_residual, "samples_drawn": args.num_samples,
             "collision_radius": float(windows.scenes[0].collision_radius), "seed": args.seed,
-            "goal_gain": float(model.goal_gain), "velocity_steps": int(model.velocity_steps)}
+            "goal_gain": float(model.goal_gain), "velocity_steps": int(model.velocity_steps),
+            "velocity_rule": "given" if velocity is None and (args.goal_gain is not None or args.velocity_steps is not None)
+            else cfg.velocity_rule}
     if args.goals == "model":
         meta["goal_candidates"] = int(args.num_candidates or cfg.goal.num_candidates)
         meta["goals_from"] = goals_from

@@ -38,11 +38,11 @@ from bnsp_pyro.runtime import machine
 from inference import distributed
 from inference.config import TrainConfig, from_dict, load_config, to_dict
 from inference.fit import Checkpoint, PhaseSpec, fit
-from inference.forecast import (draw_goals, forecast, goal_gain_scores, score, seeded_windows, straight_line_to_goal,
-                                straight_lines_to_goals)
+from inference.forecast import (BACKTEST_HORIZONS, VELOCITY_RULES, apply_velocity_rule, draw_goals, forecast,
+                                goal_gain_scores, score, seeded_windows, straight_line_to_goal, straight_lines_to_goals)
 from inference.goals import TEST_GOALS_FILE, goals_key, member_file, model_goals, sampler_fingerprint, save_test_goals
 from models.goal_sampler import GoalSampler, train_goal_sampler
-from models.bnsp import BNSP, rollout_batch
+from models.bnsp import BNSP, check_velocity_steps, rollout_batch
 from models.residual import (no_residual_nll, residual_errors, residual_guide, residual_model, residual_neg_elbo,
                              residual_rms, teacher_forced)
 
@@ -81,7 +81,17 @@ def resolve(args) -> TrainConfig:
         if getattr(cfg, k) < 1:
             raise DataError(f"config: {k} must be >= 1")
     check_goal_gains(cfg.goal_gains, "config: goal_gains")
-    check_velocity_choices(cfg.velocity_steps, "config: velocity_steps")
+    steps = check_velocity_choices(cfg.velocity_steps, "config: velocity_steps")
+    if cfg.velocity_rule not in VELOCITY_RULES:
+        raise DataError(f"config: velocity_rule must be one of {', '.join(VELOCITY_RULES)}, got {cfg.velocity_rule!r}")
+    if cfg.velocity_rule == "history" and max(steps) > H - 1 - max(BACKTEST_HORIZONS) - 1:
+        raise DataError(f"config: velocity_rule \"history\" backtests windows up to "
+                        f"{H - 1 - max(BACKTEST_HORIZONS) - 1} steps inside the {H} observed positions; velocity_steps "
+                        f"has {max(steps)} (shorten it, or use velocity_rule \"validation\")")
+    n = cfg.phase1_velocity_steps
+    if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= H - 1:
+        raise DataError(f"config: phase1_velocity_steps: expected an integer between 1 and {H - 1} ({H} observed "
+                        f"positions), got {n!r}")
     return cfg
 
 
@@ -171,12 +181,14 @@ def select_goal_gain(cfg: TrainConfig, model: BNSP, sampler: GoalSampler | None,
     steps = check_velocity_choices(cfg.velocity_steps, "config: velocity_steps")
     if sampler is None:
         model.goal_gain.fill_(1.0)
-        model.velocity_steps.fill_(1)
+        model.velocity_steps.fill_(cfg.phase1_velocity_steps)
         return None
     key = {"gains": list(gains), "val_windows": cfg.gain_val_windows, "seed": cfg.seed, "K": cfg.test_samples,
            **trained, "goal_samplers": sampler_fingerprint(sampler)}
     if steps != (1,):  # a run chosen before the velocity window existed keeps its record while it is (1,)
         key["velocity_steps"] = list(steps)
+    if cfg.phase1_velocity_steps != 1:  # likewise a run trained before phase 1's window existed (n = 1)
+        key["phase1_velocity_steps"] = cfg.phase1_velocity_steps
     st = ckpt.phase_state("goal_gain")
     if st is not None and st.get("done") and st.get("key") == key:
         st = {"velocity_steps": 1, **st}  # recorded before the velocity window existed: n = 1
@@ -296,7 +308,7 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
     ckpt = Checkpoint(ckpt_path, model, extra={"config": to_dict(cfg)})
     # Phases 1-2 train (and resume) the model as it is, gain 1; the forecast-time gain is chosen after them.
     model.goal_gain.fill_(1.0)
-    model.velocity_steps.fill_(1)
+    model.velocity_steps.fill_(check_velocity_steps(cfg.phase1_velocity_steps))
     fit_kw = dict(eval_every=cfg.eval_every, checkpoint_every=cfg.checkpoint_every, patience=cfg.patience)
 
     # ---------------- phase 1: aleatoric, alternating GN <-> CN + env
@@ -368,12 +380,23 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
     gain = select_goal_gain(cfg, model, sampler, val_w, grids["val"], ckpt,
                             {"phase1_step": st1["step"], "phase2_step": st2["step"]}, device, progress, log)
 
+    # ---------------- the test split's own initial-velocity window (TrainConfig.velocity_rule)
+    test_rule = None
+    if gain is not None:
+        test_rule = apply_velocity_rule(model, test_w, cfg.velocity_rule, gain["val"], cfg.velocity_steps)
+        if test_rule is not None:
+            gain = {**gain, "test": test_rule}
+            log("[velocity] test histories' backtest error by window n: "
+                + ", ".join(f"n={k}: {v:.4f}" for k, v in test_rule["backtest"].items())
+                + f" {test_w.scenes[0].unit} -> n = {test_rule['velocity_steps']}, and the gain chosen on validation "
+                  f"at that n: c = {test_rule['goal_gain']:g}")
+
     # ---------------- test, once
     # Seeded here, so that the test forecast of a run is the same whether it was trained in one go or resumed
     # (a resume skips the finished phases and the RNG draws they made).
     pyro.set_rng_seed(cfg.seed + 2)
     log(f"evaluating on test ({test_w.num_scored} scored agents, K={cfg.test_samples}, {goals_label}"
-        + (f", goal gain c = {gain['selected']:g}, initial velocity over n = {gain['velocity_steps']} step(s)"
+        + (f", goal gain c = {float(model.goal_gain):g}, initial velocity over n = {int(model.velocity_steps)} step(s)"
            if gain is not None else "") + ") ...")
     r_test = residuals(test_w, grids["test"])
     res_err = residual_errors(model, r_test)
@@ -409,7 +432,8 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
     meta = {"units": unit, "K": cfg.test_samples, "goals": goals_meta, "neighbours": "predicted",
             "selection": "best-of-k", "run_id": out.name, "model": "bnsp (phase 1+2)", "data": cfg.data,
             "split": "test", "dt": 0.4, "collision_radius": float(test_w.scenes[0].collision_radius),
-            "goal_gain": float(model.goal_gain), "velocity_steps": int(model.velocity_steps)}
+            "goal_gain": float(model.goal_gain), "velocity_steps": int(model.velocity_steps),
+            "velocity_rule": cfg.velocity_rule if gain is not None else "fixed"}  # fixed: c = 1, n = 1 (oracle goals)
     save_predictions(out / "predictions.npz", **arrays, meta=meta)
     if pred1 is not None:
         arrays1 = from_windows(test_w, pred1, layout="KWA")
@@ -451,8 +475,10 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
         f"no residual N(0, s^2) {res_none:.3f} nats")
     log(f"  q(k_env) = Normal({float(model.mu_env.detach()):.2f}, {float(model.sigma_env.detach()):.2f})")
     if gain is not None:
-        log(f"  forecast-time goal gain c = {gain['selected']:g}, initial velocity over the last n = "
-            f"{gain['velocity_steps']} observed step(s) (chosen on validation; c = 1, n = 1 = as trained)")
+        how = ("n from the test histories' backtest, c chosen on validation at that n" if test_rule is not None
+               else "chosen on validation")
+        log(f"  forecast-time goal gain c = {float(model.goal_gain):g}, initial velocity over the last n = "
+            f"{int(model.velocity_steps)} observed step(s) ({how}; c = 1, n = 1 = as trained)")
     log(f"wrote {out / 'config.json'}, {out / 'checkpoint.pt'}, {out / 'metrics.json'}, "
         f"{out / 'predictions.npz'} ({goals_label})"
         + (f", {out / 'predictions_phase1.npz'}" if pred1 is not None else "")

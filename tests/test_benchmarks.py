@@ -55,6 +55,16 @@ def test_markdown_states_protocol_average_and_oracles():
                                          "velocity_steps": 4 if s == "hotel" else 1} for s, r in rows.items()}})
     assert "`TrainConfig.goal_gains` x `TrainConfig.velocity_steps`" in both
     assert "eth c = 1.5, n = 1, hotel c = 1, n = 4, univ c = 1, n = 1" in both
+    # the history rule: n from each test split's backtest, c from validation at that n, beside validation's own pair
+    rule = markdown({**res, "rows": {s: {**r, "goal_gain": 2.0 if s == "hotel" else 1.0, "velocity_rule": "history",
+                                         "velocity_steps": 4 if s == "hotel" else 1,
+                                         "history_backtest": {"1": 0.097, "2": 0.085, "4": 0.083} if s == "hotel"
+                                         else {"1": 0.05, "2": 0.07, "4": 0.1},
+                                         "validation_choice": {"goal_gain": 1.25, "velocity_steps": 1}}
+                                     for s, r in rows.items()}})
+    assert "**n from the test split's own observed histories**" in rule and "**c chosen on validation at that n**" in rule
+    assert ("hotel n = 4 (backtest by n: 1: 0.0970, 2: 0.0850, 4: 0.0830), c = 2 (validation alone: c = 1.25, n = 1)"
+            in rule)
     # standard errors and the paired difference to the goal lines; n/a for rows scored before they existed
     assert "| **0.200/0.350** | n/a | 0.220/0.350 | n/a |" in md
     se_rows = {s: {**r, "bnsp": {**r["bnsp"], "ade_se": 0.012, "fde_se": 0.03},
@@ -261,7 +271,7 @@ def test_reforecast_sets_the_forecasts_aside_and_needs_finished_runs(tmp_path):
         (run / name).write_text(name)
     today = TrainConfig()
     # a run trained with other test-time goal settings, another ensemble size (and one training setting that must stay)
-    trained = dataclasses.replace(today, goal=dataclasses.replace(
+    trained = dataclasses.replace(today, velocity_rule="validation", goal=dataclasses.replace(
         today.goal, num_candidates=today.goal.num_candidates + 7, kmedians_iters=today.goal.kmedians_iters + 3,
         decollide=not today.goal.decollide, z_dim=today.goal.z_dim + 1, members=today.goal.members + 2))
     (run / "config.json").write_text(json.dumps(to_dict(trained), indent=2))
@@ -275,7 +285,8 @@ def test_reforecast_sets_the_forecasts_aside_and_needs_finished_runs(tmp_path):
     # trained ones (z_dim) and the rest of the config are kept
     assert from_dict(json.loads((old / "config.json").read_text())) == trained
     now = from_dict(json.loads((run / "config.json").read_text()))
-    assert now == dataclasses.replace(trained, goal=dataclasses.replace(
+    assert today.velocity_rule == "history"  # and the forecast's initial-velocity rule too
+    assert now == dataclasses.replace(trained, velocity_rule=today.velocity_rule, goal=dataclasses.replace(
         trained.goal, num_candidates=today.goal.num_candidates, kmedians_iters=today.goal.kmedians_iters,
         decollide=today.goal.decollide, members=today.goal.members))
     assert goal_settings_changes(run) == {

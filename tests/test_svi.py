@@ -557,11 +557,15 @@ def test_seed_ensemble_trains_extra_members_without_changing_phases_1_and_2(cli_
 def test_goal_gain_is_chosen_on_validation_kept_in_the_checkpoint_and_used_by_predict(cli_run, tmp_path):
     """After phase 2 the run picks the forecast-time goal gain c and initial-velocity window n with the lowest
     validation best-of-K ADE among ``goal_gains`` x ``velocity_steps`` ((1, 1) first, so it wins ties); the
-    checkpoint's model holds them, ``inference.predict`` forecasts with them (``--goal-gain`` and
-    ``--velocity-steps`` override), and the meta of both prediction files names them."""
+    checkpoint's model holds them. The test forecast (``velocity_rule`` "history", the default) takes n from the
+    test histories' backtest and c from validation at that n; ``inference.predict`` of the test split takes the
+    same (``--goal-gain`` and ``--velocity-steps`` override), and the meta of both prediction files names them."""
+    from bnsp_pyro.data import load_split
+    from inference.forecast import gain_at_window, history_velocity_window
     from inference.predict import main as predict_main
 
     proc, run = cli_run
+    data = json.loads((run / "config.json").read_text())["data"]
     assert proc.returncode == 0, proc.stderr[-2000:]
     gain = json.loads((run / "metrics.json").read_text())["goal_gain"]
     rows = gain["val"]
@@ -574,9 +578,14 @@ def test_goal_gain_is_chosen_on_validation_kept_in_the_checkpoint_and_used_by_pr
     ckpt = torch.load(run / "checkpoint.pt", weights_only=False)
     assert ckpt["phases"]["goal_gain"]["done"] and float(ckpt["model"]["goal_gain"]) == gain["selected"]
     assert int(ckpt["model"]["velocity_steps"]) == gain["velocity_steps"]
+    n_test, backtest = history_velocity_window(load_split(data, "test"), (1, 2, 4))
+    c_test = gain_at_window(rows, n_test)
+    assert gain["test"] == {"rule": "history", "velocity_steps": n_test, "goal_gain": c_test,
+                            "backtest": {str(k): v for k, v in backtest.items()}}
     meta = load_predictions(run / "predictions.npz").meta
-    assert (meta["goal_gain"], meta["velocity_steps"]) == (gain["selected"], gain["velocity_steps"])
-    assert f"goal gain c = {gain['selected']:g}, initial velocity over n = {gain['velocity_steps']}" in proc.stdout
+    assert (meta["goal_gain"], meta["velocity_steps"], meta["velocity_rule"]) == (c_test, n_test, "history")
+    assert f"goal gain c = {c_test:g}, initial velocity over n = {n_test}" in proc.stdout
+    assert "[velocity] test histories' backtest error by window n" in proc.stdout
 
     preds = {}
     for over in ((), ("--goal-gain", "3.0"), ("--velocity-steps", "7")):
@@ -585,8 +594,11 @@ def test_goal_gain_is_chosen_on_validation_kept_in_the_checkpoint_and_used_by_pr
                       *over])
         preds[over] = load_predictions(out / "predictions.npz")
     base, by_gain, by_n = preds.values()
-    assert (base.meta["goal_gain"], base.meta["velocity_steps"]) == (gain["selected"], gain["velocity_steps"])
-    assert by_gain.meta["goal_gain"] == 3.0 and by_n.meta["velocity_steps"] == 7
+    assert (base.meta["goal_gain"], base.meta["velocity_steps"], base.meta["velocity_rule"]) == (c_test, n_test, "history")
+    # an override forecasts with the given value and otherwise the pair validation chose (no rule)
+    assert (by_gain.meta["goal_gain"], by_gain.meta["velocity_steps"]) == (3.0, gain["velocity_steps"])
+    assert (by_n.meta["goal_gain"], by_n.meta["velocity_steps"]) == (gain["selected"], 7)
+    assert by_gain.meta["velocity_rule"] == by_n.meta["velocity_rule"] == "given"
     assert not np.allclose(base.pred, by_gain.pred) and not np.allclose(base.pred, by_n.pred)
 
 
@@ -611,7 +623,10 @@ def test_a_resumed_finished_run_forecasts_the_test_split_exactly_as_the_run_did(
 @pytest.mark.parametrize("key, value, says", [
     ("goal_gains", [], "non-empty"), ("goal_gains", [1.0, 0.0], "> 0"), ("goal_gains", ["x"], "list of numbers"),
     ("velocity_steps", [], "non-empty"), ("velocity_steps", [1, 8], "between 1 and 7"),
-    ("velocity_steps", [1, 1.5], "integers"), ("velocity_steps", ["x"], "integers")])
+    ("velocity_steps", [1, 1.5], "integers"), ("velocity_steps", ["x"], "integers"),
+    ("phase1_velocity_steps", 0, "between 1 and 7"), ("phase1_velocity_steps", 2.5, "integer"),
+    ("phase1_velocity_steps", [2], "integer"), ("velocity_rule", "test", "must be one of history, validation"),
+    ("velocity_steps", [1, 5], "backtests windows up to 4")])
 def test_bad_forecast_time_choices_exit_2_with_one_line(key, value, says, tmp_path, capsys):
     cfg = tmp_path / "bad.json"
     cfg.write_text(json.dumps({key: value}))
@@ -621,3 +636,30 @@ def test_bad_forecast_time_choices_exit_2_with_one_line(key, value, says, tmp_pa
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and key in err[0] and says in err[0], err
     assert not (tmp_path / "run").exists()
+
+
+def test_phase1_trains_and_validates_with_its_configured_velocity_window(crowd, tmp_path, monkeypatch):
+    """``phase1_velocity_steps`` = n: phase 1's rollouts (training and its validation score) start from the mean
+    velocity of the last n observed steps, phase 2 is unaffected by it, and with ``velocity_steps`` = (n,) the run
+    forecasts with the same n (kept in the checkpoint's buffer and the predictions' meta)."""
+    data, _ = crowd
+    seen = []
+    real_fit = svi.fit
+
+    def spy(module, spec, *a, **kw):
+        seen.append((spec.name, int(module.velocity_steps)))
+        return real_fit(module, spec, *a, **kw)
+
+    monkeypatch.setattr(svi, "fit", spy)
+    runs = {}
+    for n in (1, 3):
+        cfg = svi.from_dict({**TINY, "data": str(data), "phase1_steps": 2, "phase2_steps": 2, "phase1_velocity_steps": n,
+                             "goal_gains": [1.0], "velocity_steps": [n]})
+        res = svi.train(cfg, tmp_path / f"n{n}", resume=False, progress=False, log=lambda *_: None)
+        runs[n] = res
+        assert int(torch.load(tmp_path / f"n{n}" / "checkpoint.pt", weights_only=False)["model"]["velocity_steps"]) == n
+        assert load_predictions(tmp_path / f"n{n}" / "predictions.npz").meta["velocity_steps"] == n
+    assert seen == [("phase1", 1), ("phase2", 1), ("phase1", 3), ("phase2", 3)]
+    # the window changes phase 1's rollouts, hence its validation score (same seed, data and goal sampler)
+    v1, v3 = (runs[n]["phase1"]["best_score"] for n in (1, 3))
+    assert v1 != v3
