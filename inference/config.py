@@ -52,9 +52,9 @@ class TrainConfig:
                                     # best-of-K ADE on validation (model goals) kept after phase 2; (1.0,) = as trained.
                                     # Chosen so on the fe56df3 table's runs: eth 1.5, hotel 1.25, SDD 1.5, others 1
                                     # (benchmarks/results/goal_gain/)
-    velocity_steps: tuple[int, ...] = (1, 2, 4)  # forecast-time window n of the rollout's initial velocity (the mean
-                                    # of the last n observed steps; trained with n = 1), chosen with the gain: the
-                                    # (c, n) pair with the lowest best-of-K ADE on the same validation subset;
+    velocity_steps: tuple[int, ...] = (1, 2, 4)  # forecast-time windows n of the rollout's initial velocity (the
+                                    # mean of the last n observed steps; trained with n = 1), scored with the gains on
+                                    # the same validation subset; the forecast's n among them by ``velocity_rule``;
                                     # (1,) = as trained
     velocity_rule: str = "history"  # how the forecast picks n (and c) for a split: "history" = the window whose
                                     # extrapolation inside that split's own observed histories errs least

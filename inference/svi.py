@@ -6,8 +6,11 @@ future positions; SVI alternates the Goal Network with the Collision Network + `
 (+ the learned observation scale). Phase 2 (epistemic): the residual CVAE on one-step residuals of
 the frozen phase-1 physics, every phase-1 parameter frozen. Then the forecast-time goal gain (every
 ``k_goal`` draw times c, ``TrainConfig.goal_gains``) and the initial velocity's window (the mean of the last n
-observed steps, ``TrainConfig.velocity_steps``) are chosen together on validation with model goals. Model selection
-and early stopping use the validation split only; the test split is touched once, at the end.
+observed steps, ``TrainConfig.velocity_steps``) are scored together on validation with model goals. The test forecast
+then takes n from the test split's own observed histories (``TrainConfig.velocity_rule = "history"``: the window that
+best extrapolates inside those histories, ``inference.forecast.history_backtest``; no future read) and c from
+validation at that n (``"validation"``: the pair validation chose). Model selection and early stopping use the
+validation split only; the test split is touched once, at the end.
 
 Validation (model selection) and the headline test numbers use the goal sampler's goals ("model
 goals", from the history alone). The test table also shows the same model with the true endpoint as

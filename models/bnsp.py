@@ -38,9 +38,11 @@ the paper fixes the likelihood scale at 1, which in pixels makes the KL terms va
 data term (``learn_sigma_obs``, off by default: see ``BNSPConfig.sigma_obs_init``).
 
 The rollout starts from the last observed position and velocity ``v = (p^{H-1} - p^{H-1-n}) / (n dt)``, the mean
-velocity of the last n observed steps, n = the buffer ``velocity_steps``: 1 as trained (the last step), another
-value only at forecast time (``inference.svi`` chooses c and n together on validation after phase 2). The networks'
-warm-up and the CVAE's recent positions see the observed history unchanged.
+velocity of the last n observed steps, n = the buffer ``velocity_steps``: 1 as trained (the last step;
+``TrainConfig.phase1_velocity_steps``), another value only at forecast time (``inference.svi`` scores c and n on
+validation after phase 2; the forecast of a split takes n from that split's own observed histories and c from
+validation at that n, ``TrainConfig.velocity_rule``). The networks' warm-up and the CVAE's recent positions see the
+observed history unchanged.
 """
 from __future__ import annotations
 
