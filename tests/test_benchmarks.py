@@ -374,3 +374,26 @@ def test_goal_ablation_seeds_draws_and_the_seed_ensemble(tmp_path):
     one = endpoint_fde(gs, win, 20, generator=torch.Generator().manual_seed(3), reducer="kmedians")
     pooled = pooled_endpoint_fde([gs], win, 20, generator=torch.Generator().manual_seed(3))
     assert abs(one["fde"] - pooled["fde"]) < 1e-5 and one["num_agents"] == pooled["num_agents"]
+
+
+def test_velocity_backtest_benchmark_writes_the_rules_choice_and_the_labelled_future_check(tmp_path, capsys):
+    from benchmarks.velocity_backtest import main as vb_main
+    from bnsp_pyro.data import load_split
+    from inference.forecast import history_backtest
+
+    res = vb_main(["--specs", "synthetic", "--windows", "1,2", "--out", str(tmp_path)])
+    assert [(r["spec"], r["split"]) for r in res["rows"]] == [("synthetic", s) for s in ("train", "val", "test")]
+    for r in res["rows"]:
+        expect = history_backtest(load_split("synthetic", r["split"]), (1, 2))
+        assert r["backtest"] == {str(k): v for k, v in expect.items()}
+        assert r["picked"] == min((1, 2), key=lambda n: expect[n])
+        assert set(r["future_cv6 (analysis only)"]) == {"1", "2"}
+    md = (tmp_path / "velocity_backtest.md").read_text()
+    assert "ANALYSIS ONLY" in md and "| synthetic | test |" in md
+    assert json.loads((tmp_path / "velocity_backtest.json").read_text())["windows"] == [1, 2]
+    for bad, says in (("1,x", "comma-separated integers"), ("1,5", "at most 4")):
+        with pytest.raises(SystemExit) as exc:
+            vb_main(["--specs", "synthetic", "--windows", bad, "--out", str(tmp_path / "bad")])
+        assert exc.value.code == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and says in err[0], err
