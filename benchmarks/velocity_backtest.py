@@ -118,7 +118,7 @@ def main(argv=None) -> dict:
     from benchmarks.provenance import git_commit
 
     commit = git_commit(short=True)
-    res.update(command="`python -m benchmarks.velocity_backtest " + " ".join(sys.argv[1:] if argv is None else argv)
+    res.update(command="`" + " ".join(["python -m benchmarks.velocity_backtest", *(sys.argv[1:] if argv is None else argv)])
                + "`", commit=commit, machine=machine(), elapsed_s=time.time() - t0)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
