@@ -519,10 +519,10 @@ def _gain_line(rows: dict) -> list[str]:
                 "`inference.forecast.history_backtest`, mean error in world units; no future read), then **c chosen "
                 "on validation at that n** (best-of-20 ADE on a seeded validation subset with model goals, validation "
                 "data only; c = 1, n = 1 = the model as trained): "
-                + "; ".join(f"{s} n = {n} (backtest by n: {bt(rows[s])}), c = {c:g}"
-                            + (f" (validation alone: c = {rows[s]['validation_choice']['goal_gain']:g}, n = "
-                               f"{rows[s]['validation_choice']['velocity_steps']})" if s in by_history else
-                               " (runs forecast before the rule: the pair chosen on validation)")
+                + "; ".join((f"{s} n = {n} (backtest by n: {bt(rows[s])}), c = {c:g} (validation alone: c = "
+                             f"{rows[s]['validation_choice']['goal_gain']:g}, n = "
+                             f"{rows[s]['validation_choice']['velocity_steps']})") if s in by_history else
+                            f"{s} c = {c:g}, n = {n} (forecast before the rule existed: the pair chosen on validation)"
                             for s, c, n in chosen)]
     if all(n == 1 for _, _, n in chosen):
         return ["- forecast-time goal gain c (every `k_goal` draw times c; phase 1 learns `q(k_goal)` with the true "

@@ -62,6 +62,11 @@ def test_markdown_states_protocol_average_and_oracles():
                                          else {"1": 0.05, "2": 0.07, "4": 0.1},
                                          "validation_choice": {"goal_gain": 1.25, "velocity_steps": 1}}
                                      for s, r in rows.items()}})
+    mixed = markdown({**res, "rows": {s: ({**r, "goal_gain": 1.25, "velocity_steps": 1} if s == "univ" else
+                                          {**r, "goal_gain": 1.0, "velocity_rule": "history", "velocity_steps": 1,
+                                           "history_backtest": {"1": 0.05}, "validation_choice":
+                                           {"goal_gain": 1.0, "velocity_steps": 1}}) for s, r in rows.items()}})
+    assert "univ c = 1.25, n = 1 (forecast before the rule existed: the pair chosen on validation)" in mixed
     assert "**n from the test split's own observed histories**" in rule and "**c chosen on validation at that n**" in rule
     assert ("hotel n = 4 (backtest by n: 1: 0.0970, 2: 0.0850, 4: 0.0830), c = 2 (validation alone: c = 1.25, n = 1)"
             in rule)
