@@ -45,6 +45,7 @@ import argparse
 import json
 import math
 import os
+import shlex
 import subprocess
 import sys
 import time
@@ -649,7 +650,7 @@ def main(argv=None) -> dict:
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                             cwd=str(REPO_ROOT)).stdout.strip()
     res.update(commit=commit, budget=args.budget, reforecast=bool(args.reforecast), retrain_goals=args.retrain_goals, budget_overrides=BUDGETS[args.budget],
-               command="python -m benchmarks.accuracy " + " ".join(argv if argv is not None else sys.argv[1:]),
+               command=shlex.join(["python", "-m", "benchmarks.accuracy", *(argv if argv is not None else sys.argv[1:])]),
                machine=machine(),
                wall_time_s=time.time() - t0)
     (out / "accuracy.json").write_text(json.dumps(res, indent=2, default=float))
