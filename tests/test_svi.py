@@ -641,7 +641,8 @@ def test_bad_forecast_time_choices_exit_2_with_one_line(key, value, says, tmp_pa
 def test_phase1_trains_and_validates_with_its_configured_velocity_window(crowd, tmp_path, monkeypatch):
     """``phase1_velocity_steps`` = n: phase 1's rollouts (training and its validation score) start from the mean
     velocity of the last n observed steps, phase 2 is unaffected by it, and with ``velocity_steps`` = (n,) the run
-    forecasts with the same n (kept in the checkpoint's buffer and the predictions' meta)."""
+    forecasts with the same n (kept in the checkpoint's buffer and the predictions' meta). No goal sampler (oracle
+    goals, c = 1): the run then forecasts with phase 1's own window."""
     data, _ = crowd
     seen = []
     real_fit = svi.fit
@@ -653,8 +654,8 @@ def test_phase1_trains_and_validates_with_its_configured_velocity_window(crowd, 
     monkeypatch.setattr(svi, "fit", spy)
     runs = {}
     for n in (1, 3):
-        cfg = svi.from_dict({**TINY, "data": str(data), "phase1_steps": 2, "phase2_steps": 2, "phase1_velocity_steps": n,
-                             "goal_gains": [1.0], "velocity_steps": [n]})
+        cfg = svi.from_dict({**TINY, "data": str(data), "phase0_steps": 0, "phase1_steps": 2, "phase2_steps": 2,
+                             "phase1_velocity_steps": n})
         res = svi.train(cfg, tmp_path / f"n{n}", resume=False, progress=False, log=lambda *_: None)
         runs[n] = res
         assert int(torch.load(tmp_path / f"n{n}" / "checkpoint.pt", weights_only=False)["model"]["velocity_steps"]) == n
