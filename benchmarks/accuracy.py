@@ -507,7 +507,7 @@ def _gain_line(rows: dict) -> list[str]:
               if r.get("goal_gain") is not None]
     if not chosen:
         return []
-    by_history = {s: r for s, r in rows.items() if r.get("velocity_rule") == "history"}
+    by_history = {s for s, r in rows.items() if r.get("velocity_rule") == "history"}
     if by_history:
         def bt(r):
             return ", ".join(f"{k}: {v:.4f}" for k, v in (r.get("history_backtest") or {}).items())

@@ -214,6 +214,7 @@ def goal_gain_scores(bnsp: BNSP, windows: SceneWindows, grid: ObstacleGrid, goal
 
 
 BACKTEST_HORIZONS = (1, 2)  # steps ahead each observed position is predicted from, inside the history
+BACKTEST_LONGEST = H_OBS - 1 - max(BACKTEST_HORIZONS) - 1  # p^{j-h-n} must exist for j = H-2: n <= H - 4
 BACKTEST_TIE = 1e-6  # relative and absolute (world units): closer backtest errors are a tie
 
 
@@ -231,11 +232,10 @@ def history_backtest(windows: SceneWindows, choices: tuple[int, ...]) -> dict[in
         ValueError: a window too long for the backtest (n > H - 4), or no agent with a whole history.
     """
     H = H_OBS
-    longest = H - 1 - max(BACKTEST_HORIZONS) - 1  # p^{j-h-n} must exist for j = H-2: n <= H - 4
-    bad = [n for n in choices if not 1 <= int(n) <= longest]
+    bad = [n for n in choices if not 1 <= int(n) <= BACKTEST_LONGEST]
     if bad:
         raise ValueError(f"history backtest: initial-velocity windows {bad} do not fit in {H} observed positions "
-                         f"(at most {longest})")
+                         f"(at most {BACKTEST_LONGEST})")
     full = windows.mask[:, :, :H].all(-1)  # [W, A] observed at every history frame (what is known at prediction)
     if not bool(full.any()):
         raise ValueError("history backtest: no agent is observed at every history frame")

@@ -41,7 +41,7 @@ from bnsp_pyro.runtime import machine
 from inference import distributed
 from inference.config import TrainConfig, from_dict, load_config, to_dict
 from inference.fit import Checkpoint, PhaseSpec, fit
-from inference.forecast import (BACKTEST_HORIZONS, VELOCITY_RULES, apply_velocity_rule, draw_goals, forecast,
+from inference.forecast import (BACKTEST_LONGEST, VELOCITY_RULES, apply_velocity_rule, draw_goals, forecast,
                                 goal_gain_scores, score, seeded_windows, straight_line_to_goal, straight_lines_to_goals)
 from inference.goals import TEST_GOALS_FILE, goals_key, member_file, model_goals, sampler_fingerprint, save_test_goals
 from models.goal_sampler import GoalSampler, train_goal_sampler
@@ -87,9 +87,9 @@ def resolve(args) -> TrainConfig:
     steps = check_velocity_choices(cfg.velocity_steps, "config: velocity_steps")
     if cfg.velocity_rule not in VELOCITY_RULES:
         raise DataError(f"config: velocity_rule must be one of {', '.join(VELOCITY_RULES)}, got {cfg.velocity_rule!r}")
-    if cfg.velocity_rule == "history" and max(steps) > H - 1 - max(BACKTEST_HORIZONS) - 1:
+    if cfg.velocity_rule == "history" and max(steps) > BACKTEST_LONGEST:
         raise DataError(f"config: velocity_rule \"history\" backtests windows up to "
-                        f"{H - 1 - max(BACKTEST_HORIZONS) - 1} steps inside the {H} observed positions; velocity_steps "
+                        f"{BACKTEST_LONGEST} steps inside the {H} observed positions; velocity_steps "
                         f"has {max(steps)} (shorten it, or use velocity_rule \"validation\")")
     n = cfg.phase1_velocity_steps
     if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= H - 1:
