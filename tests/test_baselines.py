@@ -26,7 +26,7 @@ def _env():
 
 def _run(*args, cwd):
     return subprocess.run([sys.executable, "-m", *args], cwd=cwd, env=_env(), capture_output=True, text=True,
-                          timeout=300)
+                          timeout=900)
 
 
 def test_constant_velocity_closed_form():

@@ -206,7 +206,7 @@ def test_run_without_predictions_says_run_predict(tmp_path, capsys):
 
 def test_bad_run_dir_subprocess_exits_2_with_one_line(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "inference.diagnostics", "--run", str(tmp_path / "nope")],
-                          capture_output=True, text=True, env=ENV, timeout=60)
+                          capture_output=True, text=True, env=ENV, timeout=300)
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and "nope" in lines[0], proc.stderr

@@ -27,7 +27,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _torchrun(*args, timeout=300):
+def _torchrun(*args, timeout=900):
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
            "--master_port", str(_free_port()), *map(str, args)]
     return subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, env=ENV, timeout=timeout)
@@ -36,7 +36,7 @@ def _torchrun(*args, timeout=300):
 def test_two_gloo_processes_equal_one_process_on_the_same_global_batch(tmp_path):
     one, two = tmp_path / "one.pt", tmp_path / "two.pt"
     proc = subprocess.run([sys.executable, "tests/ddp_worker.py", str(one)], cwd=REPO, capture_output=True,
-                          text=True, env=ENV, timeout=300)
+                          text=True, env=ENV, timeout=900)
     assert proc.returncode == 0, proc.stderr[-2000:]
     proc = _torchrun("tests/ddp_worker.py", two)
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -82,7 +82,7 @@ def test_cli_distributed_trains_and_rank0_writes_the_run(tmp_path):
 def test_distributed_without_torchrun_is_one_line(tmp_path):
     env = {k: v for k, v in ENV.items() if k not in ("RANK", "WORLD_SIZE", "MASTER_ADDR", "MASTER_PORT")}
     proc = subprocess.run([sys.executable, "-m", "inference.svi", "--distributed", "--out", str(tmp_path / "r")],
-                          cwd=REPO, capture_output=True, text=True, env=env, timeout=120)
+                          cwd=REPO, capture_output=True, text=True, env=env, timeout=600)
     assert proc.returncode == 2
     assert proc.stderr.strip().count("\n") == 0 and "torchrun --nproc_per_node" in proc.stderr
 

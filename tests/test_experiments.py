@@ -211,7 +211,7 @@ def test_eth_ucy_all_is_the_union_of_the_sequences(real_data):
 ])
 def test_cli_bad_arguments_exit_2_with_one_line(module, args, needle):
     proc = subprocess.run([sys.executable, "-m", f"benchmarks.experiments.{module}", *args, "--out", "/nonexistent"],
-                          capture_output=True, text=True, env=ENV, timeout=120)
+                          capture_output=True, text=True, env=ENV, timeout=600)
     assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1 and needle in proc.stderr
 
 

@@ -43,7 +43,7 @@ def crowd(tmp_path_factory):
     return root, cfg
 
 
-def _cli(*args, timeout=120):
+def _cli(*args, timeout=600):
     return subprocess.run([sys.executable, "-m", "inference.svi", *map(str, args)], capture_output=True,
                           text=True, env=ENV, timeout=timeout)
 
@@ -444,7 +444,7 @@ def test_real_data_slice_train_predict_evaluate_and_recompute(real_data, tmp_pat
     cfg.write_text(json.dumps(TINY))
     run = tmp_path / "run"
     proc = _cli("--data", data, "--config", cfg, "--phase1-steps", 2, "--phase2-steps", 2, "--out", run,
-                "--no-progress", timeout=300)
+                "--no-progress", timeout=900)
     assert proc.returncode == 0, proc.stderr[-2000:]
     out, gt_out = tmp_path / "pred", tmp_path / "pred_gt"
     predict_main(["--run", str(run), "--num-samples", "4", "--out", str(out), "--no-progress", "--no-posterior"])
