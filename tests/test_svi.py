@@ -441,7 +441,9 @@ def test_real_data_slice_train_predict_evaluate_and_recompute(real_data, tmp_pat
         (data / split).mkdir(parents=True)
         np.savetxt(data / split / "zara.txt", rows, fmt=["%d", "%d", "%.6f", "%.6f"], delimiter="\t")
     cfg = tmp_path / "tiny.json"
-    cfg.write_text(json.dumps(TINY))
+    # 200 goal candidates per member instead of 3000: the same pipeline (pooled members, the reducer), about a
+    # tenth of the goal sampling that made this the slowest test (277 s on one idle core).
+    cfg.write_text(json.dumps({**TINY, "goal": {"num_candidates": 200}}))
     run = tmp_path / "run"
     proc = _cli("--data", data, "--config", cfg, "--phase1-steps", 2, "--phase2-steps", 2, "--out", run,
                 "--no-progress", timeout=900)
