@@ -147,19 +147,23 @@ def load_test_goals(run: Path, key: dict) -> torch.Tensor | None:
 
 
 def draw_run_goals(run: Path, windows, cfg, num_samples: int, device="cpu", num_candidates: int | None = None,
-                   log=print) -> tuple[torch.Tensor, str]:
+                   log=print, seed: int | None = None) -> tuple[torch.Tensor, str]:
     """The run's model goals for ``windows``: [K, W, A, 2] px and where they came from.
 
     ``cfg`` is the run's TrainConfig. They are the goals ``inference.svi`` draws for its test forecast (the run's seed,
-    ``eval_chunk`` chunks), read from ``run/TEST_GOALS_FILE`` when its key matches and drawn otherwise."""
+    ``eval_chunk`` chunks), read from ``run/TEST_GOALS_FILE`` when its key matches and drawn otherwise. ``seed`` (default
+    the run's ``cfg.seed``) draws another set from the same trained sampler: how much the goal draw alone moves a
+    forecast, without retraining."""
     from inference.forecast import draw_goals
 
     chunk = int(cfg.eval_chunk)
-    key = goals_key(run, windows, cfg.goal, num_samples, cfg.seed, chunk, num_candidates)
+    seed = int(cfg.seed if seed is None else seed)
+    key = goals_key(run, windows, cfg.goal, num_samples, seed, chunk, num_candidates)
     cached = load_test_goals(run, key)
     if cached is not None and tuple(cached.shape) == (num_samples, len(windows), windows.num_agents, 2):
         log(f"goals: the run's test-forecast goals, {Path(run) / TEST_GOALS_FILE}")
         return cached, f"{TEST_GOALS_FILE} (the run's test-forecast goals)"
-    source = model_goals(load_goal_sampler(run, cfg.goal, device), num_candidates=num_candidates, seed=cfg.seed)
-    log(f"goals: drawing {num_samples} per agent from the run's goal sampler (seed {cfg.seed}) ...")
-    return draw_goals(windows, source, num_samples, chunk=chunk), "drawn (the run's goal sampler, its seed)"
+    source = model_goals(load_goal_sampler(run, cfg.goal, device), num_candidates=num_candidates, seed=seed)
+    whose = "its seed" if seed == int(cfg.seed) else f"seed {seed}, not the run's {cfg.seed}"
+    log(f"goals: drawing {num_samples} per agent from the run's goal sampler (seed {seed}) ...")
+    return draw_goals(windows, source, num_samples, chunk=chunk), f"drawn (the run's goal sampler, {whose})"

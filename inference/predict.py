@@ -87,7 +87,11 @@ def parse_args(argv=None):
     ap.add_argument("--out", help="output folder (default: the run directory)")
     ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     ap.add_argument("--seed", type=int, default=0, help="the rollouts' noise (default 0; model goals are the run's own "
-                    "test goals, drawn with the run's seed)")
+                    "test goals, drawn with the run's seed, unless --goal-seed)")
+    ap.add_argument("--goal-seed", type=int, default=None,
+                    help="goals model: draw the goals from the run's goal sampler with this seed instead of the run's "
+                         "own (default: the run's seed, i.e. its test forecast's goals); with --seed, separates the "
+                         "goal draw's noise from the rollouts'")
     ap.add_argument("--chunk", type=int, default=32, help="windows per forward pass")
     ap.add_argument("--no-progress", action="store_true")
     return ap.parse_args(argv)
@@ -102,6 +106,8 @@ def main(argv=None) -> dict:
         raise DataError("--num-candidates must be >= 1")
     if args.num_candidates is not None and args.goals != "model":
         raise DataError("--num-candidates applies to --goals model only")
+    if args.goal_seed is not None and args.goals != "model":
+        raise DataError("--goal-seed applies to --goals model only")
     if args.goal_gain is not None and not (np.isfinite(args.goal_gain) and args.goal_gain > 0):
         raise DataError(f"--goal-gain must be a finite number > 0, got {args.goal_gain}")
     if args.velocity_steps is not None:
@@ -144,7 +150,7 @@ def main(argv=None) -> dict:
         # under other settings (the ORACLE ones) starts from the default forecast's very goals; read from the
         # run's test_goals.npz when they are the same goals.
         goals, goals_from = draw_run_goals(run, windows, cfg, args.num_samples, args.device,
-                                           num_candidates=args.num_candidates)
+                                           num_candidates=args.num_candidates, seed=args.goal_seed)
     elif args.goals == "ynet":
         if spec != "sdd:nsp" or args.split != "test":
             raise DataError("--goals ynet exists only for --data sdd:nsp --split test (the NSP SDD test set)")
@@ -181,6 +187,7 @@ def main(argv=None) -> dict:
     if args.goals == "model":
         meta["goal_candidates"] = int(args.num_candidates or cfg.goal.num_candidates)
         meta["goals_from"] = goals_from
+        meta["goal_seed"] = int(cfg.seed if args.goal_seed is None else args.goal_seed)
     arrays["pred"] = pred_np
     npz = save_predictions(out / "predictions.npz", **arrays, meta=meta)
     m = score(windows, pred) if args.selection == "best-of-k" else None

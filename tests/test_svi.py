@@ -389,6 +389,20 @@ def test_test_goals_are_kept_and_reused_by_the_baseline_and_predict(cli_run, cro
     predict_main(["--run", str(run), "--num-samples", str(K), "--out", str(tmp_path / "pred_drawn"), "--no-progress",
                   "--no-posterior"])
     np.testing.assert_array_equal(load_predictions(tmp_path / "pred_drawn" / "predictions.npz").pred, p_kept.pred)
+    # --goal-seed: the run's own seed is the run's goals; another seed draws other goals from the same sampler,
+    # while the rollouts' noise (--seed) stays as it was
+    g_same, _ = draw_run_goals(run, test, cfg, K, log=lambda *a: None, seed=cfg.seed)
+    g_other, source_other = draw_run_goals(run, test, cfg, K, log=lambda *a: None, seed=cfg.seed + 7)
+    assert torch.equal(g_same, kept) and not torch.equal(g_other, kept) and "not the run's" in source_other
+    predict_main(["--run", str(run), "--num-samples", str(K), "--out", str(tmp_path / "pred_gs"), "--no-progress",
+                  "--no-posterior", "--goal-seed", str(cfg.seed + 7)])
+    p_gs = load_predictions(tmp_path / "pred_gs" / "predictions.npz")
+    assert p_gs.meta["goal_seed"] == cfg.seed + 7 and p_kept.meta["goal_seed"] == cfg.seed
+    assert "not the run's" in p_gs.meta["goals_from"] and not np.array_equal(p_gs.pred, p_kept.pred)
+    np.testing.assert_array_equal(p_gs.gt, p_kept.gt)
+    proc = subprocess.run([sys.executable, "-m", "inference.predict", "--run", str(run), "--goals", "oracle",
+                           "--goal-seed", "3"], capture_output=True, text=True, env=ENV)
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1 and "--goal-seed" in proc.stderr
 
 
 def test_goal_line_gap_diagnostic(cli_run, tmp_path):
