@@ -138,10 +138,14 @@ Choices made here (each a :class:`GoalSamplerConfig` field):
   phase-0 trainings and S times the candidates. The default is 3, chosen on validation (better on every
   scene above); ``"goal": {"members": 1}`` trains and forecasts with one sampler. In the 8a16225 accuracy
   table's own runs the three also beat their first member alone on every test scene (goal-line FDE, ETH/UCY
-  average 0.348 against 0.370; README). Five members (README, "Five goal samplers instead of three"; measured on eth,
-  hotel, zara1 and zara2 by resuming the EPYC runs with ``members`` raised): validation FDE lower on all four,
-  validation ADE on three (eth 0.1687 -> 0.1703), test ADE lower or equal on all four; univ not measured, so the
-  default stays 3.
+  average 0.348 against 0.370; README). Five members (README, "Five goal samplers instead of three"; the five EPYC
+  ETH/UCY runs resumed with ``members`` raised): validation ADE lower on four scenes (eth 0.1687 -> 0.1703), validation
+  FDE on four (univ 0.2656 -> 0.2689), test ADE lower or equal on all five (ETH/UCY average 0.204/0.328 ->
+  0.201/0.325, ``benchmarks/results/accuracy_members5/``); the default stays 3 until SDD is trained with five.
+  Not kept either (a scratch measurement on the EPYC eth run's three samplers, validation subset / test, best-of-20
+  endpoint FDE, mean of three generator seeds): k-medians restarted from four k-means++ initialisations, keeping the
+  one with the smallest summed distance per agent, 0.2882 -> 0.2860 / 0.5537 -> 0.5543 at four times the reducer's
+  cost; the range between seeds (0.004-0.007 / 0.01-0.03) is larger than the change.
 * **Scale augmentation** (``scale_augment`` a = ln(2) / 2, on by default): every training step multiplies each agent's
   offsets from its last observed position (its history, its true endpoint, its neighbours' offsets;
   :func:`scale_about_last`) by its own ``s = exp(u)``, ``u ~ Uniform(-a, a)``, so s lies between 0.71 and 1.41: the same
