@@ -149,8 +149,9 @@ def main(argv=None) -> dict:
         # Drawn as the run's own test forecast drew them (its seed, its chunks), so a forecast of the test split
         # under other settings (the ORACLE ones) starts from the default forecast's very goals; read from the
         # run's test_goals.npz when they are the same goals.
+        goal_seed = int(cfg.seed if args.goal_seed is None else args.goal_seed)
         goals, goals_from = draw_run_goals(run, windows, cfg, args.num_samples, args.device,
-                                           num_candidates=args.num_candidates, seed=args.goal_seed)
+                                           num_candidates=args.num_candidates, seed=goal_seed)
     elif args.goals == "ynet":
         if spec != "sdd:nsp" or args.split != "test":
             raise DataError("--goals ynet exists only for --data sdd:nsp --split test (the NSP SDD test set)")
@@ -187,7 +188,7 @@ def main(argv=None) -> dict:
     if args.goals == "model":
         meta["goal_candidates"] = int(args.num_candidates or cfg.goal.num_candidates)
         meta["goals_from"] = goals_from
-        meta["goal_seed"] = int(cfg.seed if args.goal_seed is None else args.goal_seed)
+        meta["goal_seed"] = goal_seed
     arrays["pred"] = pred_np
     npz = save_predictions(out / "predictions.npz", **arrays, meta=meta)
     m = score(windows, pred) if args.selection == "best-of-k" else None
