@@ -400,6 +400,8 @@ def collect(args, runs: Path, walls: dict) -> dict:
             rows["sdd_nsp"] = {"scene": "sdd_nsp", "data": "sdd:nsp", "units": nsp["units"], "bnsp": nsp,
                                "goal_gain": nsp_meta.get("goal_gain"), "velocity_steps": nsp_meta.get("velocity_steps"),
                                "velocity_rule": nsp_meta.get("velocity_rule"),
+                               "history_backtest": nsp_meta.get("velocity_backtest"),
+                               "validation_choice": row.get("validation_choice"),  # the SDD run's, on its validation
                                "goals": "ynet (precomputed Y-net goals)", "neighbours": "none (the NSP files carry no ids)",
                                "paper": PAPER["sdd_nsp"], "paper_nsp_sfm": PAPER_NSP["sdd_nsp"], "run": repo_relative(run)}
             print(f"[sdd_nsp] BNSP with Y-net goals, no neighbours {nsp['ade']:.2f}/{nsp['fde']:.2f} px", flush=True)
@@ -500,6 +502,12 @@ def _forecast_choice(metrics: dict) -> dict:
             "velocity_rule": test["rule"], "history_backtest": test.get("backtest"), "validation_choice": val}
 
 
+def _validation_alone(row: dict) -> str:
+    """" (validation alone: c = .., n = ..)": the pair validation alone chose, where the row records it."""
+    v = row.get("validation_choice")
+    return "" if not v else f" (validation alone: c = {v['goal_gain']:g}, n = {v['velocity_steps']})"
+
+
 def _gain_line(rows: dict) -> list[str]:
     """The forecast-time goal gain (and initial-velocity window) of each run's test forecast, and how they were
     chosen (none for tables of runs trained before the gain existed)."""
@@ -520,9 +528,8 @@ def _gain_line(rows: dict) -> list[str]:
                 "`inference.forecast.history_backtest`, mean error in world units; no future read), then **c chosen "
                 "on validation at that n** (best-of-20 ADE on a seeded validation subset with model goals, validation "
                 "data only; c = 1, n = 1 = the model as trained): "
-                + "; ".join((f"{s} n = {n} (backtest by n: {bt(rows[s])}), c = {c:g} (validation alone: c = "
-                             f"{rows[s]['validation_choice']['goal_gain']:g}, n = "
-                             f"{rows[s]['validation_choice']['velocity_steps']})") if s in by_history else
+                + "; ".join((f"{s} n = {n} (backtest by n: {bt(rows[s])}), c = {c:g}" + _validation_alone(rows[s]))
+                            if s in by_history else
                             f"{s} c = {c:g}, n = {n} (forecast before the rule existed: the pair chosen on validation)"
                             for s, c, n in chosen)]
     if all(n == 1 for _, _, n in chosen):

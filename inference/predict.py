@@ -185,6 +185,8 @@ def main(argv=None) -> dict:
             "goal_gain": float(model.goal_gain), "velocity_steps": int(model.velocity_steps),
             "velocity_rule": "given" if velocity is None and (args.goal_gain is not None or args.velocity_steps is not None)
             else cfg.velocity_rule}
+    if velocity is not None:  # this split's history backtest by window n (world units; the future never read)
+        meta["velocity_backtest"] = velocity["backtest"]
     if args.goals == "model":
         meta["goal_candidates"] = int(args.num_candidates or cfg.goal.num_candidates)
         meta["goals_from"] = goals_from

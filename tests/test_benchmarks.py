@@ -67,6 +67,18 @@ def test_markdown_states_protocol_average_and_oracles():
                                            "history_backtest": {"1": 0.05}, "validation_choice":
                                            {"goal_gain": 1.0, "velocity_steps": 1}}) for s, r in rows.items()}})
     assert "univ c = 1.25, n = 1 (forecast before the rule existed: the pair chosen on validation)" in mixed
+    # SDD (b) under the history rule: its own NSP backtest, the SDD run's validation pair; a row without the latter
+    # (a file written before it was recorded) says the backtest alone instead of failing
+    sdd = {**_row("zara1", 7.5, 11.9, units="px"), "scene": "sdd", "goal_gain": 1.5, "velocity_rule": "history",
+           "velocity_steps": 2, "history_backtest": {"1": 4.04, "2": 3.78}, "validation_choice":
+           {"goal_gain": 1.5, "velocity_steps": 2}}
+    nsp = {"scene": "sdd_nsp", "units": "px", "bnsp": {"ade": 6.65, "fde": 10.66}, "goal_gain": 1.5,
+           "velocity_steps": 2, "velocity_rule": "history", "history_backtest": {"1": 4.5, "2": 4.2}}
+    sdd_md = markdown({**res, "rows": {"sdd": sdd, "sdd_nsp": {**nsp, "validation_choice": sdd["validation_choice"]}}})
+    assert "sdd_nsp n = 2 (backtest by n: 1: 4.5000, 2: 4.2000), c = 1.5 (validation alone: c = 1.5, n = 2)" in sdd_md
+    assert "| sdd:nsp, Y-net goals, no neighbours | **6.65/10.66** |" in sdd_md
+    assert "sdd_nsp n = 2 (backtest by n: 1: 4.5000, 2: 4.2000), c = 1.5;" in markdown({**res, "rows": {"sdd_nsp": nsp,
+                                                                                                     "sdd": sdd}})
     assert "**n from the test split's own observed histories**" in rule and "**c chosen on validation at that n**" in rule
     assert ("hotel n = 4 (backtest by n: 1: 0.0970, 2: 0.0850, 4: 0.0830), c = 2 (validation alone: c = 1.25, n = 1)"
             in rule)

@@ -611,10 +611,12 @@ def test_goal_gain_is_chosen_on_validation_kept_in_the_checkpoint_and_used_by_pr
         preds[over] = load_predictions(out / "predictions.npz")
     base, by_gain, by_n = preds.values()
     assert (base.meta["goal_gain"], base.meta["velocity_steps"], base.meta["velocity_rule"]) == (c_test, n_test, "history")
+    assert base.meta["velocity_backtest"] == gain["test"]["backtest"]  # the same split, the same histories
     # an override forecasts with the given value and otherwise the pair validation chose (no rule)
     assert (by_gain.meta["goal_gain"], by_gain.meta["velocity_steps"]) == (3.0, gain["velocity_steps"])
     assert (by_n.meta["goal_gain"], by_n.meta["velocity_steps"]) == (gain["selected"], 7)
     assert by_gain.meta["velocity_rule"] == by_n.meta["velocity_rule"] == "given"
+    assert "velocity_backtest" not in by_gain.meta and "velocity_backtest" not in by_n.meta
     assert not np.allclose(base.pred, by_gain.pred) and not np.allclose(base.pred, by_n.pred)
 
 
