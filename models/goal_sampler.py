@@ -124,7 +124,7 @@ Choices made here (each a :class:`GoalSamplerConfig` field):
   instead of ``Normal(0, I)`` gave eth 0.300 / 0.652, hotel 0.325 / 0.193, univ 0.293 / 0.392; a fixed
   ``sigma_goal`` of 4 px (the learned one ends at 10-14 px) eth 0.390 / 0.626, hotel 0.393 / 0.257; both
   together eth 0.306 / 0.713, hotel 0.337 / 0.191. None is better on validation.
-* **Seed ensemble** (``members``, default 3): phase 0 trains S samplers with seeds ``seed``, ``seed + 1``, ...
+* **Seed ensemble** (``members``, default 5; 3 before 2026-12-21): phase 0 trains S samplers with seeds ``seed``, ``seed + 1``, ...
   (:func:`inference.svi.train`; member m >= 1 initialised and trained from seed + m, and the RNG state put back
   afterwards, so phases 1-2 are the same as with one sampler, and a member added to a trained run by ``--resume``
   is the one a fresh run trains: ``ADDABLE_FIELDS``) and :meth:`GoalSampler.sample` pools their candidates, each member
@@ -135,13 +135,17 @@ Choices made here (each a :class:`GoalSamplerConfig` field):
   the single seeds average 0.3128 ± 0.0020 / 0.3435 ± 0.0070 over ETH/UCY (seed-to-seed sd; eth's test alone
   0.52-0.57), the ensemble of the three 0.3050 / 0.3358. It is better on validation on every scene, and on test
   than every single seed on univ, hotel, zara1 and zara2 (eth: 0.545 against 0.521 / 0.573 / 0.560). It costs S
-  phase-0 trainings and S times the candidates. The default is 3, chosen on validation (better on every
+  phase-0 trainings and S times the candidates. Three (the default from 8a16225 to 2026-12-21) was chosen on validation (better on every
   scene above); ``"goal": {"members": 1}`` trains and forecasts with one sampler. In the 8a16225 accuracy
   table's own runs the three also beat their first member alone on every test scene (goal-line FDE, ETH/UCY
   average 0.348 against 0.370; README). Five members (README, "Five goal samplers instead of three"; the five EPYC
   ETH/UCY runs resumed with ``members`` raised): validation ADE lower on four scenes (eth 0.1687 -> 0.1703), validation
   FDE on four (univ 0.2656 -> 0.2689), test ADE lower or equal on all five (ETH/UCY average 0.204/0.328 ->
-  0.201/0.325, ``benchmarks/results/accuracy_members5/``); the default stays 3 until SDD is trained with five.
+  0.201/0.325, ``benchmarks/results/accuracy_members5/``); SDD trained with five, against the same physics with its
+  first three: test 7.55/11.97 -> 7.52/11.87 px. With the goals of the goal-gain step's validation subset drawn three
+  times (four on SDD), validation best-of-20 ADE is lower with five on the ETH/UCY average (0.17446 -> 0.17412; higher
+  on eth, univ, zara1) and on SDD (6.6293 -> 6.6250 px), margins within the draws' spread: the default is 5 since
+  2026-12-21 on that rule (README, "Five goal samplers instead of three"), at 5/3 of phase 0 and of the goal sampling.
   Not kept either (a scratch measurement on the EPYC eth run's three samplers, validation subset / test, best-of-20
   endpoint FDE, mean of three generator seeds): k-medians restarted from four k-means++ initialisations, keeping the
   one with the smallest summed distance per agent, 0.2882 -> 0.2860 / 0.5537 -> 0.5543 at four times the reducer's
@@ -229,7 +233,7 @@ class GoalSamplerConfig:
         social_neighbours: M, the nearest other agents (at the last observed frame) whose last two
             observed positions enter the history code (0 = history only; module docstring).
         nbr_hidden: per-neighbour encoder hidden layers (input 4 normalised offsets).
-        members: S (default 3), a seed ensemble: phase 0 trains S samplers (seeds ``seed``, ``seed + 1``, ...; the first is
+        members: S (default 5), a seed ensemble: phase 0 trains S samplers (seeds ``seed``, ``seed + 1``, ...; the first is
             the one a single sampler would be) and :meth:`GoalSampler.sample` pools their candidates, each
             member drawing ``num_candidates`` (module docstring). 1 = one sampler; runs saved before this field
             existed load as 1.
@@ -265,7 +269,7 @@ class GoalSamplerConfig:
     decollide_iters: int = 50
     social_neighbours: int = 8
     nbr_hidden: tuple = (64, 64)
-    members: int = 3
+    members: int = 5
     scale_augment: float = 0.3466  # ln(2) / 2: s in [0.71, 1.41]
 
 
