@@ -177,7 +177,8 @@ def test_goal_gain_bad_arguments_exit_2_and_markdown_averages_the_gain_chosen_on
     from benchmarks.goal_gain import markdown as gain_md
 
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    for extra in (["--gains", "0,1"], ["--gains", "one"], ["--val-windows", "0"], []):  # [] : no run in tmp_path
+    for extra in (["--gains", "0,1"], ["--gains", "one"], ["--val-windows", "0"], ["--splits", "train"],
+                  ["--velocity-steps", "0,2"], ["--velocity-steps", "x"], []):  # [] : no run in tmp_path
         proc = subprocess.run([sys.executable, "-m", "benchmarks.goal_gain", "--runs", str(tmp_path), "--scenes", "eth",
                                *extra], capture_output=True, text=True, env=env)
         assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1, (extra, proc.stderr)

@@ -509,6 +509,35 @@ def test_goal_candidates_benchmark(cli_run, tmp_path):
         assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1 and says in proc.stderr
 
 
+def test_goal_gain_benchmark_scores_pairs_equal_to_the_runs_own_rows(cli_run, tmp_path):
+    """``benchmarks.goal_gain --velocity-steps 1,2,4 --splits val`` with the run's subset and seed: the (c, n) rows the
+    run scored itself come out equal to its ``metrics.json`` rows, the test split is not forecast, and the gain at
+    the history rule's n over both grids is the argmin of the run's rows and the new ones at that n."""
+    from benchmarks.goal_gain import main as gain_main
+
+    _, run = cli_run
+    gain = json.loads((run / "metrics.json").read_text())["goal_gain"]
+    windows = json.loads((run / "config.json").read_text())["gain_val_windows"]
+    res = gain_main(["--runs", str(run.parent), "--scenes", run.name, "--gains", "1,3", "--velocity-steps", "1,2,4",
+                     "--splits", "val", "--val-windows", str(windows), "--out", str(tmp_path)])[run.name]
+    assert "test" not in res and len(res["val"]["gains"]) == 6
+    a = res["against_run"]
+    assert (a["shared_rows"], a["equal_rows"]) == (3, 3)  # c = 1 at n = 1, 2, 4
+    n = gain["test"]["velocity_steps"]
+    assert a["rule_velocity_steps"] == n and a["run_gain_at_rule"] == gain["test"]["goal_gain"]
+    at = [r for r in gain["val"] if r["velocity_steps"] == n] + [r for r in res["val"]["gains"].values()
+                                                                 if r["gain"] == 3.0 and r["velocity_steps"] == n]
+    assert a["union_gain_at_rule"] == min(at, key=lambda r: r["ade"])["gain"]
+    md = (tmp_path / "goal_gain.md").read_text()
+    assert f"| {run.name} | 3 | 3 | {n} | {a['run_gain_at_rule']:g} | {a['union_gain_at_rule']:g} |" in md
+    three = res["val"]["gains"][f"c=3,n={n}"]
+    assert f"| {run.name} | val ({res['val']['num_scored']}) | {n} |" in md and f"{three['ade']:.4f}" in md
+    # another subset: no row is shared, so no choice over both grids is claimed
+    other = gain_main(["--runs", str(run.parent), "--scenes", run.name, "--gains", "1", "--velocity-steps", "1",
+                       "--splits", "val", "--val-windows", "1", "--out", str(tmp_path / "one")])[run.name]
+    assert other["against_run"]["shared_rows"] == 0 and "union_gain_at_rule" not in other["against_run"]
+
+
 def test_seed_ensemble_trains_extra_members_without_changing_phases_1_and_2(cli_run, crowd, tmp_path):
     """``goal.members = 2``: phase 0 trains a second sampler (``goal_sampler_m1.pt``, seed + 1) from RNG state that
     is put back afterwards, so phases 1-2 end with the very parameters of the default run (one sampler); the test
