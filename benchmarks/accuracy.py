@@ -86,7 +86,7 @@ def parse_args(argv=None):
     ap.add_argument("--budget", default="default", choices=list(BUDGETS), help="training budget (default %(default)s)")
     ap.add_argument("--jobs", type=int, default=1, help="experiments trained at once (one torch thread each)")
     ap.add_argument("--runs", default=str(REPO_ROOT / "runs" / "accuracy"), help="run directories (default %(default)s)")
-    ap.add_argument("--out", default=str(REPO_ROOT / "benchmarks" / "results"), help="where accuracy.{json,md} go")
+    ap.add_argument("--out", default=str(REPO_ROOT / "benchmarks" / "results" / "accuracy"), help="where accuracy.{json,md} go")
     ap.add_argument("--reuse", action="store_true", help="score existing finished runs instead of retraining them")
     ap.add_argument("--reforecast", action="store_true",
                     help="keep the finished runs' trained weights but forecast and score them again with this code "

@@ -32,9 +32,9 @@ Variants (:data:`VARIANTS`, each a set of ``GoalSamplerConfig`` fields over the 
 code also reads the 8 nearest agents' last two observed positions), ``neighbours4`` and ``neighbours16``
 (4 or 16 of them), ``wide`` (the default with every hidden layer 256 wide and a 128-dim history code),
 ``noscale`` (no scale augmentation, ``scale_augment`` 0, the default before it), ``scale2`` and ``scale14`` (scale
-factors from 0.5 to 2 and from 0.71 to 1.41, the default; ``benchmarks/results/goal_scale/``).
+factors from 0.5 to 2 and from 0.71 to 1.41, the default; ``benchmarks/results/goal_ablation/``).
 Every process uses one torch thread. Writes ``OUT/goal_ablation.json`` and ``OUT/goal_ablation.md``
-(default OUT ``benchmarks/results``).
+(default OUT ``benchmarks/results/goal_ablation``).
 """
 from __future__ import annotations
 
@@ -90,7 +90,7 @@ def parse_args(argv=None):
                     "more also score their pooled ensemble")
     ap.add_argument("--draws", type=int, default=1, help="test candidate draws per trained sampler (default 1)")
     ap.add_argument("--jobs", type=int, default=1, help="trainings at once (one torch thread each)")
-    ap.add_argument("--out", default="benchmarks/results", help="folder for goal_ablation.{json,md}")
+    ap.add_argument("--out", default="benchmarks/results/goal_ablation", help="folder for goal_ablation.{json,md}")
     return ap.parse_args(argv)
 
 

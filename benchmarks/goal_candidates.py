@@ -15,7 +15,7 @@ unchanged: the count is a test-time setting, ``inference.predict --num-candidate
    of the test split: best-of-20 ADE/FDE, the goals' own best-of-20 FDE, the collision rate, and the time
    spent drawing the goals.
 
-Writes ``OUT/goal_candidates.json`` and ``OUT/goal_candidates.md`` (default OUT ``benchmarks/results``).
+Writes ``OUT/goal_candidates.json`` and ``OUT/goal_candidates.md`` (default OUT ``benchmarks/results/goal_candidates``).
 """
 from __future__ import annotations
 

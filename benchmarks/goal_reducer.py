@@ -16,7 +16,7 @@ their trained weights unchanged (the reducer is a test-time step):
    scored agent of the test split, none filtered: best-of-20 ADE/FDE, the goals' own best-of-20 FDE and
    the collision rate (sample ``k`` of every agent together).
 
-Writes ``OUT/goal_reducer.json`` and ``OUT/goal_reducer.md`` (default OUT ``benchmarks/results``).
+Writes ``OUT/goal_reducer.json`` and ``OUT/goal_reducer.md`` (default OUT ``benchmarks/results/goal_reducer``).
 """
 from __future__ import annotations
 
@@ -118,7 +118,7 @@ def run_parser(name: str, doc: str, scenes: str) -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog=f"python -m benchmarks.{name}", description=doc.split("\n")[0])
     ap.add_argument("--runs", required=True, help="folder of finished benchmarks.accuracy runs (DIR/<scene>)")
     ap.add_argument("--scenes", default=scenes)
-    ap.add_argument("--out", default="benchmarks/results", help=f"folder for {name}.{{json,md}}")
+    ap.add_argument("--out", default=f"benchmarks/results/{name}", help=f"folder for {name}.{{json,md}}")
     ap.add_argument("--threads", type=int, default=1, help="torch threads per scene process")
     ap.add_argument("--jobs", type=int, default=1, help="scenes evaluated in parallel processes")
     return ap

@@ -1,7 +1,7 @@
 """Speed and scale of BNSP-SFM against the hardware's floor and the reference code's figures.
 
 ``python -m benchmarks.speed [--budget full|quick|smoke] [--threads N] [--data eth_ucy:zara1]``
-(``make bench-speed``) writes ``benchmarks/results/speed.{json,md,png}``:
+(``make bench-speed``) writes ``benchmarks/results/speed/speed.{json,md,png}``:
 
 * **matmul**: this machine's float32 matrix-multiply rate (best of a few 2048^3 products) at the
   benchmark's thread count. It is the roofline every figure below is divided by.
@@ -48,7 +48,7 @@ from pathlib import Path
 from benchmarks.provenance import git_commit
 
 REPO = Path(__file__).resolve().parent.parent
-RESULTS = REPO / "benchmarks" / "results"
+RESULTS = REPO / "benchmarks" / "results" / "speed"
 K = 20
 # Reference code (authors' implementation) on a 2-core machine, float64, random weights, as stated in the
 # issue that set these targets: trajectories (of 12 steps) per second and agent-windows per second.

@@ -16,7 +16,7 @@ imports, data loading and model construction, i.e. what training itself adds. A 
 
 Throughput is in agent-windows per second: *rolled* agents (every real agent of a window is rolled
 out and enters the ELBO's rollout) and *scored* agents (present in all 20 frames; the only ones whose
-residuals phase 2 fits). Results go to ``benchmarks/results/train_throughput.json`` with the commit,
+residuals phase 2 fits). Results go to ``benchmarks/results/train_throughput/train_throughput.json`` with the commit,
 the machine and the command.
 
 Torch runs with ``--threads`` intra-op threads (default 1): on a shared 2-core machine two threads
@@ -38,7 +38,7 @@ from pathlib import Path
 
 from benchmarks.provenance import git_commit
 
-RESULTS = Path(__file__).resolve().parent / "results" / "train_throughput.json"
+RESULTS = Path(__file__).resolve().parent / "results" / "train_throughput" / "train_throughput.json"
 REPO = Path(__file__).resolve().parent.parent
 DEFAULT_DATA = ("synthetic", "eth_ucy:zara1")
 DEFAULT_BATCH_SIZES = (16, 32, 64)

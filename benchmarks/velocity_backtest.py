@@ -12,7 +12,7 @@ As a check of the rule **against the future** (analysis only, never used by a fo
 the error of a constant-velocity extrapolation over the first six future steps from the last observed position with
 each window's velocity (mean over the scored agents), and the n that would have been best there.
 
-Writes ``OUT/velocity_backtest.json`` and ``OUT/velocity_backtest.md`` (default OUT ``benchmarks/results``).
+Writes ``OUT/velocity_backtest.json`` and ``OUT/velocity_backtest.md`` (default OUT ``benchmarks/results/velocity_backtest``).
 """
 from __future__ import annotations
 
@@ -91,7 +91,7 @@ def parse_args(argv=None):
     ap = argparse.ArgumentParser(prog="python -m benchmarks.velocity_backtest", description=__doc__.split("\n")[0])
     ap.add_argument("--specs", default=",".join(SPECS), help="comma-separated data specs")
     ap.add_argument("--windows", default="1,2,4", help="initial-velocity windows n to compare (default 1,2,4)")
-    ap.add_argument("--out", default="benchmarks/results")
+    ap.add_argument("--out", default="benchmarks/results/velocity_backtest")
     return ap.parse_args(argv)
 
 

@@ -7,7 +7,7 @@
   metric unit of SDD; the model itself runs in the pixels of each scene's image, ETH/UCY through its
   homography, SDD through its scale). Beside it, in-domain: the SDD-trained model on the same test windows.
 * SDD -> ETH/UCY (the reverse): the SDD-trained model on each of the five leave-one-out ETH/UCY test sets,
-  in metres. Beside it, in-domain: the leave-one-out models of ``benchmarks/results/accuracy.json`` (the
+  in metres. Beside it, in-domain: the leave-one-out models of ``benchmarks/results/accuracy/accuracy.json`` (the
   accuracy benchmark, its own budget and the full test sets; read, not retrained here, and labelled so),
   and constant velocity on the same test windows as a budget-free reference.
 
@@ -34,7 +34,7 @@ from inference.forecast import draw_goals, forecast
 # Paper Table 5 (trained on ETH/UCY, tested on SDD, px) and the in-domain SDD numbers it quotes (Table 2).
 PAPER_CROSS = {"BNSP-SFM": (6.55, 10.59), "NSP-SFM": (6.65, 10.60), "Y-net": (30.59, 51.43)}
 PAPER_IN_DOMAIN = {"BNSP-SFM": (6.46, 10.49), "NSP-SFM": (6.52, 10.61), "Y-net": (7.85, 11.85)}
-ACCURACY_JSON = common.REPO_ROOT / "benchmarks" / "results" / "accuracy.json"
+ACCURACY_JSON = common.REPO_ROOT / "benchmarks" / "results" / "accuracy" / "accuracy.json"
 
 
 def parse_args(argv=None):
@@ -143,7 +143,7 @@ def claims(res: dict) -> list[str]:
     ]
     acc = b["average"].get("accuracy_json")
     rev = (f"in-domain leave-one-out {acc['ade']:.3f}/{acc['fde']:.3f} m (accuracy benchmark, its own budget)"
-           if acc else "no in-domain ETH/UCY number (benchmarks/results/accuracy.json missing)")
+           if acc else "no in-domain ETH/UCY number (benchmarks/results/accuracy/accuracy.json missing)")
     out.append(f"Reverse direction (not in the paper): trained on SDD, AVG over the five ETH/UCY test sets "
                f"{b['average']['cross']['ade']:.3f}/{b['average']['cross']['fde']:.3f} m against {rev} and constant "
                f"velocity {b['average']['cv']['ade']:.3f}/{b['average']['cv']['fde']:.3f} m.")
