@@ -1,5 +1,11 @@
-"""Goal sampler (phase 0): site shapes, a short fit, sampling shapes, k-means, no peeking at the future."""
+"""Goal sampler (phase 0): site shapes, a short fit, sampling under a forecast policy, goal reduction, no peeking at
+the future, the layers."""
 from __future__ import annotations
+
+import ast
+import dataclasses
+from pathlib import Path
+from types import SimpleNamespace
 
 import pyro
 import pytest
@@ -8,12 +14,18 @@ from pyro import poutine
 from pyro.infer import SVI, Trace_ELBO
 
 from bnsp_pyro.data.batch import H_OBS
+from bnsp_pyro.goal_reduction import (DECOLLIDE_ITERS, DECOLLIDE_NEIGHBOURS, DECOLLIDE_PX, KMEANS_ITERS,
+                                      KMEDIANS_ITERS, decollide, kmeans, reduce_candidates)
+from inference.goals import model_goals, sample_goals
+from inference.phase0 import goal_batches
+from inference.policy import ForecastPolicy
 from models import sites as S
-from models.goal_sampler import GOAL_Z, GoalBatch, GoalSampler, GoalSamplerConfig, goal_batches, kmeans
+from models.goal_sampler import FORECAST_BUFFERS, GOAL_Z, GoalBatch, GoalSampler, GoalSamplerConfig
 
-SMALL = GoalSamplerConfig(hist_hidden=(32,), feat_dim=16, enc_hidden=(32,), dec_hidden=(32,), z_dim=4,
-                          num_candidates=200)
+SMALL = GoalSamplerConfig(hist_hidden=(32,), feat_dim=16, enc_hidden=(32,), dec_hidden=(32,), z_dim=4)
+POLICY = ForecastPolicy(num_candidates=200)  # the default goal fields with fewer candidates
 F = 12  # future steps: the goal is p^{H-1} + F v for the constant-velocity toy
+REPO = Path(__file__).resolve().parents[1]
 
 
 def toy(W=16, A=4, seed=0):
@@ -25,6 +37,25 @@ def toy(W=16, A=4, seed=0):
     valid = torch.rand(W, A, generator=g) > 0.2
     valid[:, 0] = True
     return pos, valid
+
+
+def policy(**kw) -> ForecastPolicy:
+    return dataclasses.replace(POLICY, **kw)
+
+
+def raw(k: int, **kw) -> ForecastPolicy:
+    """K raw draws per agent (no reduction: ``num_candidates <= K``)."""
+    return policy(num_candidates=k, **kw)
+
+
+def means(gs, hist, valid):
+    """One goal per agent at z = 0: the decoder means, free of draw order (a scale ForecastPolicy refuses)."""
+    p = SimpleNamespace(latent_scale=0.0, num_candidates=1, reducer="kmeans", order_by_bearing=True, decollide=True)
+    return sample_goals(gs, hist, valid, 1, p)
+
+
+def gen(seed):
+    return torch.Generator().manual_seed(seed)
 
 
 def site_shapes(trace):
@@ -47,12 +78,29 @@ def test_model_guide_sites_and_shapes():
     assert not free.nodes[S.GOAL]["is_observed"] and free.nodes[S.GOAL]["value"].shape == (3, 5, 1, 2)
 
 
+def test_the_module_holds_learned_parameters_only_and_the_layers_hold():
+    """No forecast-time choice is module state or a config field, and nothing below ``inference`` imports it."""
+    gs = GoalSampler(SMALL)
+    assert not set(FORECAST_BUFFERS) & set(gs.state_dict())
+    fields = {f.name for f in dataclasses.fields(GoalSamplerConfig)}
+    assert not fields & {"latent_scale", "latent_scales", "num_candidates", "cluster", "kmeans_iters", "reducer",
+                         "reducers", "kmedians_iters", "order_by_bearing", "decollide", "decollide_px",
+                         "decollide_neighbours", "decollide_iters"}
+    for rel, banned in (("models/goal_sampler.py", ("inference",)),
+                        ("bnsp_pyro/goal_reduction.py", ("inference", "models")),
+                        ("bnsp_pyro/goal_features.py", ("inference", "models"))):
+        tree = ast.parse((REPO / rel).read_text())
+        names = [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
+        names += [n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module]
+        assert not [m for m in names if m.split(".")[0] in banned], (rel, names)
+
+
 def test_svi_learns_constant_velocity_and_sample_centres_on_it():
     torch.manual_seed(0)
     pyro.set_rng_seed(0)
     pyro.clear_param_store()
     pos, valid = toy()
-    hist, _, goal = goal_batches(type("W", (), {"pos": pos, "scored": valid})())
+    hist, _, goal = goal_batches(SimpleNamespace(pos=pos, scored=valid))
     gs = GoalSampler(GoalSamplerConfig(hist_hidden=(64,), feat_dim=32, enc_hidden=(32,), dec_hidden=(64,),
                                        z_dim=2, sigma_goal_px=5.0))
     batch = GoalBatch(hist, valid, goal)
@@ -62,7 +110,7 @@ def test_svi_learns_constant_velocity_and_sample_centres_on_it():
         svi.step(batch)
     last = sum(svi.evaluate_loss(batch) for _ in range(5)) / 5
     assert last < first
-    g = gs.sample(hist, valid, 20, num_candidates=200, generator=torch.Generator().manual_seed(1))  # [K, W, A, 2]
+    g = sample_goals(gs, hist, valid, 20, POLICY, generator=gen(1))  # [K, W, A, 2]
     err = (g.mean(0) - goal).norm(dim=-1)[valid]
     travel = (goal - hist[:, :, -1]).norm(dim=-1)[valid]
     assert err.mean() < 0.2 * travel.mean(), (err.mean(), travel.mean())
@@ -71,25 +119,27 @@ def test_svi_learns_constant_velocity_and_sample_centres_on_it():
 def test_sample_shape_finite_and_padding():
     pos, valid = toy(W=5, A=3)
     gs = GoalSampler(SMALL)
-    for cluster in (True, False):
-        out = gs.sample(pos[:, :, :H_OBS], valid, 7, cluster=cluster)
+    for p in (POLICY, raw(7)):
+        out = sample_goals(gs, pos[:, :, :H_OBS], valid, 7, p)
         assert out.shape == (7, 5, 3, 2) and torch.isfinite(out).all()
     # Agents that are not valid get their last observed position.
     assert torch.equal(out[:, ~valid], pos[:, :, H_OBS - 1][~valid].expand(7, -1, -1))
 
 
 def test_kmeans_distinct_and_deterministic():
-    g = torch.Generator().manual_seed(0)
-    x = torch.randn(6, 300, 2, generator=g) * 10
-    a = kmeans(x, 20, 10, torch.Generator().manual_seed(3))
-    b = kmeans(x, 20, 10, torch.Generator().manual_seed(3))
+    x = torch.randn(6, 300, 2, generator=gen(0)) * 10
+    a = kmeans(x, 20, 10, gen(3))
+    b = kmeans(x, 20, 10, gen(3))
     assert a.shape == (6, 20, 2) and torch.equal(a, b)
     d = torch.cdist(a, a) + torch.eye(20) * 1e9
     assert (d.min(-1).values > 1e-4).all()  # K distinct centres per batch row
+    assert torch.equal(reduce_candidates(x, 20, "kmeans", gen(3)), kmeans(x, 20, KMEANS_ITERS, gen(3)))
+    assert torch.equal(reduce_candidates(x, 20, "kmedians", gen(3)),
+                       kmeans(x, 20, KMEANS_ITERS, gen(3), median_iters=KMEDIANS_ITERS))
     gs = GoalSampler(SMALL)
     pos, valid = toy(W=4, A=3)
-    s1 = gs.sample(pos[:, :, :H_OBS], valid, 20, generator=torch.Generator().manual_seed(5))
-    s2 = gs.sample(pos[:, :, :H_OBS], valid, 20, generator=torch.Generator().manual_seed(5))
+    s1 = sample_goals(gs, pos[:, :, :H_OBS], valid, 20, POLICY, generator=gen(5))
+    s2 = sample_goals(gs, pos[:, :, :H_OBS], valid, 20, POLICY, generator=gen(5))
     assert torch.equal(s1, s2)
     cent = s1.permute(1, 2, 0, 3)[valid]  # [B, K, 2]
     assert ((torch.cdist(cent, cent) + torch.eye(20) * 1e9).min(-1).values > 1e-6).all()
@@ -99,27 +149,46 @@ def test_sampler_never_reads_the_future():
     pos, valid = toy(W=4, A=3)
     poisoned = pos.clone()
     poisoned[:, :, H_OBS:] = float("nan")
-    hist, v, _ = goal_batches(type("W", (), {"pos": poisoned, "scored": valid})())
+    hist, v, _ = goal_batches(SimpleNamespace(pos=poisoned, scored=valid))
     gs = GoalSampler(SMALL)
-    out = gs.sample(hist, v, 10, generator=torch.Generator().manual_seed(0))
-    clean = gs.sample(pos[:, :, :H_OBS], valid, 10, generator=torch.Generator().manual_seed(0))
+    out = sample_goals(gs, hist, v, 10, POLICY, generator=gen(0))
+    clean = sample_goals(gs, pos[:, :, :H_OBS], valid, 10, POLICY, generator=gen(0))
     assert torch.isfinite(out).all() and torch.equal(out, clean)
 
 
 @pytest.mark.parametrize("rotate", [False, True])
 def test_translation_invariance(rotate):
     pos, valid = toy(W=3, A=2)
-    gs = GoalSampler(GoalSamplerConfig(**{**SMALL.__dict__, "rotate": rotate}))
+    gs = GoalSampler(dataclasses.replace(SMALL, rotate=rotate))
     shift = torch.tensor([123.0, -45.0])
-    a = gs.sample(pos[:, :, :H_OBS], valid, 5, cluster=False, generator=torch.Generator().manual_seed(0))
-    b = gs.sample(pos[:, :, :H_OBS] + shift, valid, 5, cluster=False, generator=torch.Generator().manual_seed(0))
+    a = sample_goals(gs, pos[:, :, :H_OBS], valid, 5, raw(5), generator=gen(0))
+    b = sample_goals(gs, pos[:, :, :H_OBS] + shift, valid, 5, raw(5), generator=gen(0))
     torch.testing.assert_close(b[:, valid], a[:, valid] + shift, atol=1e-3, rtol=0)
 
 
-def test_train_goal_sampler_phase0_checkpoint(tmp_path):
+def test_model_goals_runs_one_generator_through_its_calls():
+    """``model_goals`` draws from the observed history with the policy's fields; its one seeded generator runs on
+    through successive chunks, as the test forecast draws them."""
+    from bnsp_pyro.data import load_split
+    from inference.goals import observed_history
+
+    win = load_split("synthetic", "val").index(slice(0, 6))
+    gs = GoalSampler(SMALL)
+    fn = model_goals(gs, POLICY, seed=4)
+    a, b = fn(win.index(slice(0, 3)), 5), fn(win.index(slice(3, 6)), 5)
+    g = gen(4)
+    for part, got in ((win.index(slice(0, 3)), a), (win.index(slice(3, 6)), b)):
+        hist, rolled = observed_history(part)
+        assert torch.equal(got, sample_goals(gs, hist, rolled, 5, POLICY, generator=g))
+    assert not torch.equal(model_goals(gs, policy(latent_scale=0.5), seed=4)(win.index(slice(0, 3)), 5), a)
+
+
+def test_phase0_trains_checkpoints_resumes_and_scores_latent_scales(tmp_path):
+    """Phase 0 returns the best validation weights, frozen, in a checkpoint without forecast-time buffers; resuming a
+    finished phase changes nothing; :func:`latent_scale_scores` at scale 1 is phase 0's own validation score."""
     from bnsp_pyro.data import load_split
     from inference.fit import Checkpoint
-    from models.goal_sampler import train_goal_sampler
+    from inference.phase0 import latent_scale_scores, train_goal_sampler
 
     win = load_split("synthetic", "val")
     train, val = win.index(slice(0, 40)), win.index(slice(40, 60))
@@ -128,30 +197,32 @@ def test_train_goal_sampler_phase0_checkpoint(tmp_path):
               val_agents=100, val_candidates=50)
     gs, st = train_goal_sampler(train, val, SMALL, ckpt=ckpt, **kw)
     assert st["step"] == 6 and st["done"]
-    assert (torch.tensor(SMALL.latent_scales) == gs.latent_scale).any()  # exact, in the buffer's float32
     assert (tmp_path / "ckpt.pt").exists() and not any(p.requires_grad for p in gs.parameters())
-    # The reducer is the one with the smaller validation score, and the checkpoint keeps it.
-    assert set(st["reducer_scores"]) == set(SMALL.reducers)
-    assert gs.reducer == min(st["reducer_scores"], key=st["reducer_scores"].get)
+    saved = torch.load(tmp_path / "ckpt.pt", map_location="cpu", weights_only=True)["model"]
+    assert not set(FORECAST_BUFFERS) & set(saved)
+    scores = latent_scale_scores(gs, val, (0.5, 1.0), seed=0, val_agents=100, val_candidates=50)
+    assert list(scores) == [0.5, 1.0] and scores[1.0] == st["best_score"]
+    gs.pool = [GoalSampler(SMALL)]  # the other members are not drawn: each member is scored alone
+    assert latent_scale_scores(gs, val, (0.5, 1.0), seed=0, val_agents=100, val_candidates=50) == scores
+    assert len(gs.pool) == 1
     again = Checkpoint(tmp_path / "ckpt.pt", GoalSampler(SMALL))  # resume: the phase is already done
-    assert float(again.module.latent_scale) == float(gs.latent_scale)
-    assert again.module.reducer == gs.reducer
-    _, st2 = train_goal_sampler(train, val, SMALL, ckpt=again, **kw)
+    gs2, st2 = train_goal_sampler(train, val, SMALL, ckpt=again, **kw)
     assert st2["best_step"] == st["best_step"]
+    for (k, x), y in zip(gs.state_dict().items(), gs2.state_dict().values()):
+        assert torch.equal(x, y), k
 
 
 def test_goals_ordered_by_bearing_in_the_heading_frame():
     """Each agent's K goals come sorted by bearing from its own heading (the joint-sample coupling), and the
     ordering is a permutation: the same set of goals as unordered sampling."""
-    from models.goal_sampler import heading_frame
+    from bnsp_pyro.goal_features import heading_frame
 
     pos, valid = toy(W=4, A=3)
     hist = pos[:, :, :H_OBS]
-    gs = GoalSampler(GoalSamplerConfig(**{**SMALL.__dict__, "decollide": False}))
-    off = GoalSampler(GoalSamplerConfig(**{**SMALL.__dict__, "order_by_bearing": False, "decollide": False}))
-    off.load_state_dict(gs.state_dict())
-    a = gs.sample(hist, valid, 9, num_candidates=100, generator=torch.Generator().manual_seed(2))
-    b = off.sample(hist, valid, 9, num_candidates=100, generator=torch.Generator().manual_seed(2))
+    gs = GoalSampler(SMALL)
+    a = sample_goals(gs, hist, valid, 9, policy(num_candidates=100, decollide=False), generator=gen(2))
+    b = sample_goals(gs, hist, valid, 9, policy(num_candidates=100, decollide=False, order_by_bearing=False),
+                     generator=gen(2))
     o, R = heading_frame(hist, SMALL.min_heading_px)
     local = torch.einsum("waij,kwaj->kwai", R, a - o)
     ang = torch.atan2(local[..., 1], local[..., 0])[:, valid]  # [K, B]
@@ -167,7 +238,7 @@ def test_kmedians_finds_the_geometric_median_and_lowers_the_summed_distance():
     x = torch.tensor([[[0.0, 0.0], [1.0, 0.0], [10.0, 0.0]]])  # collinear: the median is the middle point
     torch.testing.assert_close(kmeans(x, 1, 5), torch.tensor([[[11 / 3, 0.0]]]))
     torch.testing.assert_close(kmeans(x, 1, 5, median_iters=200), torch.tensor([[[1.0, 0.0]]]), atol=1e-2, rtol=0)
-    g = torch.Generator().manual_seed(0)
+    g = gen(0)
     centres = torch.randn(8, 5, 2, generator=g) * 50
     heavy = torch.distributions.StudentT(1.5).sample((8, 400, 2)) * 4  # long-tailed clusters
     pts = centres[:, torch.randint(5, (400,), generator=g)] + heavy  # [8, 400, 2]
@@ -175,32 +246,37 @@ def test_kmedians_finds_the_geometric_median_and_lowers_the_summed_distance():
     def summed(c):
         return torch.cdist(pts, c).min(-1).values.sum(-1)  # [8]
 
-    km = kmeans(pts, 5, 10, torch.Generator().manual_seed(1))
-    kmed = kmeans(pts, 5, 10, torch.Generator().manual_seed(1), median_iters=10)
+    km = kmeans(pts, 5, 10, gen(1))
+    kmed = kmeans(pts, 5, 10, gen(1), median_iters=10)
     assert (summed(kmed) <= summed(km) + 1e-3).all() and (summed(kmed) < summed(km) - 1e-3).any()
 
 
-def test_reducer_buffer_saved_loaded_and_older_checkpoints_mean_kmeans():
+def test_the_reducer_is_the_policys_and_older_checkpoints_with_forecast_buffers_load(tmp_path):
+    """A checkpoint that kept ``latent_scale`` / ``use_kmedians`` as buffers loads (those two keys are dropped: they
+    are not weights) and samples exactly as one without them; any other unexpected key still fails. The reducer
+    comes from the policy, and an unknown one is refused."""
+    from bnsp_pyro.errors import DataError
+    from inference.goals import load_goal_sampler
+
     pos, valid = toy(W=4, A=3)
     hist = pos[:, :, :H_OBS]
     gs = GoalSampler(SMALL)
-    assert gs.reducer == "kmedians"  # the config's initial reducer
-    gs.use_kmedians.fill_(False)
-    other = GoalSampler(SMALL)
-    other.load_state_dict(gs.state_dict())
-    assert other.reducer == "kmeans"
-    state = {k: v for k, v in gs.state_dict().items() if k != "use_kmedians"}  # saved before the reducer existed
+    state = {**gs.state_dict(), "latent_scale": torch.tensor(0.8), "use_kmedians": torch.tensor(True)}
     old = GoalSampler(SMALL)
     old.load_state_dict(state)
-    assert old.reducer == "kmeans"
-    gen = lambda: torch.Generator().manual_seed(4)  # noqa: E731
-    a = old.sample(hist, valid, 6, generator=gen())
-    torch.testing.assert_close(a, old.sample(hist, valid, 6, generator=gen(), reducer="kmeans"))
-    assert not torch.equal(a, old.sample(hist, valid, 6, generator=gen(), reducer="kmedians"))
+    a = sample_goals(old, hist, valid, 6, policy(reducer="kmeans"), generator=gen(4))
+    assert torch.equal(a, sample_goals(gs, hist, valid, 6, policy(reducer="kmeans"), generator=gen(4)))
+    assert not torch.equal(a, sample_goals(old, hist, valid, 6, policy(reducer="kmedians"), generator=gen(4)))
+    with pytest.raises(RuntimeError, match="Unexpected"):
+        GoalSampler(SMALL).load_state_dict({**gs.state_dict(), "something_else": torch.tensor(1.0)})
+    torch.save({"model": state}, tmp_path / "goal_sampler.pt")  # a run directory written with the buffers
+    loaded = load_goal_sampler(tmp_path, dataclasses.replace(SMALL, members=1))
+    assert torch.equal(sample_goals(loaded, hist, valid, 6, policy(reducer="kmeans"), generator=gen(4)), a)
+    bad = SimpleNamespace(**{**POLICY.__dict__, "reducer": "kmeans++"})
     with pytest.raises(ValueError, match="reducer"):
-        old.sample(hist, valid, 6, reducer="kmeans++")
-    with pytest.raises(ValueError, match="reducer"):
-        GoalSampler(GoalSamplerConfig(reducer="median"))
+        sample_goals(gs, hist, valid, 6, bad)
+    with pytest.raises(DataError, match="reducer"):
+        ForecastPolicy(reducer="median")
 
 
 def test_random_draws_use_the_generators_device_then_move():
@@ -208,7 +284,7 @@ def test_random_draws_use_the_generators_device_then_move():
     sampler draws on the generator's device and moves the numbers (checked here with the meta device and a
     spy; the meta device itself accepts any generator). A seeded CPU generator gives the same numbers as
     plain ``torch.randn``, and k-means on another device keeps its tensors there."""
-    from models.goal_sampler import _random
+    from bnsp_pyro.goal_features import draw
 
     seen = []
 
@@ -216,43 +292,43 @@ def test_random_draws_use_the_generators_device_then_move():
         seen.append(torch.device(device))
         return torch.randn(*args, generator=generator, device=device)
 
-    out = _random(spy, (3, 2), generator=torch.Generator().manual_seed(0), device="meta")
+    out = draw(spy, (3, 2), generator=gen(0), device="meta")
     assert seen == [torch.device("cpu")] and out.device.type == "meta" and out.shape == (3, 2)
-    a = _random(torch.randn, (5,), generator=torch.Generator().manual_seed(1), device="cpu")
-    torch.testing.assert_close(a, torch.randn(5, generator=torch.Generator().manual_seed(1)))
-    c = kmeans(torch.randn(4, 50, 2).to("meta"), 3, 2, torch.Generator().manual_seed(0), median_iters=2)
+    a = draw(torch.randn, (5,), generator=gen(1), device="cpu")
+    torch.testing.assert_close(a, torch.randn(5, generator=gen(1)))
+    c = kmeans(torch.randn(4, 50, 2).to("meta"), 3, 2, gen(0), median_iters=2)
     assert c.device.type == "meta" and c.shape == (4, 3, 2)
 
 
-SOCIAL = GoalSamplerConfig(**{**SMALL.__dict__, "social_neighbours": 3, "nbr_hidden": (16,)})
+SOCIAL = dataclasses.replace(SMALL, social_neighbours=3, nbr_hidden=(16,))
 
 
 def test_neighbour_offsets_known_answer_absent_agents_and_chunks(monkeypatch):
     """Agents on a line at x = 0, 1, 3, 10 (last frame; each moved +1 in x over the last step): agent 0's
     nearest are 1, 2, 3 in that order; an agent that is not present is never a neighbour, nor is the agent
     itself; unused slots are masked and zero. Blocks of windows give the same answer as one pass."""
-    import models.goal_sampler as mg
+    import bnsp_pyro.goal_features as gf
 
     x = torch.tensor([0.0, 1.0, 3.0, 10.0])
     hist = torch.zeros(1, 4, H_OBS, 2)
     hist[..., 0] = x.view(1, 4, 1) + torch.arange(H_OBS).float() - (H_OBS - 1)  # ends at x at frame H-1
     present = torch.tensor([[True, True, True, True]])
-    off, mask = mg.neighbour_offsets(hist, present, 3)
+    off, mask = gf.neighbour_offsets(hist, present, 3)
     assert off.shape == (1, 4, 3, 2, 2) and mask.all()
     torch.testing.assert_close(off[0, 0, :, 1, 0], torch.tensor([1.0, 3.0, 10.0]))  # at frame H-1
     torch.testing.assert_close(off[0, 0, :, 0, 0], torch.tensor([0.0, 2.0, 9.0]))  # at frame H-2
     torch.testing.assert_close(off[0, 3, :, 1, 0], torch.tensor([-7.0, -9.0, -10.0]))
     present[0, 1] = False
-    off, mask = mg.neighbour_offsets(hist, present, 3)
+    off, mask = gf.neighbour_offsets(hist, present, 3)
     assert mask[0, 0].tolist() == [True, True, False] and (off[0, 0, 2] == 0).all()
     torch.testing.assert_close(off[0, 0, :2, 1, 0], torch.tensor([3.0, 10.0]))
     assert not mask[0, 1].any()  # the absent agent's own slots too (it is not scored at prediction)
-    off5, mask5 = mg.neighbour_offsets(hist, present, 5)  # more slots than other agents
+    off5, mask5 = gf.neighbour_offsets(hist, present, 5)  # more slots than other agents
     assert off5.shape == (1, 4, 5, 2, 2) and mask5.sum().item() == 3 * 2
     pos, valid = toy(W=9, A=5)
-    full = mg.neighbour_offsets(pos[:, :, :H_OBS], valid, 3)
-    monkeypatch.setattr(mg, "_NBR_CHUNK_WINDOWS", 2)
-    blocks = mg.neighbour_offsets(pos[:, :, :H_OBS], valid, 3)
+    full = gf.neighbour_offsets(pos[:, :, :H_OBS], valid, 3)
+    monkeypatch.setattr(gf, "NBR_CHUNK_WINDOWS", 2)
+    blocks = gf.neighbour_offsets(pos[:, :, :H_OBS], valid, 3)
     assert torch.equal(full[0], blocks[0]) and torch.equal(full[1], blocks[1])
 
 
@@ -264,61 +340,45 @@ def test_social_sampler_is_rotation_equivariant_and_reads_only_present_neighbour
     pos, valid = toy(W=3, A=4, seed=1)
     hist = pos[:, :, :H_OBS]
     gs = GoalSampler(SOCIAL)
-    gen = lambda: torch.Generator().manual_seed(0)  # noqa: E731
-    a = gs.sample(hist, valid, 6, cluster=False, generator=gen())
+    a = sample_goals(gs, hist, valid, 6, raw(6), generator=gen(0))
     th = torch.tensor(0.7)
     Rm = torch.stack([torch.stack([th.cos(), -th.sin()]), torch.stack([th.sin(), th.cos()])])
     shift = torch.tensor([50.0, -20.0])
-    b = gs.sample(hist @ Rm.T + shift, valid, 6, cluster=False, generator=gen())
+    b = sample_goals(gs, hist @ Rm.T + shift, valid, 6, raw(6), generator=gen(0))
     torch.testing.assert_close(b[:, valid], (a @ Rm.T + shift)[:, valid], atol=1e-3, rtol=0)
-    perm = torch.tensor([2, 0, 3, 1])  # z = 0 (latent_scale 0): the decoder means, free of draw order
-    a0 = gs.sample(hist, valid, 1, cluster=False, latent_scale=0.0)
-    p0 = gs.sample(hist[:, perm], valid[:, perm], 1, cluster=False, latent_scale=0.0)
+    perm = torch.tensor([2, 0, 3, 1])
+    a0 = means(gs, hist, valid)
+    p0 = means(gs, hist[:, perm], valid[:, perm])
     torch.testing.assert_close(p0, a0[:, :, perm], atol=1e-4, rtol=0)
     w = int((valid.sum(1) >= 2).nonzero()[0])  # a window with two present agents i, j
     i, j = valid[w].nonzero().squeeze(-1)[:2].tolist()
     moved = hist.clone()
     moved[w, j] += 40.0
-    c0 = gs.sample(moved, valid, 1, cluster=False, latent_scale=0.0)
+    c0 = means(gs, moved, valid)
     assert (c0[0, w, i] - a0[0, w, i]).abs().max() > 1e-3  # i's goal moved with its neighbour
     absent = (~valid).nonzero()[0].tolist()
     ghost = hist.clone()
     ghost[absent[0], absent[1]] = 1e4  # an absent agent's (padding) positions
-    torch.testing.assert_close(gs.sample(ghost, valid, 1, cluster=False, latent_scale=0.0)[:, valid],
-                               a0[:, valid])
+    torch.testing.assert_close(means(gs, ghost, valid)[:, valid], a0[:, valid])
     with pytest.raises(ValueError, match="neighbour"):
         gs.encode(hist)
 
 
-def test_social_sampler_trains_and_older_configs_mean_history_only(tmp_path):
-    import dataclasses
-
+def test_social_sampler_trains():
     from bnsp_pyro.data import load_split
-    from inference.config import from_dict, to_dict, TrainConfig
-    from models.goal_sampler import train_goal_sampler
+    from inference.phase0 import train_goal_sampler
 
     win = load_split("synthetic", "val")
     train, val = win.index(slice(0, 40)), win.index(slice(40, 60))
     gs, st = train_goal_sampler(train, val, SOCIAL, steps=4, batch_size=64, seed=0, log=lambda *a: None,
                                 progress=False, eval_every=2, val_agents=100, val_candidates=50)
     assert st["step"] == 4 and hasattr(gs, "nbr_enc")
-    d = to_dict(TrainConfig())
-    del d["goal"]["social_neighbours"]  # a run saved before the neighbour code existed
-    assert from_dict(d).goal.social_neighbours == 0
-    del d["goal"]["members"]  # saved before seed ensembles existed: one sampler, whatever today's default
-    assert from_dict(d).goal.members == 1
-    assert TrainConfig().goal.scale_augment > 0 and from_dict(d).goal.scale_augment > 0
-    del d["goal"]["scale_augment"]  # saved before scale augmentation existed: trained without it
-    assert from_dict(d).goal.scale_augment == 0.0
-    assert from_dict({"goal": {"z_dim": 8}}).goal.scale_augment == TrainConfig().goal.scale_augment
-    # a user's config naming only some goal fields keeps the default neighbour code
-    assert from_dict({"goal": {"members": 2}}).goal == dataclasses.replace(TrainConfig().goal, members=2)
 
 
 def _line_cost_bruteforce(goals, last, valid, pair_px, m, steps=4000):
-    """J of :func:`models.goal_sampler.decollide` from densely sampled straight paths (an independent
+    """J of :func:`bnsp_pyro.goal_reduction.decollide` from densely sampled straight paths (an independent
     computation: positions at many s in [1/F, 1], the minimum distance taken over them)."""
-    from models.goal_sampler import nearest_agents
+    from bnsp_pyro.goal_features import nearest_agents
 
     s = torch.linspace(1.0 / F, 1.0, steps)
     paths = last[None, :, :, None] + (goals - last[None])[..., None, :] * s[:, None]  # [K, W, A, S, 2]
@@ -334,7 +394,6 @@ def test_decollide_known_answer_uncrosses_two_walkers():
     """Two walkers 40 px apart, each with one straight and one veering goal: the first-order slots make
     one pair of paths cross (cost 1 per direction); one swap makes both joint samples parallel."""
     from bnsp_pyro.metrics import collision_rate
-    from models.goal_sampler import decollide
 
     goals = torch.tensor([[[[100.0, 80.0], [100.0, 40.0]]], [[[100.0, 0.0], [100.0, 120.0]]]])  # [K=2, 1, 2, 2]
     last = torch.tensor([[[0.0, 0.0], [0.0, 40.0]]])
@@ -353,9 +412,7 @@ def test_decollide_known_answer_uncrosses_two_walkers():
 def test_decollide_permutes_each_agents_goals_and_lowers_the_conflict_cost():
     """On a random crowd: every agent keeps its own K goals (so no per-agent metric can change), absent
     agents are untouched, the cost J falls at every iteration, and J agrees with a brute-force one."""
-    from models.goal_sampler import decollide
-
-    g = torch.Generator().manual_seed(3)
+    g = gen(3)
     W, A, K = 6, 9, 7
     last = torch.rand(W, A, 2, generator=g) * 200
     goals = last[None] + torch.randn(K, W, A, 2, generator=g) * 60
@@ -371,21 +428,18 @@ def test_decollide_permutes_each_agents_goals_and_lowers_the_conflict_cost():
     assert _line_cost_bruteforce(out, last, valid, 20.0, 4) == pytest.approx(info["cost_after"], rel=1e-3)
 
 
-def test_sampler_decollides_by_default_without_changing_any_agents_goals():
-    """``GoalSamplerConfig.decollide`` (on by default) only re-orders the bearing-ordered goals."""
-    from models.goal_sampler import decollide
-
+def test_policy_decollides_by_default_without_changing_any_agents_goals():
+    """``ForecastPolicy.decollide`` (on by default) only re-orders the bearing-ordered goals, with the fixed
+    decollide settings; ``decollide=False`` overrides the policy."""
     pos, valid = toy(W=6, A=6, seed=4)
     hist = pos[:, :, :H_OBS]
-    on = GoalSampler(SMALL)
-    assert SMALL.decollide
-    off = GoalSampler(GoalSamplerConfig(**{**SMALL.__dict__, "decollide": False}))
-    off.load_state_dict(on.state_dict())
-    a = on.sample(hist, valid, 8, num_candidates=100, generator=torch.Generator().manual_seed(1))
-    b = off.sample(hist, valid, 8, num_candidates=100, generator=torch.Generator().manual_seed(1))
-    expected, _ = decollide(b, hist[:, :, -1], valid, SMALL.decollide_px, SMALL.decollide_neighbours,
-                            SMALL.decollide_iters)
-    assert torch.equal(a, expected)
+    gs = GoalSampler(SMALL)
+    assert ForecastPolicy().decollide
+    a = sample_goals(gs, hist, valid, 8, policy(num_candidates=100), generator=gen(1))
+    b = sample_goals(gs, hist, valid, 8, policy(num_candidates=100, decollide=False), generator=gen(1))
+    c = sample_goals(gs, hist, valid, 8, policy(num_candidates=100), generator=gen(1), decollide=False)
+    expected, _ = decollide(b, hist[:, :, -1], valid, DECOLLIDE_PX, DECOLLIDE_NEIGHBOURS, DECOLLIDE_ITERS)
+    assert torch.equal(a, expected) and torch.equal(b, c)
     torch.testing.assert_close(a[:, valid].sort(0).values, b[:, valid].sort(0).values)
 
 
@@ -393,26 +447,24 @@ def test_seed_ensemble_pools_every_members_candidates():
     """``GoalSampler.pool`` (``GoalSamplerConfig.members`` > 1): every member draws ``num_candidates`` and the
     reducer sees them all; without a reducer the k-th raw draw is member k mod S's; the first member's state
     dict is unchanged by the pool, and moving the sampler moves the members."""
-    import dataclasses
-
-    cfg = dataclasses.replace(SMALL, order_by_bearing=False, decollide=False, num_candidates=100)
+    p = policy(order_by_bearing=False, decollide=False, num_candidates=100)
     pos, valid = toy(W=4, A=3)
     hist, last = pos[:, :, :H_OBS], pos[:, :, H_OBS - 1]
     torch.manual_seed(0)
-    near, far = GoalSampler(cfg), GoalSampler(cfg)
+    near, far = GoalSampler(SMALL), GoalSampler(SMALL)
     with torch.no_grad():
         far.dec[-1].bias += 50.0  # this member's goals lie about 50 L = 5000 px from the agent
     keys = set(near.state_dict())
     near.pool = [far]
     assert set(near.state_dict()) == keys
     dist = lambda g: (g - last).norm(dim=-1)[:, valid]  # noqa: E731  [K, N]
-    alone = GoalSampler(cfg)
+    alone = GoalSampler(SMALL)
     alone.load_state_dict(near.state_dict())
-    assert (dist(alone.sample(hist, valid, 2)) < 2000).all()  # one member: every goal near
-    pooled = dist(near.sample(hist, valid, 2, generator=torch.Generator().manual_seed(1))).sort(0).values
+    assert (dist(sample_goals(alone, hist, valid, 2, p)) < 2000).all()  # one member: every goal near
+    pooled = dist(sample_goals(near, hist, valid, 2, p, generator=gen(1))).sort(0).values
     assert (pooled[0] < 2000).all() and (pooled[1] > 2000).all()  # one centre per member's cloud
-    raw = dist(near.sample(hist, valid, 4, cluster=False))
-    assert (raw[0::2] < 2000).all() and (raw[1::2] > 2000).all()  # draw k from member k mod 2
+    rawd = dist(sample_goals(near, hist, valid, 4, dataclasses.replace(p, num_candidates=4)))
+    assert (rawd[0::2] < 2000).all() and (rawd[1::2] > 2000).all()  # draw k from member k mod 2
     near.double()
     assert far.dec[-1].bias.dtype == torch.float64
 
@@ -420,8 +472,6 @@ def test_seed_ensemble_pools_every_members_candidates():
 def test_load_goal_sampler_needs_every_member(tmp_path):
     """A run whose config asks for a seed ensemble loads every member file, and one missing is a one-line
     ``DataError`` naming the file."""
-    import dataclasses
-
     from bnsp_pyro.errors import DataError
     from inference.goals import GOAL_SAMPLER_FILE, load_goal_sampler, member_file
 
@@ -435,12 +485,35 @@ def test_load_goal_sampler_needs_every_member(tmp_path):
     gs = load_goal_sampler(tmp_path, cfg)
     assert len(gs.pool) == 2 and not any(p.requires_grad for m in (gs, *gs.pool) for p in m.parameters())
     assert len(load_goal_sampler(tmp_path, dataclasses.replace(SMALL, members=1)).pool) == 0
+    torch.save({"model": GoalSampler(SOCIAL).state_dict()}, tmp_path / member_file(2))  # another config's weights
+    with pytest.raises(DataError, match="goal_sampler_m2.pt: its parameters do not fit"):
+        load_goal_sampler(tmp_path, cfg)
+
+
+def test_goals_key_follows_the_policys_goal_fields(tmp_path):
+    """The cached test goals are keyed on the goal fields of the policy (not on the gain or velocity window)."""
+    from bnsp_pyro.data import load_split
+    from inference.goals import goals_key, member_file
+
+    win = load_split("synthetic", "val").index(slice(0, 2))
+    cfg = dataclasses.replace(SMALL, members=1)
+    torch.save({"model": GoalSampler(cfg).state_dict()}, tmp_path / member_file(0))
+
+    def key(**kw):
+        return goals_key(tmp_path, win, cfg, policy(**kw), 20, 0, 32)
+
+    assert key()["policy"] == {"latent_scale": 1.0, "num_candidates": 200, "reducer": "kmedians",
+                               "order_by_bearing": True, "decollide": True}
+    for kw in ({"latent_scale": 0.8}, {"num_candidates": 300}, {"reducer": "kmeans"}, {"order_by_bearing": False},
+               {"decollide": False}):
+        assert key(**kw) != key()
+    assert key(goal_gains={1: 1.5}) == key()
 
 
 def test_scale_augmentation_scales_offsets_about_the_last_observed_position():
     """``scale_about_last``: a constant-velocity walker scaled by s is the constant-velocity walker at s times the
     speed from the same last position (history, endpoint and neighbour offsets all times s)."""
-    from models.goal_sampler import neighbour_offsets, scale_about_last
+    from bnsp_pyro.goal_features import neighbour_offsets, scale_about_last
 
     pos, valid = toy(W=3, A=4)
     hist, goal = pos[:, :, :H_OBS], pos[:, :, -1]
@@ -458,20 +531,19 @@ def test_scale_augmentation_scales_offsets_about_the_last_observed_position():
     assert scale_about_last(hist, goal, None, s)[2] is None
 
 
-def test_scale_augmented_phase0_trains_reproducibly_and_differs_from_unaugmented(tmp_path):
-    import dataclasses
-
+def test_scale_augmented_phase0_trains_reproducibly_and_differs_from_unaugmented():
     from bnsp_pyro.data import load_split
-    from models.goal_sampler import train_goal_sampler
+    from inference.phase0 import train_goal_sampler
 
     win = load_split("synthetic", "val")
     train, val = win.index(slice(0, 40)), win.index(slice(40, 60))
     kw = dict(steps=4, batch_size=64, lr=1e-2, seed=0, log=lambda *a: None, progress=False, eval_every=2,
               val_agents=100, val_candidates=50)
     aug = dataclasses.replace(SMALL, scale_augment=0.69)
+    plain = dataclasses.replace(SMALL, scale_augment=0.0)
     a, _ = train_goal_sampler(train, val, aug, **kw)
     b, _ = train_goal_sampler(train, val, aug, **kw)
-    c, _ = train_goal_sampler(train, val, SMALL, **kw)
+    c, _ = train_goal_sampler(train, val, plain, **kw)
     for (k, x), y, z in zip(a.state_dict().items(), b.state_dict().values(), c.state_dict().values()):
         assert torch.equal(x, y), k  # the augmentation draws from its own seeded generator per step
     assert any(not torch.equal(x, z) for x, z in zip(a.state_dict().values(), c.state_dict().values()))
