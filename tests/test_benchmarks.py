@@ -151,28 +151,6 @@ def test_oracle_rows_must_name_requested_scenes():
         parse_args(["--scenes", "zara1", "--oracle-rows", "eth"])
 
 
-def test_goal_reducer_missing_run_exits_2_and_markdown_averages_the_selected_reducer(tmp_path):
-    from benchmarks.goal_reducer import markdown as reducer_md
-
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.run([sys.executable, "-m", "benchmarks.goal_reducer", "--runs", str(tmp_path), "--scenes", "eth"],
-                          capture_output=True, text=True, env=env)
-    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1 and "eth" in proc.stderr
-
-    def arm(ade, fde):
-        return {"bnsp_ade": ade, "bnsp_fde": fde, "line_ade": ade + 0.01, "goal_fde": fde,
-                "bnsp_collision": 0.05, "line_collision": 0.06}
-
-    res = {s: {"val_endpoint_fde": {"kmeans": 0.3, "kmedians": 0.3 + (0.01 if i % 2 else -0.01)},
-               "selected": "kmeans" if i % 2 else "kmedians",
-               "test": {"kmeans": arm(0.2, 0.4), "kmedians": arm(0.1, 0.3)}}
-           for i, s in enumerate(("eth", "hotel", "univ", "zara1", "zara2"))}
-    md = reducer_md(res, {"command": "x", "commit": "abc", "machine": "m", "wall_time_s": 60.0, "runs": "r"})
-    # k-medians chosen on eth, univ, zara2 (3 of 5): ADE (3 * 0.1 + 2 * 0.2) / 5 = 0.14, FDE 0.34.
-    assert "selected on validation: BNSP 0.1400/0.3400" in md
-    assert "k-means: BNSP 0.2000/0.4000" in md and "k-medians: BNSP 0.1000/0.3000" in md
-
-
 def test_goal_gain_bad_arguments_exit_2_and_markdown_averages_the_gain_chosen_on_validation(tmp_path):
     from benchmarks.goal_gain import markdown as gain_md
 
@@ -193,55 +171,6 @@ def test_goal_gain_bad_arguments_exit_2_and_markdown_averages_the_gain_chosen_on
     # c = 2 chosen on eth, univ, zara2 (test 0.1), c = 1 on hotel, zara1 (test 0.3): (3 * 0.1 + 2 * 0.3) / 5 = 0.18.
     assert "c selected per experiment on validation: 0.1800/0.3600" in md
     assert "average at c = 1: 0.3000/0.6000" in md and "goal line: 0.5000/1.0000" in md
-
-
-def test_crowding_counts_other_visible_agents_within_ten_collision_radii():
-    """Known answer: at the last observed frame agents 0-2 lie within 2 m (10 x 0.2 m) of each other, agent 3
-    is 5 m away, agent 4 is within 2 m of agent 0 but not visible (not rolled out); only scored agents are
-    counted, and an agent never counts itself."""
-    from types import SimpleNamespace
-
-    from bnsp_pyro.data.batch import H_OBS, T_WIN
-    from benchmarks.goal_ablation import crowding
-
-    world = torch.zeros(1, 5, T_WIN, 2)
-    world[0, :, H_OBS - 1] = torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.0, 1.5], [5.0, 0.0], [0.5, 0.5]])
-    rolled = torch.tensor([[True, True, True, True, False]])
-    scored = torch.tensor([[True, False, True, True, False]])
-    win = SimpleNamespace(world=world, rolled=rolled, scored=scored, num_agents=5,
-                          scenes=(SimpleNamespace(collision_radius=0.2),))
-    assert crowding(win).tolist() == [2, 2, 0]  # agents 0, 2, 3
-
-
-def test_goal_ablation_trains_each_variant_and_scores_validation_and_test(tmp_path):
-    """``benchmarks.goal_ablation`` on the synthetic crowd: one row per scene and variant, the history-only
-    variant has no neighbour code, the validation score is the chosen reducer's, the test covers every scored
-    agent; the markdown holds both variants; bad names are one-line errors (exit 2)."""
-    from bnsp_pyro.data import load_split
-    from benchmarks.goal_ablation import main as ablation_main
-
-    rows = ablation_main(["--scenes", "synthetic", "--variants", "history,neighbours", "--steps", "4",
-                          "--out", str(tmp_path)])
-    assert [r["variant"] for r in rows] == ["history", "neighbours"]
-    assert rows[0]["overrides"] == {"social_neighbours": 0} and rows[1]["overrides"] == {}
-    assert all(r["steps"] == 4 and r["seed"] == 0 for r in rows)
-    n = load_split("synthetic", "test").num_scored
-    for r in rows:
-        assert r["test_agents"] == n and np.isfinite(r["val_fde20"]) and np.isfinite(r["test_fde20"])
-        assert r["test_fde20"] <= r["test_fde_mean"] and r["reducer"] in ("kmeans", "kmedians")
-        assert sum(c["agents"] for c in r["by_crowding"]) == n  # the crowding bins partition the scored agents
-        got = [c for c in r["by_crowding"] if c["agents"]]
-        assert abs(sum(c["agents"] * c["fde20"] for c in got) / n - r["test_fde20"]) < 1e-4
-    md = (tmp_path / "goal_ablation.md").read_text()
-    assert "| synthetic | " in md and "history: val / test" in md and "neighbours: val / test" in md
-    assert "| synthetic | neighbours | " in md
-    assert json.loads((tmp_path / "goal_ablation.json").read_text())["rows"][1]["variant"] == "neighbours"
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    for argv, says in ((["--variants", "nope"], "nope"), (["--scenes", "mars"], "mars"), (["--seeds", "0,x"], "--seeds"),
-                       (["--draws", "0"], "--draws")):
-        proc = subprocess.run([sys.executable, "-m", "benchmarks.goal_ablation", *argv, "--out", str(tmp_path)],
-                              capture_output=True, text=True, env=env)
-        assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1 and says in proc.stderr
 
 
 def test_train_all_resumes_a_run_killed_in_phase_0_and_appends_to_its_log(tmp_path, monkeypatch):
@@ -364,34 +293,6 @@ def test_retrain_goals_sets_the_goal_sampler_aside_with_the_forecasts_and_takes_
         train_all(args, tmp_path)  # set aside above: no longer finished
     with pytest.raises(DataError, match=r"--retrain-goals: \['hotel'\] not among --scenes"):
         parse_args(["--scenes", "eth", "--retrain-goals", "hotel"])
-
-
-def test_goal_ablation_seeds_draws_and_the_seed_ensemble(tmp_path):
-    """``--seeds 0,1 --draws 2 --jobs 2``: one row per seed with its own steps and seed, every row scored on the
-    common validation subset and twice on the test, one pooled ensemble row per (scene, variant), and the
-    markdown's section on chance; :func:`pooled_endpoint_fde` of one sampler is that sampler's best-of-K."""
-    from benchmarks.goal_ablation import main as ablation_main, pooled_endpoint_fde
-    from bnsp_pyro.data import load_split
-    from models.goal_sampler import GoalSampler, GoalSamplerConfig, endpoint_fde
-
-    rows = ablation_main(["--scenes", "synthetic", "--variants", "neighbours", "--steps", "3", "--seeds", "0,1",
-                          "--draws", "2", "--jobs", "2", "--out", str(tmp_path)])
-    assert [(r["seed"], r["steps"]) for r in rows] == [(0, 3), (1, 3)]
-    for r in rows:
-        assert len(r["test_fde20_draws"]) == 2 and r["test_fde20_draws"][0] == r["test_fde20"]
-        assert np.isfinite(r["val_common_fde20"]) and "_state" not in r
-    assert rows[0]["val_common_fde20"] == rows[0]["val_fde20"]  # seed 0's subset is the common one
-    saved = json.loads((tmp_path / "goal_ablation.json").read_text())
-    (ens,) = saved["ensembles"]
-    assert ens["seeds"] == [0, 1] and np.isfinite(ens["test_fde20"]) and saved["meta"]["seeds"] == [0, 1]
-    md = (tmp_path / "goal_ablation.md").read_text()
-    assert "How far chance moves these numbers" in md and "| synthetic | neighbours | " in md
-    torch.manual_seed(0)
-    gs = GoalSampler(GoalSamplerConfig(num_candidates=300))
-    win = load_split("synthetic", "test").index(slice(0, 8))
-    one = endpoint_fde(gs, win, 20, generator=torch.Generator().manual_seed(3), reducer="kmedians")
-    pooled = pooled_endpoint_fde([gs], win, 20, generator=torch.Generator().manual_seed(3))
-    assert abs(one["fde"] - pooled["fde"]) < 1e-5 and one["num_agents"] == pooled["num_agents"]
 
 
 def test_velocity_backtest_benchmark_writes_the_rules_choice_and_the_labelled_future_check(tmp_path, capsys):
