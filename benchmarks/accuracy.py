@@ -1,7 +1,7 @@
 """The accuracy benchmark: ETH/UCY leave-one-out and SDD, best-of-20, our default protocol.
 
 ``python -m benchmarks.accuracy [--scenes eth,hotel,univ,zara1,zara2,sdd] [--budget default|quick|smoke]
-[--jobs N] [--runs DIR] [--out DIR] [--reuse | --reforecast] [--retrain-goals SCENES] [--oracle-rows SCENES]``
+[--jobs N] [--runs DIR] [--out DIR] [--reuse | --reforecast] [--oracle-rows SCENES]``
 (``make bench-accuracy``).
 
 Per experiment it trains ``python -m inference.svi`` (phase 0 goal sampler, phases 1-2, selection on the
@@ -25,18 +25,9 @@ labelled). Each experiment runs in its own process (``OMP_NUM_THREADS=1``); ``--
 once on a 2-core machine. ``--oracle-rows`` also forecasts the named scenes under the paper's ORACLE
 evaluation settings (every neighbour on its true future; best-of-20 and the per-step pick nearest the truth,
 its Table 4 "ultra-sampling"), shown in a separate table labelled ORACLE. ``--reuse`` scores finished runs
-as they are; ``--reforecast`` keeps their trained weights and redoes every forecast with the current code
-(for a test-time change: ``inference.svi --resume`` finds every phase trained and goes straight to the test).
-It first gives each run today's test-time goal settings (``models.goal_sampler.TEST_TIME_FIELDS``: candidates,
-reducers, goal order; the run's old ``config.json`` goes to ``before_reforecast/``), with which phase 0's
-post-training selection picks the latent scale and the reducer again on the validation split, and today's
-seed-ensemble size (``ADDABLE_FIELDS``: ``members``; the missing members are trained, exactly as a fresh run
-would train them); the markdown names every setting that changed. ``--retrain-goals SCENES`` keeps the named
-finished runs' phases 1-2 and trains their phase 0 again with today's goal-sampler configuration (every
-``GoalSamplerConfig`` field, trained ones included; the old sampler files go to ``before_reforecast/``), then forecasts
-as ``--reforecast`` does: phases 1-2 never read the goal sampler (phase 1 trains and selects with the true endpoints),
-so they are the runs' own, while the goals, the goal gain and every score are this commit's. The other scenes follow
-``--reuse`` / ``--reforecast`` / neither, as given.
+as they are; ``--reforecast`` keeps their trained weights and chooses the forecast policy and forecasts again
+with the current code (their earlier outputs and ``policy.json`` go to ``before_reforecast/``; ``inference.svi
+--resume`` finds every phase trained and goes straight to the policy and the test).
 Writes ``--out/accuracy.json`` and ``--out/accuracy.md``.
 """
 from __future__ import annotations
@@ -72,18 +63,17 @@ YNET_SDD = (7.85, 11.85)
 PAPER_ULTRA = {"eth": (0.05, 0.04), "hotel": (0.03, 0.02), "univ": (0.03, 0.03), "zara1": (0.02, 0.02),
                "zara2": (0.02, 0.02), "avg": (0.03, 0.03), "sdd": (1.52, 1.37)}
 PAPER_COLLISION = {"eth": 0.0, "hotel": 0.0, "univ": 0.0148, "zara1": 0.0, "zara2": 0.0066, "sdd": 0.0040}
-BUDGETS = {
-    "default": {},
-    "quick": {"phase0_steps": 1000, "phase1_steps": 100, "phase2_steps": 100},
-    "smoke": {"phase0_steps": 20, "phase0_batch_size": 64, "phase1_steps": 2, "phase2_steps": 2, "eval_every": 1,
-              "checkpoint_every": 1, "val_windows": 4, "val_samples": 2},
-}
+# The named budgets of inference.svi (inference.config.BUDGETS), and "smoke": the quick budget cut to a few steps
+# (tests of this benchmark's plumbing; its numbers mean nothing).
+SMOKE = {"phase0_steps": 20, "phase0_batch_size": 64, "phase1_steps": 2, "phase2_steps": 2, "eval_every": 1,
+         "checkpoint_every": 1, "val_windows": 4, "val_samples": 2}
+BUDGET_NAMES = ("default", "quick", "demo", "smoke")
 
 
 def parse_args(argv=None):
     ap = argparse.ArgumentParser(prog="python -m benchmarks.accuracy", description=__doc__.split("\n")[0])
     ap.add_argument("--scenes", default=",".join(SPECS), help="comma list of " + ", ".join(SPECS))
-    ap.add_argument("--budget", default="default", choices=list(BUDGETS), help="training budget (default %(default)s)")
+    ap.add_argument("--budget", default="default", choices=BUDGET_NAMES, help="training budget (default %(default)s)")
     ap.add_argument("--jobs", type=int, default=1, help="experiments trained at once (one torch thread each)")
     ap.add_argument("--runs", default=str(REPO_ROOT / "runs" / "accuracy"), help="run directories (default %(default)s)")
     ap.add_argument("--out", default=str(REPO_ROOT / "benchmarks" / "results" / "accuracy"), help="where accuracy.{json,md} go")
@@ -91,9 +81,6 @@ def parse_args(argv=None):
     ap.add_argument("--reforecast", action="store_true",
                     help="keep the finished runs' trained weights but forecast and score them again with this code "
                          "(their earlier outputs move to <run>/before_reforecast/; training is not redone)")
-    ap.add_argument("--retrain-goals", default="",
-                    help="comma list of scenes whose finished runs keep phases 1-2 but train phase 0 (the goal "
-                         "sampler) again with today's goal configuration, then forecast and score again")
     ap.add_argument("--test-extras", action="store_true",
                     help="also forecast with phase 1 only and with ORACLE goals (two more test passes)")
     ap.add_argument("--oracle-rows", default="",
@@ -112,10 +99,6 @@ def parse_args(argv=None):
         raise DataError("--reuse scores the runs' existing forecasts, --reforecast redoes them: pass one")
     args.scenes = scenes
     args.oracle_rows = [s.strip() for s in args.oracle_rows.split(",") if s.strip()]
-    args.retrain_goals = [s.strip() for s in args.retrain_goals.split(",") if s.strip()]
-    bad = [s for s in args.retrain_goals if s not in scenes]
-    if bad:
-        raise DataError(f"--retrain-goals: {bad} not among --scenes")
     bad = [s for s in args.oracle_rows if s not in scenes]
     if bad:
         raise DataError(f"--oracle-rows: {bad} not among --scenes")
@@ -123,7 +106,8 @@ def parse_args(argv=None):
 
 
 def _config_file(runs: Path, scene: str, args) -> Path:
-    cfg = {"data": SPECS[scene], "seed": args.seed, "test_extras": bool(args.test_extras), **BUDGETS[args.budget]}
+    cfg = {"data": SPECS[scene], "seed": args.seed, "test_extras": bool(args.test_extras),
+           **(SMOKE if args.budget == "smoke" else {})}
     path = runs / f"{scene}.config.json"
     path.write_text(json.dumps(cfg, indent=2))
     return path
@@ -146,18 +130,15 @@ def _launch(cmd: list[str], log: Path) -> subprocess.Popen:
     return subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, env=env, cwd=str(REPO_ROOT))
 
 
-FORECAST_OUTPUTS = ("metrics.json", "predictions.npz", "predictions_phase1.npz", "posterior.nc", "nsp", "test_goals.npz",
-                    "baselines")
+FORECAST_OUTPUTS = ("metrics.json", "policy.json", "predictions.npz", "predictions_phase1.npz", "posterior.nc", "nsp",
+                    "test_goals.npz", "baselines")
 
 
-def set_aside_forecasts(run: Path, retrain_goals: bool = False) -> Path:
-    """``--reforecast``: move a finished run's forecasts and scores to ``run/before_reforecast/`` (replacing
-    an earlier set there), so that ``inference.svi --resume`` finds every phase trained and only forecasts.
-    ``retrain_goals`` (``--retrain-goals``): the goal sampler's files go there too and the run takes today's whole
-    goal configuration, so that ``--resume`` trains phase 0 again (as a fresh run would) and keeps phases 1-2."""
+def set_aside_forecasts(run: Path) -> Path:
+    """``--reforecast``: move a finished run's policy, forecasts and scores to ``run/before_reforecast/`` (replacing
+    an earlier set there), so that ``inference.svi --resume`` finds every phase trained, chooses the forecast policy
+    again and forecasts."""
     import shutil
-
-    from inference.goals import member_file
 
     old = run / "before_reforecast"
     if old.exists():
@@ -167,64 +148,7 @@ def set_aside_forecasts(run: Path, retrain_goals: bool = False) -> Path:
         if (run / name).exists():
             shutil.move(str(run / name), str(old / name))
     shutil.copy2(run / "config.json", old / "config.json")
-    if retrain_goals:
-        members = _goal_members(run)
-        for m in range(members):
-            if (run / member_file(m)).exists():
-                shutil.move(str(run / member_file(m)), str(old / member_file(m)))
-    refresh_test_time_settings(run / "config.json", every_field=retrain_goals)
     return old
-
-
-def _goal_diff(before: dict, after: dict, every_field: bool = False) -> dict:
-    """``{field: [before, after]}`` of the goal settings a trained run can take (``TEST_TIME_FIELDS`` and
-    ``ADDABLE_FIELDS``; with ``every_field`` every ``GoalSamplerConfig`` field: a retrained phase 0) that differ,
-    each missing from an older config read as its value then (``inference.config.from_dict``: ``members`` 1)."""
-    import dataclasses
-
-    from inference.config import from_dict, to_dict
-    from models.goal_sampler import ADDABLE_FIELDS, GoalSamplerConfig, TEST_TIME_FIELDS
-
-    before = to_dict(from_dict({"goal": before}))["goal"] if before else {"members": 1}
-    before = json.loads(json.dumps(before))
-    fields = [f.name for f in dataclasses.fields(GoalSamplerConfig)] if every_field else (*TEST_TIME_FIELDS, *ADDABLE_FIELDS)
-    return {f: [before.get(f), after.get(f)] for f in fields if before.get(f) != after.get(f)}
-
-
-TEST_TIME_TRAIN_FIELDS = ("velocity_rule",)  # TrainConfig fields no trained weight depends on
-
-
-def refresh_test_time_settings(cfg_path: Path, every_field: bool = False) -> None:
-    """Give a trained run today's test-time goal settings: the ``GoalSamplerConfig`` fields that no trained
-    weight depends on (``models.goal_sampler.TEST_TIME_FIELDS``: candidates, reducers and their iterations,
-    the goal order) take the shipped defaults in the run's ``config.json``; ``inference.svi --resume`` then
-    re-selects the latent scale and the reducer on the validation split with them. So does the seed ensemble's
-    size (``ADDABLE_FIELDS``: ``members``), whose missing members ``--resume`` trains (seeds seed + m, from the
-    run's training split; the trained phase-0 member and phases 1-2 stay as they are), and the rule that picks the
-    forecast's initial velocity (``TEST_TIME_TRAIN_FIELDS``: ``velocity_rule``). ``every_field``: every goal
-    field takes today's value (``--retrain-goals``, whose phase 0 is trained again)."""
-    from inference.config import TrainConfig, to_dict
-
-    saved = json.loads(cfg_path.read_text())
-    today_all = json.loads(json.dumps(to_dict(TrainConfig())))  # tuples as the saved JSON lists
-    today = today_all["goal"]
-    goal = dict(saved.get("goal") or {})
-    changes = _goal_diff(goal, today, every_field)
-    # the forecast's own rule for the initial velocity (TrainConfig.velocity_rule) is a test-time setting too
-    rule = {f: today_all[f] for f in TEST_TIME_TRAIN_FIELDS if saved.get(f) != today_all[f]}
-    if changes or rule:
-        goal.update({f: after for f, (_, after) in changes.items()})
-        tmp = cfg_path.with_name(f".{cfg_path.name}.{os.getpid()}.tmp")
-        tmp.write_text(json.dumps({**saved, **rule, "goal": goal}, indent=2))
-        os.replace(tmp, cfg_path)
-
-
-def goal_settings_changes(run: Path) -> dict:
-    """``{field: [before, after]}`` of the test-time goal settings a ``--reforecast`` gave ``run`` (empty if none)."""
-    before, now = run / "before_reforecast" / "config.json", run / "config.json"
-    if not before.exists():
-        return {}
-    return _goal_diff(*(json.loads(p.read_text()).get("goal") or {} for p in (before, now)), every_field=True)
 
 
 def train_all(args, runs: Path) -> dict[str, float]:
@@ -232,15 +156,11 @@ def train_all(args, runs: Path) -> dict[str, float]:
     todo = []
     for scene in args.scenes:
         run = runs / scene
-        retrain = scene in getattr(args, "retrain_goals", [])
-        if getattr(args, "reforecast", False) or retrain:
-            flag = "--retrain-goals" if retrain else "--reforecast"
+        if getattr(args, "reforecast", False):
             if not _finished(run):
-                raise DataError(f"{run}: {flag} needs a finished run (metrics.json and predictions.npz); "
-                                f"to finish an interrupted one, run again without {flag}")
-            what = "training phase 0 again and reforecasting" if retrain else "reforecasting"
-            print(f"[{scene}] {what} the trained run {run} (earlier outputs -> "
-                  f"{set_aside_forecasts(run, retrain_goals=retrain)})")
+                raise DataError(f"{run}: --reforecast needs a finished run (metrics.json and predictions.npz); "
+                                f"to finish an interrupted one, run again without --reforecast")
+            print(f"[{scene}] reforecasting the trained run {run} (earlier outputs -> {set_aside_forecasts(run)})")
         elif args.reuse and _finished(run):
             print(f"[{scene}] reusing the finished run {run}")
             continue
@@ -250,7 +170,8 @@ def train_all(args, runs: Path) -> dict[str, float]:
             raise DataError(f"{run}: already holds a finished run; pass --reuse, or remove it to retrain")
         else:
             cmd_extra = []
-        cmd = [sys.executable, "-m", "inference.svi", "--config", str(_config_file(runs, scene, args)),
+        budget = "quick" if args.budget == "smoke" else args.budget
+        cmd = [sys.executable, "-m", "inference.svi", "--budget", budget, "--config", str(_config_file(runs, scene, args)),
                "--out", str(run), "--no-progress", *cmd_extra]
         todo.append((scene, cmd))
     walls, running = {}, {}
@@ -367,19 +288,16 @@ def collect(args, runs: Path, walls: dict) -> dict:
     rows = {}
     for scene in args.scenes:
         run = runs / scene
-        retrained = scene in getattr(args, "retrain_goals", [])
         metrics = json.loads((run / "metrics.json").read_text())
         print(f"[{scene}] scoring the forecast and the baselines (cv, cv-sampled, goal-line) ...", flush=True)
         bnsp = score_file(run / "predictions.npz")
         test = metrics["test"]
         row = {"scene": scene, "data": SPECS[scene], "units": bnsp["units"], "bnsp": bnsp,
-               "reforecast_goal_settings": goal_settings_changes(run) if retrained or getattr(args, "reforecast", False)
-               else {},
-               "goal_sampler_retrained": retrained,
                "bnsp_phase1": test.get("phase1"),
                "oracle_goals (ORACLE)": test.get("phase1+2 with oracle goals (oracle)"),
                "baselines": baselines(SPECS[scene], args.seed, run), "paper": PAPER.get(scene), "paper_nsp_sfm": PAPER_NSP.get(scene),
                "paper_collision": PAPER_COLLISION.get(scene), "train_wall_s": walls.get(scene, metrics.get("wall_time_s")),
+               "wall_s": metrics.get("wall_s"),
                "test_residual": metrics.get("test_residual"), "k_env_posterior": metrics.get("k_env_posterior"),
                "goal_members": _goal_members(run), **_forecast_choice(metrics), "run": repo_relative(run),
                "trained_on": metrics.get("machine")}
@@ -399,9 +317,7 @@ def collect(args, runs: Path, walls: dict) -> dict:
             nsp_meta = load_predictions(nsp_file).meta
             rows["sdd_nsp"] = {"scene": "sdd_nsp", "data": "sdd:nsp", "units": nsp["units"], "bnsp": nsp,
                                "goal_gain": nsp_meta.get("goal_gain"), "velocity_steps": nsp_meta.get("velocity_steps"),
-                               "velocity_rule": nsp_meta.get("velocity_rule"),
                                "history_backtest": nsp_meta.get("velocity_backtest"),
-                               "validation_choice": row.get("validation_choice"),  # the SDD run's, on its validation
                                "goals": "ynet (precomputed Y-net goals)", "neighbours": "none (the NSP files carry no ids)",
                                "paper": PAPER["sdd_nsp"], "paper_nsp_sfm": PAPER_NSP["sdd_nsp"], "run": repo_relative(run)}
             print(f"[sdd_nsp] BNSP with Y-net goals, no neighbours {nsp['ade']:.2f}/{nsp['fde']:.2f} px", flush=True)
@@ -463,86 +379,23 @@ def _pct(x) -> str:
     return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:.2f}%"
 
 
-def _settings_lines(rows: dict) -> list[str]:
-    """The test-time goal settings a ``--reforecast`` changed (``refresh_test_time_settings``), if any."""
-    changed = {s: r["reforecast_goal_settings"] for s, r in rows.items() if r.get("reforecast_goal_settings")}
-    if not changed:
-        return []
-    desc = {}
-    for s, ch in changed.items():
-        desc.setdefault("; ".join(f"`{f}` {a} -> {b}" for f, (a, b) in ch.items()), []).append(s)
-    return ["- goal settings given to the trained runs by `--reforecast` / `--retrain-goals` (today's defaults; the reducer "
-            "re-selected on the validation split; `members`: the added seed-ensemble members trained in this "
-            "invocation): " + ". ".join(f"{', '.join(ss)}: {d}" for d, ss in desc.items())]
-
-
-def _retrained_lines(rows: dict) -> list[str]:
-    """The runs whose phase 0 ``--retrain-goals`` trained again in this invocation (none: no line)."""
-    ss = [s for s, r in rows.items() if r.get("goal_sampler_retrained")]
-    if not ss:
-        return []
-    return [f"- `--retrain-goals`: {', '.join(ss)}: phases 1-2 are the earlier runs' (they never read the goal sampler: "
-            "phase 1 trains and selects with the true endpoints), phase 0 was trained again here with this commit's "
-            "goal configuration (changes below), and their last column is that training with the forecasting pass"]
-
-
 def _forecast_choice(metrics: dict) -> dict:
-    """The goal gain c and initial-velocity window n the run's test forecast used, and how they were chosen:
-    ``velocity_rule`` "history" (n from the test histories' backtest, ``history_backtest`` its errors by n, c from
-    validation at that n; ``validation_choice`` = the pair validation alone chose) or "validation" (the pair chosen
-    on validation; n = 1 for runs chosen before the window existed). All None without a goal-gain record."""
-    rec = metrics.get("goal_gain")
-    if not rec:
-        return {"goal_gain": None, "velocity_steps": None, "velocity_rule": None}
-    val = {"goal_gain": rec.get("selected"), "velocity_steps": int(rec.get("velocity_steps", 1))}
-    test = rec.get("test")
-    if not test:
-        return {**val, "velocity_rule": "validation"}
-    return {"goal_gain": test["goal_gain"], "velocity_steps": int(test["velocity_steps"]),
-            "velocity_rule": test["rule"], "history_backtest": test.get("backtest"), "validation_choice": val}
-
-
-def _validation_alone(row: dict) -> str:
-    """" (validation alone: c = .., n = ..)": the pair validation alone chose, where the row records it."""
-    v = row.get("validation_choice")
-    return "" if not v else f" (validation alone: c = {v['goal_gain']:g}, n = {v['velocity_steps']})"
+    """The goal gain c and initial-velocity window n the run's test forecast used (its ``policy.json`` resolved on
+    the test split's observed histories), and the policy itself."""
+    chosen = metrics.get("test_policy") or {}
+    return {"goal_gain": chosen.get("goal_gain"), "velocity_steps": chosen.get("velocity_steps"),
+            "history_backtest": chosen.get("backtest"), "policy": metrics.get("policy")}
 
 
 def _gain_line(rows: dict) -> list[str]:
-    """The forecast-time goal gain (and initial-velocity window) of each run's test forecast, and how they were
-    chosen (none for tables of runs trained before the gain existed)."""
+    """The forecast-time goal gain and initial-velocity window of each run's test forecast."""
     chosen = [(s, r["goal_gain"], r.get("velocity_steps") or 1) for s, r in rows.items()
               if r.get("goal_gain") is not None]
     if not chosen:
         return []
-    by_history = {s for s, r in rows.items() if r.get("velocity_rule") == "history"}
-    if by_history:
-        def bt(r):
-            return ", ".join(f"{k}: {v:.4f}" for k, v in (r.get("history_backtest") or {}).items())
-
-        return ["- forecast-time initial velocity n (the rollout starts at the mean velocity of the last n observed "
-                "steps; phase 1 is trained with n = 1) and goal gain c (every `k_goal` draw times c; phase 1 learns "
-                "`q(k_goal)` with the true endpoints as goals), `TrainConfig.velocity_rule = \"history\"`: **n from "
-                "the test split's own observed histories** (the window among `TrainConfig.velocity_steps` that best "
-                "predicts each fully observed history's last two positions from one and two steps before, "
-                "`inference.forecast.history_backtest`, mean error in world units; no future read), then **c chosen "
-                "on validation at that n** (best-of-20 ADE on a seeded validation subset with model goals, validation "
-                "data only; c = 1, n = 1 = the model as trained): "
-                + "; ".join((f"{s} n = {n} (backtest by n: {bt(rows[s])}), c = {c:g}" + _validation_alone(rows[s]))
-                            if s in by_history else
-                            f"{s} c = {c:g}, n = {n} (forecast before the rule existed: the pair chosen on validation)"
-                            for s, c, n in chosen)]
-    if all(n == 1 for _, _, n in chosen):
-        return ["- forecast-time goal gain c (every `k_goal` draw times c; phase 1 learns `q(k_goal)` with the true "
-                "endpoints as goals), chosen per experiment after phase 2 among `TrainConfig.goal_gains` by best-of-20 "
-                "ADE on a seeded validation subset with model goals (validation data only; 1 = the model as trained): "
-                + ", ".join(f"{s} {c:g}" for s, c, _ in chosen)]
-    return ["- forecast-time goal gain c (every `k_goal` draw times c; phase 1 learns `q(k_goal)` with the true "
-            "endpoints as goals) and initial velocity n (the rollout starts at the mean velocity of the last n "
-            "observed steps; phase 1 is trained with n = 1), chosen together per experiment after phase 2 among "
-            "`TrainConfig.goal_gains` x `TrainConfig.velocity_steps` by best-of-20 ADE on a seeded validation subset "
-            "with model goals (validation data only; c = 1, n = 1 = the model as trained): "
-            + ", ".join(f"{s} c = {c:g}, n = {n}" for s, c, n in chosen)]
+    return ["- forecast policy (`policy.json`, chosen on validation): initial velocity n from the test split's own "
+            "observed histories (the history rule; no future read) and the goal gain c chosen on validation at that "
+            "n (c = 1, n = 1 = the model as trained): " + ", ".join(f"{s} c = {c:g}, n = {n}" for s, c, n in chosen)]
 
 
 def markdown(res: dict) -> str:
@@ -556,17 +409,15 @@ def markdown(res: dict) -> str:
              "with `--reuse` the column is the run's own `metrics.json` wall time, which after a `--resume` "
              "counts only the resumed part)",
              *(["- `--reforecast`: the runs' trained weights come from an earlier invocation and were not retrained "
-                "here (except added seed-ensemble members, below); the forecasts and every score are this commit's, "
-                "and the last column is the forecasting pass alone (with the added members' training)"]
+                "here; the forecast policy, the forecasts and every score are this commit's, and the last column is "
+                "the forecasting pass alone"]
               if res.get("reforecast") else []),
-             *_retrained_lines(rows),
-             *_settings_lines(rows),
              *_gain_line(rows),
              "- protocol (default): goals from our goal sampler (" + _ensemble_words(rows) + "observed positions only: each agent's history and "
              "its nearest neighbours' last two observed positions, `GoalSamplerConfig.social_neighbours`), neighbours predicted (all visible "
              "agents rolled out jointly; sample k of a scene gives each agent its k-th goal, each agent's K goals "
-             "ordered by bearing in its heading frame, `GoalSamplerConfig.order_by_bearing`, then permuted to lower the "
-             "conflicts of the joint samples' straight paths, `GoalSamplerConfig.decollide`; neither changes any agent's own "
+             "ordered by bearing in its heading frame, `ForecastPolicy.order_by_bearing`, then permuted to lower the "
+             "conflicts of the joint samples' straight paths, `ForecastPolicy.decollide`; neither changes any agent's own "
              "goals), checkpoints selected "
              "on the validation split only, K = 20, all samples kept (best-of-20). Numbers recomputed from each run's `predictions.npz` by `inference.evaluate`.",
              "- cov95: fraction of true positions inside the central 95% region of a Gaussian fitted to the K "
@@ -611,7 +462,7 @@ def markdown(res: dict) -> str:
         src = r if r.get("goal_gain") is not None else rows.get("sdd", {})  # older rows: the SDD run's own choice
         gain, vn = src.get("goal_gain"), src.get("velocity_steps") or 1
         chosen = "" if gain is None else f" (goal gain c = {gain:g}" + (f", initial velocity n = {vn}" if vn != 1 else "")
-        if r.get("velocity_rule") == "history":
+        if r.get("history_backtest"):
             chosen += ", n from the NSP test histories' backtest, c from validation at that n"
         lines += ["", "SDD (b): the same SDD model" + (chosen + " included)" if chosen else "")
                   + " on the NSP test set (2123 samples) with the **precomputed Y-net goals** "
@@ -656,7 +507,7 @@ def main(argv=None) -> dict:
     res = collect(args, runs, walls)
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                             cwd=str(REPO_ROOT)).stdout.strip()
-    res.update(commit=commit, budget=args.budget, reforecast=bool(args.reforecast), retrain_goals=args.retrain_goals, budget_overrides=BUDGETS[args.budget],
+    res.update(commit=commit, budget=args.budget, reforecast=bool(args.reforecast), reused=bool(args.reuse or args.reforecast),
                command=shlex.join(["python", "-m", "benchmarks.accuracy", *(argv if argv is not None else sys.argv[1:])]),
                machine=machine(),
                wall_time_s=time.time() - t0)

@@ -2,24 +2,17 @@
 
 ``python -m benchmarks.goal_line_gap --run DIR [--split test|val] [--velocity-steps 1,4] [--out FILE]``
 
-A diagnostic of a trained run (``python -m inference.svi``), for issue 4's "the physics must beat the
-goal sampler + straight line on every scene". It draws the run's K = 20 model goals once (the same
-goals for every row below) and forecasts the split with them:
+A diagnostic of a trained run (``python -m inference.svi``): does the physics beat the goal sampler + straight
+line on every scene? It draws the run's K = 20 model goals once (the same goals for every row below) and forecasts
+the split with them:
 
-* ``order`` (``--orders``): ``decollided``, the goals as the sampler returns them by default (sorted by
-  bearing in each agent's heading frame, ``GoalSamplerConfig.order_by_bearing``, then permuted to lower
-  the conflicts of the joint samples' straight paths, ``GoalSamplerConfig.decollide``); ``ordered``, by
-  bearing only; or ``unordered`` (the same k-means centres in k-means order).
-  An agent's own best-of-K numbers cannot change with the order; the joint scene samples, and so the
-  collision rate, do.
-* ``velocity_steps`` n: a **test-time intervention**: the rollout's initial velocity
-  ``(p^{H-1} - p^{H-2}) / dt`` is replaced by the mean of the last n observed steps
-  ``(p^{H-1} - p^{H-1-n}) / (n dt)`` (the model's buffer ``velocity_steps``; the model was trained with n = 1, and
-  ``inference.svi`` now chooses n with the goal gain on validation, ``TrainConfig.velocity_steps``; the goals are
-  drawn before, from the unchanged history). It tests whether a noisy last step is what bends the paths.
-  The JSON files in ``benchmarks/results/goal_line_gap*/`` (b766dd7) were measured with an earlier form of it,
-  which replaced the second-to-last observed position itself, so that the networks' warm-up saw it too; today only
-  the rollout's starting velocity changes.
+* ``order`` (``--orders``): ``decollided``, the goals as the run's forecast policy draws them by default (sorted by
+  bearing in each agent's heading frame, then permuted to lower the conflicts of the joint samples' straight paths);
+  ``ordered``, by bearing only; or ``unordered`` (the reducer's order). An agent's own best-of-K numbers cannot change
+  with the order; the joint scene samples, and so the collision rate, do.
+* ``velocity_steps`` n: the rollout's initial velocity is the mean of the last n observed steps (the model was
+  trained with n = 1; the goals are drawn before, from the unchanged history). It tests whether a noisy last step is
+  what bends the paths.
 
 Per row: best-of-20 ADE/FDE of BNSP (phase 1+2) and of the straight lines to the same goals, both by the
 agents' observed speed, and the collision rate of both (0.2 m discs, sample ``k`` of every agent together).
@@ -50,16 +43,6 @@ SPEED_BINS = ((0.0, 0.1), (0.1, 0.3), (0.3, 0.8), (0.8, float("inf")))  # world 
 
 
 @contextlib.contextmanager
-def initial_velocity_steps(model, n: int):
-    """Within the block, ``model``'s rollouts start from the mean velocity of the last ``n`` observed steps."""
-    before = model.velocity_steps.clone()
-    model.velocity_steps.fill_(n)
-    try:
-        yield
-    finally:
-        model.velocity_steps.copy_(before)
-
-
 def _per_agent(windows, pred_world):
     a = from_windows(windows, pred_world, layout="KWA")
     pred, gt, obs = (np.asarray(a[k]) for k in ("pred", "gt", "obs"))  # [N, K, F, 2], [N, F, 2], [N, H, 2]
@@ -99,14 +82,15 @@ def parse_args(argv=None):
 def main(argv=None) -> dict:
     args = parse_args(argv)
     from inference.forecast import draw_goals, forecast, straight_lines_to_goals
-    from inference.goals import load_goal_sampler, model_goals
-    from inference.predict import load_run
+    from inference.api import Forecaster
+    from inference.goals import model_goals
 
     run = Path(args.run)
     if not (run / "config.json").exists():
         raise DataError(f"{run}: not a run directory (no config.json)")
     t0 = time.time()
-    cfg, model = load_run(run)
+    fc = Forecaster.load(run)
+    cfg, model = fc.cfg, fc.model
     windows = load_split(cfg.data, args.split)
     grid = grid_for_scenes(windows.scenes, cfg.model.physics)
     radius = float(windows.scenes[0].collision_radius)
@@ -114,8 +98,8 @@ def main(argv=None) -> dict:
     print(f"{run} {cfg.data} {args.split}: {windows.summary()}, K={K}")
     goals = {}
     for order in args.orders:
-        gcfg = replace(cfg.goal, order_by_bearing=order != "unordered", decollide=order == "decollided")
-        goals[order] = draw_goals(windows, model_goals(load_goal_sampler(run, gcfg), seed=cfg.seed), K,
+        pol = replace(fc.policy, order_by_bearing=order != "unordered", decollide=order == "decollided")
+        goals[order] = draw_goals(windows, model_goals(fc.sampler, pol, seed=cfg.seed), K,
                                   chunk=cfg.eval_chunk)
     rows = []
     for order, g in goals.items():
@@ -125,8 +109,7 @@ def main(argv=None) -> dict:
         line_col = _collisions(windows, line, radius)
         for n in args.velocity_steps:
             torch.manual_seed(cfg.seed)
-            with initial_velocity_steps(model, n):
-                pred = forecast(model, windows, grid, K, residual=True, goals=g, chunk=args.chunk)
+            pred = forecast(model, windows, grid, K, residual=True, goals=g, chunk=args.chunk, velocity_steps=n)
             ab, fb, _ = _per_agent(windows, pred)
             bins = []
             for lo, hi in SPEED_BINS:

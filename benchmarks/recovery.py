@@ -36,7 +36,7 @@ from bnsp_pyro.data.windows import make_windows
 from bnsp_pyro.obstacles import grid_for_scenes
 from inference.config import TrainConfig
 from inference.fit import Checkpoint, PhaseSpec, fit
-from inference.svi import phase1_lr_overrides
+from inference.phases import phase1_lr_overrides
 from models import sites as S
 from models.bnsp import BNSP, rollout_batch, sample_posterior_predictive
 

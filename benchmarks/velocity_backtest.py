@@ -5,7 +5,7 @@
 For every data spec and split (train, val, test) this reports :func:`inference.forecast.history_backtest`: the mean
 error (world units) of predicting each fully observed history's last two positions from one and two steps before
 with the mean velocity of the last n steps, for each window n, and the n it picks
-(:func:`inference.forecast.history_velocity_window`, what ``TrainConfig.velocity_rule = "history"`` forecasts a
+(:func:`inference.policy.history_velocity_window`, what the forecast policy's history rule forecasts a
 split with). It reads the observed histories only.
 
 As a check of the rule **against the future** (analysis only, never used by a forecast), it also gives, per split,
@@ -47,7 +47,7 @@ def future_check(windows, choices) -> dict[int, float]:
 
 
 def run(specs, choices) -> dict:
-    from inference.forecast import history_velocity_window
+    from inference.policy import history_velocity_window
 
     rows = []
     for spec in specs:
@@ -68,7 +68,7 @@ def run(specs, choices) -> dict:
 
 def markdown(res: dict) -> str:
     ns = res["windows"]
-    lines = ["# Initial-velocity window from the observed histories (`TrainConfig.velocity_rule = \"history\"`)", "",
+    lines = ["# Initial-velocity window from the observed histories (the history rule of the forecast policy)", "",
              f"- {res['command']}; commit `{res['commit']}`; {res['machine']}; {res['elapsed_s'] / 60:.1f} min",
              "- backtest: mean error (world units) of predicting each fully observed history's last two positions "
              "from one and two steps before with the mean velocity of the last n observed steps "
@@ -103,13 +103,13 @@ def main(argv=None) -> dict:
     specs = [s for s in args.specs.split(",") if s]
     if not specs:
         raise DataError("--specs: name at least one data spec")
-    from inference.svi import check_velocity_choices
+    from inference.policy import check_velocity_steps
 
     try:
         windows = [int(n) for n in args.windows.split(",")]
     except ValueError:
         raise DataError(f"--windows: expected comma-separated integers, got {args.windows!r}") from None
-    choices = check_velocity_choices(windows, "--windows")
+    choices = tuple(check_velocity_steps(n, "--windows") for n in windows)
     t0 = time.time()
     try:
         res = run(specs, choices)

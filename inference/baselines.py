@@ -73,7 +73,7 @@ def predict(windows: SceneWindows, cfg: BaselineConfig, generator: torch.Generat
             spec: str = "") -> torch.Tensor:
     """[W, A, K, F, 2] baseline futures for every agent of ``windows``, world units."""
     if cfg.model == "goal-line":
-        from inference.config import load_config
+        from inference.api import Forecaster
         from inference.forecast import straight_lines_to_goals
         from inference.goals import draw_run_goals
 
@@ -86,7 +86,8 @@ def predict(windows: SceneWindows, cfg: BaselineConfig, generator: torch.Generat
         # The very goals BNSP used in that run's predictions.npz: read from the run's test_goals.npz, or drawn
         # chunk by chunk exactly as its test forecast drew them (its seed, its chunks).
         # (So the run's seed draws them, whatever --seed says: --seed is cv-sampled's.)
-        goals, _ = draw_run_goals(run, windows, load_config(str(run / "config.json")), cfg.num_samples)
+        fc = Forecaster.load(run)
+        goals, _ = draw_run_goals(run, windows, fc.cfg, fc.policy, cfg.num_samples)
         lines = straight_lines_to_goals(windows, goals, cfg.num_samples)
         return lines.permute(1, 2, 0, 3, 4)  # [W, A, K, F, 2]
     k = 1 if cfg.model == "cv" else cfg.num_samples

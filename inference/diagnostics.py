@@ -395,31 +395,34 @@ def aleatoric_vs_epistemic(ctx: RunDiagnostics, i: int, num_samples: int | None 
     import torch
 
     from bnsp_pyro.obstacles import grid_for_scenes
+    from inference.api import Forecaster
     from inference.forecast import forecast
-    from inference.predict import load_run
 
     if ctx.windows is None:
         raise DataError(f"{ctx.run}: cannot re-forecast without the data ({ctx.note})")
-    cfg, model = load_run(ctx.run)
+    fc = Forecaster.load(ctx.run)
+    cfg, model = fc.cfg, fc.model
     K = int(num_samples or ctx.pred.num_samples)
     w, a = ctx.rows[i]
     win = ctx.windows.index([int(w)])
     grid = grid_for_scenes(win.scenes, cfg.model.physics)
     out = {}
+    chosen = fc.policy.resolve(win)
     for key, residual in (("aleatoric", False), ("full", True)):
         torch.manual_seed(seed)
-        goals = _goals(ctx, seed)
-        pred = forecast(model, win, grid, K, residual=residual, goals=goals)  # [K, 1, A, F, 2] world
+        goals = _goals(ctx, fc, seed)
+        pred = forecast(model, win, grid, K, residual=residual, goals=goals, goal_gain=chosen["goal_gain"],
+                        velocity_steps=chosen["velocity_steps"])  # [K, 1, A, F, 2] world
         out[key] = pred[:, 0, int(a)].numpy()
     return out
 
 
-def _goals(ctx, seed):
+def _goals(ctx, fc, seed):
     if ctx.pred.meta.get("goals") == "oracle" or not (ctx.run / "goal_sampler.pt").is_file():
         return "oracle"
-    from inference.goals import goal_source
+    from inference.goals import model_goals
 
-    return goal_source(ctx.run, seed=seed)
+    return model_goals(fc.sampler, fc.policy, seed=seed)
 
 
 def aleatoric_vs_epistemic_figure_for(ctx: RunDiagnostics, i: int, num_samples: int | None = None, seed: int = 0):

@@ -1,16 +1,18 @@
 """One training loop for every phase (STYLE: "a phase is a choice of model, guide and which
 parameters train").
 
-``fit`` runs ``pyro.infer.SVI`` steps with a progress bar (ELBO and the latest validation metrics),
-evaluates on the **validation** split every ``eval_every`` steps, keeps the best parameters by the
-validation score, stops early after ``patience`` evaluations without improvement, and writes an atomic
-checkpoint (temporary file + ``os.replace``) every ``checkpoint_every`` steps and at the end, from which
-``resume`` continues exactly: parameters, optimiser moments, step counter, best-so-far, RNG states.
+``fit`` runs ``pyro.infer.SVI`` steps with a progress bar when stderr is a terminal (ELBO and the latest
+validation metrics; in a log file or pipe, one status line per validation and at least every
+``STATUS_EVERY_S`` seconds instead), evaluates on the **validation** split every ``eval_every`` steps,
+keeps the best parameters by the validation score, stops early after ``patience`` evaluations without
+improvement, and writes an atomic checkpoint (temporary file + ``os.replace``) every ``checkpoint_every``
+steps and at the end, from which ``resume`` continues exactly: parameters, optimiser moments, step
+counter, best-so-far, RNG states. The checkpoint holds tensors and plain data only and is read with
+``weights_only=True`` (:mod:`bnsp_pyro.io`).
 """
 from __future__ import annotations
 
 import copy
-import os
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -20,24 +22,14 @@ from typing import Callable
 import pyro
 import torch
 from pyro.infer import SVI, Trace_ELBO
-from tqdm.auto import tqdm
 
+from bnsp_pyro.errors import DataError
+from bnsp_pyro.io import load_checkpoint, progress_bar, save_atomic  # noqa: F401 (save_atomic: re-exported)
 from inference import distributed
 
 warnings.filterwarnings("ignore", message=".*was not registered in the param store because requires_grad=False.*")
 
-
-def save_atomic(obj, path: Path) -> None:
-    """``torch.save`` to ``path`` atomically (a crash leaves the previous file intact)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+STATUS_EVERY_S = 60.0  # without a progress bar, the longest silence between two status lines of a phase
 
 
 @dataclass
@@ -85,8 +77,19 @@ class Checkpoint:
         self.module = module
         self.state = {"phases": {}, "extra": extra or {}}
         if self.path.exists():
-            self.state = torch.load(self.path, map_location="cpu", weights_only=False)
-            self.module.load_state_dict(self.state["model"])
+            self.state = load_checkpoint(self.path)  # weights_only=True; DataError naming the file
+            if not isinstance(self.state.get("model"), dict) or not isinstance(self.state.get("phases"), dict):
+                raise DataError(f"{self.path}: not a bnsp-pyro training checkpoint (it has no 'model' and "
+                                f"'phases' entries)")
+            self.state.setdefault("extra", {})
+            try:
+                self.module.load_state_dict(self.state["model"])
+            except RuntimeError as err:  # another model's or an older version's parameters
+                lines = [ln.strip() for ln in str(err).strip().splitlines() if ln.strip()]
+                detail = " ".join(lines[1:] or lines)
+                detail = detail if len(detail) <= 300 else detail[:297] + "..."
+                raise DataError(f"{self.path}: its model parameters do not fit this model (written by another "
+                                f"configuration or an older bnsp-pyro version?): {detail}") from None
 
     def phase_state(self, name: str) -> dict | None:
         return self.state["phases"].get(name)
@@ -107,6 +110,10 @@ def fit(module, spec: PhaseSpec, ckpt: Checkpoint, set_groups: Callable, log: Ca
         spec: the phase.
         ckpt: the run's checkpoint (resumes from ``ckpt.phase_state(spec.name)`` when present).
         set_groups: ``set_groups(*groups)`` freezes everything else.
+        log: where the one-line messages go (``print``).
+        progress: draw a progress bar when stderr is a terminal; without one (``progress=False`` or
+            stderr a file or pipe), ``log`` gets a one-line status at each validation instead, e.g.
+            ``[phase1] step 50/200 elbo 1.234e+04 val_ade 0.310 (12 s)``.
     """
     pyro.clear_param_store()
     dist_info = distributed.current()
@@ -146,7 +153,16 @@ def fit(module, spec: PhaseSpec, ckpt: Checkpoint, set_groups: Callable, log: Ca
             torch.set_rng_state(st["rng_torch"])
     t0 = time.time() - st["elapsed_s"]
     last_val = st["history"][-1] if st["history"] else {}
-    bar = tqdm(total=spec.num_steps, initial=st["step"], desc=spec.name, disable=not progress, dynamic_ncols=True)
+    bar = progress_bar(total=spec.num_steps, initial=st["step"], desc=spec.name, progress=progress,
+                       dynamic_ncols=True)
+    last_status = time.time()
+
+    def status(loss: float) -> None:  # one line for logs that are not a terminal (no bar there)
+        nonlocal last_status
+        vals = " ".join(f"{k} {v:.3f}" for k, v in last_val.items() if k.startswith("val_") and isinstance(v, float))
+        log(f"[{spec.name}] step {st['step']}/{spec.num_steps} elbo {loss:.4g}" + (f" {vals}" if vals else "")
+            + f" ({time.time() - t0:.0f} s)")
+        last_status = time.time()
 
     def snapshot(done: bool) -> dict:
         st.update(optim=optim.get_state(), rng_torch=torch.get_rng_state(), elapsed_s=time.time() - t0, done=done)
@@ -161,6 +177,7 @@ def fit(module, spec: PhaseSpec, ckpt: Checkpoint, set_groups: Callable, log: Ca
         set_groups(*groups)
         loss = svi.step(spec.batches(step))
         st["step"] = step = step + 1
+        val = None
         if not torch.isfinite(torch.tensor(loss)):
             raise FloatingPointError(f"[{spec.name}] ELBO loss is {loss} at step {step}: lower the learning rate")
         bad = next((n for n, p in module.named_parameters() if p.requires_grad and not torch.isfinite(p).all()), None)
@@ -169,7 +186,6 @@ def fit(module, spec: PhaseSpec, ckpt: Checkpoint, set_groups: Callable, log: Ca
                                      f"{loss:.4g}), stopped before it was checkpointed: lower the learning rate or "
                                      f"check the data for degenerate tracks")
         if step % spec.eval_every == 0 or step == spec.num_steps:
-            val = None
             if distributed.is_main():  # rank 0 validates; every rank takes the same decisions from its score
                 with torch.no_grad():
                     val = spec.validate()
@@ -190,6 +206,8 @@ def fit(module, spec: PhaseSpec, ckpt: Checkpoint, set_groups: Callable, log: Ca
         post.update({k: f"{v:.3f}" for k, v in last_val.items() if k.startswith("val_") and isinstance(v, float)})
         bar.set_postfix(post, refresh=False)
         bar.update(1)
+        if bar.disable and not stop and (val is not None or time.time() - last_status >= STATUS_EVERY_S):
+            status(loss)
         if step % spec.checkpoint_every == 0:
             ckpt.save(spec.name, snapshot(False))
     bar.close()

@@ -9,9 +9,9 @@ from __future__ import annotations
 from typing import Callable
 
 import torch
-from tqdm.auto import tqdm
 
-from bnsp_pyro.data.batch import H_OBS, SceneWindows
+from bnsp_pyro.data.batch import SceneWindows
+from bnsp_pyro.io import progress_bar
 from bnsp_pyro.metrics import ade_fde
 from bnsp_pyro.obstacles import ObstacleGrid
 from bnsp_pyro.predictions import from_windows, model_to_world
@@ -29,7 +29,8 @@ def oracle_goals(win: SceneWindows, num_samples: int) -> torch.Tensor:
 def forecast(bnsp: BNSP, windows: SceneWindows, grid: ObstacleGrid, num_samples: int, residual: bool,
              goals: Callable | str = "oracle", chunk: int = 32, device="cpu", progress: bool = False,
              desc: str = "forecast", record: bool = False, replay_model: bool = False,
-             ground_truth_neighbours: bool = False, max_rows: int = 4096):
+             ground_truth_neighbours: bool = False, max_rows: int = 4096, goal_gain: float = 1.0,
+             velocity_steps: int = 1):
     """K joint samples of every rolled-out agent's future.
 
     Args:
@@ -42,6 +43,8 @@ def forecast(bnsp: BNSP, windows: SceneWindows, grid: ObstacleGrid, num_samples:
             rollout (half the cost; ``tests/test_model.py`` checks the two agree).
         ground_truth_neighbours: the paper's ORACLE setting: each agent sees the others at their true
             future positions (default False: everyone's prediction, from the history alone).
+        goal_gain, velocity_steps: the forecast-time gain c on ``k_goal`` and initial-velocity window n
+            (:meth:`inference.policy.ForecastPolicy.resolve`; 1, 1 = the model as trained).
         chunk, max_rows: a forward pass holds at most ``chunk`` consecutive windows and at most
             ``max_rows`` = K x windows x padded agents rows (see :func:`chunk_bounds`).
 
@@ -57,15 +60,16 @@ def forecast(bnsp: BNSP, windows: SceneWindows, grid: ObstacleGrid, num_samples:
     cond = {S.K_ENV: k_env.reshape(num_samples, 1, 1, 1).to(device)}
     out, recs = [], []
     nn_max = min(bnsp.cfg.physics.max_neighbours, max(windows.num_agents - 1, 1))
-    for s, e in tqdm(chunk_bounds(windows, num_samples, chunk, max_rows), desc=desc, disable=not progress,
-                     leave=False):
+    for s, e in progress_bar(chunk_bounds(windows, num_samples, chunk, max_rows), progress, desc=desc,
+                             leave=False):
         win = windows.index(torch.arange(s, e)).to(device)
         if isinstance(goal_fn, torch.Tensor):
             g = goal_fn[:, s:s + len(win), :win.num_agents]
         else:
             g = goal_fn(win, num_samples)
         rb = rollout_batch(win, grid, goal=g.to(device), observe_future=False,
-                           ground_truth_neighbours=ground_truth_neighbours)
+                           ground_truth_neighbours=ground_truth_neighbours, goal_gain=goal_gain,
+                           velocity_steps=velocity_steps)
         rec = {} if record else None
         px = sample_posterior_predictive(bnsp, rb, residual=residual, record=rec, condition=cond,
                                          replay_model=replay_model)  # [K, w, a, F, 2]
@@ -184,112 +188,19 @@ def seeded_windows(windows: SceneWindows, n: int, seed: int) -> SceneWindows:
 
 def goal_gain_scores(bnsp: BNSP, windows: SceneWindows, grid: ObstacleGrid, goals: torch.Tensor,
                      gains: tuple[float, ...], num_samples: int, seed: int, chunk: int = 32, device="cpu",
-                     progress: bool = False, velocity_steps: tuple[int, ...] | None = None) -> list[dict]:
-    """Best-of-K ADE/FDE of BNSP (phase 1+2, predicted neighbours) at each forecast-time goal gain c and, if
-    ``velocity_steps`` is given, each initial-velocity window n (every pair, gains outer).
+                     progress: bool = False, velocity_steps: tuple[int, ...] = (1,)) -> list[dict]:
+    """Best-of-K ADE/FDE of BNSP (phase 1+2, predicted neighbours) at every pair of a forecast-time goal gain c
+    and initial-velocity window n (gains outer).
 
-    c is the model's buffer ``goal_gain``: the guide's ``q(k_goal_t)`` becomes ``Normal(c mu, c sigma)``; n its
-    buffer ``velocity_steps``: the rollout starts at the mean velocity of the last n observed steps
-    (``models.bnsp``). ``goals`` [K, W, A, 2] px are the same in every row, and the rollout noise is seeded
-    the same (``torch.manual_seed(seed)`` before each forecast), so the rows differ by c and n alone. The
-    model's buffers are put back afterwards.
-    Returns ``[{"gain", "velocity_steps", "ade", "fde", "ade_mean", "fde_mean", "num_agents"}]`` (n = the model's
-    own when ``velocity_steps`` is None).
+    ``goals`` [K, W, A, 2] px are the same in every row, and the rollout noise is seeded the same
+    (``torch.manual_seed(seed)`` before each forecast), so the rows differ by c and n alone.
+    Returns ``[{"gain", "velocity_steps", "ade", "fde", "ade_mean", "fde_mean", "num_agents"}]``.
     """
-    before, before_n = bnsp.goal_gain.clone(), bnsp.velocity_steps.clone()
-    steps = tuple(velocity_steps) if velocity_steps is not None else (int(before_n),)
-    pairs = [(float(c), int(n)) for c in gains for n in steps]
+    pairs = [(float(c), int(n)) for c in gains for n in velocity_steps]
     rows = []
-    try:
-        for c, n in tqdm(pairs, desc="goal gain", disable=not progress):
-            bnsp.goal_gain.fill_(c)
-            bnsp.velocity_steps.fill_(n)
-            torch.manual_seed(seed)
-            pred = forecast(bnsp, windows, grid, num_samples, residual=True, goals=goals, chunk=chunk, device=device)
-            rows.append({"gain": c, "velocity_steps": n, **score(windows, pred)})
-    finally:
-        bnsp.goal_gain.copy_(before)
-        bnsp.velocity_steps.copy_(before_n)
+    for c, n in progress_bar(pairs, progress, desc="goal gain"):
+        torch.manual_seed(seed)
+        pred = forecast(bnsp, windows, grid, num_samples, residual=True, goals=goals, chunk=chunk, device=device,
+                        goal_gain=c, velocity_steps=n)
+        rows.append({"gain": c, "velocity_steps": n, **score(windows, pred)})
     return rows
-
-
-BACKTEST_HORIZONS = (1, 2)  # steps ahead each observed position is predicted from, inside the history
-BACKTEST_LONGEST = H_OBS - 1 - max(BACKTEST_HORIZONS) - 1  # p^{j-h-n} must exist for j = H-2: n <= H - 4
-BACKTEST_TIE = 1e-6  # relative and absolute (world units): closer backtest errors are a tie
-
-
-def history_backtest(windows: SceneWindows, choices: tuple[int, ...]) -> dict[int, float]:
-    """How well each initial-velocity window n extrapolates **inside the observed histories** (no future read).
-
-    Every agent observed at all H history frames predicts its own observed positions ``p^j``, j = H-2 and H-1,
-    from ``p^{j-h} + h v_n``, h in :data:`BACKTEST_HORIZONS`, ``v_n`` = the mean displacement of the n steps up
-    to ``p^{j-h}`` (the rollout's initial velocity, one and two steps before the last observed frame). Returns
-    ``{n: mean error}`` (world units, those of the metrics) pooled over those agents, windows and (j, h). On a split whose tracks
-    are annotated smoothly (UCY's interpolated splines) the one-step velocity extrapolates best; on jittery
-    annotations a longer window averages the noise out (README, "The initial velocity from the test histories").
-
-    Raises:
-        ValueError: a window too long for the backtest (n > H - 4), or no agent with a whole history.
-    """
-    H = H_OBS
-    bad = [n for n in choices if not 1 <= int(n) <= BACKTEST_LONGEST]
-    if bad:
-        raise ValueError(f"history backtest: initial-velocity windows {bad} do not fit in {H} observed positions "
-                         f"(at most {BACKTEST_LONGEST})")
-    full = windows.mask[:, :, :H].all(-1)  # [W, A] observed at every history frame (what is known at prediction)
-    if not bool(full.any()):
-        raise ValueError("history backtest: no agent is observed at every history frame")
-    x = windows.world[:, :, :H][full].double()  # [N, H, 2] world units, those of every reported error
-    out = {}
-    for n in choices:
-        errs = []
-        for j in (H - 2, H - 1):
-            for h in BACKTEST_HORIZONS:
-                a = j - h
-                v = (x[:, a] - x[:, a - n]) / n
-                errs.append((x[:, j] - (x[:, a] + h * v)).norm(dim=-1).mean())
-        out[int(n)] = float(torch.stack(errs).mean())
-    return out
-
-
-def history_velocity_window(windows: SceneWindows, choices: tuple[int, ...]) -> tuple[int, dict[int, float]]:
-    """The window n of :func:`history_backtest` with the smallest error; the first of ``choices`` within
-    :data:`BACKTEST_TIE` of the smallest wins (exact tracks tie up to float32 rounding)."""
-    scores = history_backtest(windows, choices)
-    low = min(scores.values())
-    best = next(n for n in choices if scores[int(n)] <= low * (1 + BACKTEST_TIE) + BACKTEST_TIE)
-    return int(best), scores
-
-
-def gain_at_window(rows: list[dict], n: int) -> float:
-    """The goal gain c with the lowest validation best-of-K ADE among ``rows`` (``goal_gain_scores``) at window n
-    (the first such row wins ties)."""
-    at = [r for r in rows if int(r["velocity_steps"]) == int(n)]
-    if not at:
-        raise ValueError(f"no validation score at initial-velocity window n = {n}")
-    return float(min(at, key=lambda r: r["ade"])["gain"])
-
-
-VELOCITY_RULES = ("history", "validation")
-
-
-def apply_velocity_rule(bnsp: BNSP, windows: SceneWindows, rule: str, rows: list[dict],
-                        choices: tuple[int, ...]) -> dict | None:
-    """Set the forecast-time initial-velocity window n and goal gain c for forecasting ``windows``.
-
-    ``rule`` ``"validation"``: leave the model's buffers as they are (the (c, n) pair chosen together on validation
-    after phase 2) and return None. ``"history"``: n = :func:`history_velocity_window` on ``windows``' own observed
-    histories (their future is never read), c = :func:`gain_at_window` of the validation ``rows`` at that n (without
-    rows, a run with one configured choice, the buffers stay). Returns ``{"rule", "velocity_steps", "goal_gain",
-    "backtest"}`` for the record.
-    """
-    if rule not in VELOCITY_RULES:
-        raise ValueError(f"unknown velocity rule {rule!r} (choose from {', '.join(VELOCITY_RULES)})")
-    if rule == "validation":
-        return None
-    n, scores = history_velocity_window(windows, tuple(choices))
-    if rows:
-        bnsp.goal_gain.fill_(gain_at_window(rows, n))
-        bnsp.velocity_steps.fill_(n)
-    return {"rule": rule, "velocity_steps": int(bnsp.velocity_steps), "goal_gain": float(bnsp.goal_gain),
-            "backtest": {str(k): v for k, v in scores.items()}}

@@ -29,8 +29,7 @@ site               distribution                batch shape  event   plates
 
 The guide is amortised and conditions only on what is known at prediction time (the current rolled-out
 state and the goal, never the future): ``q(k_goal_t) = Normal(c GN(p, v, p_T))`` (both moments times the
-buffer ``goal_gain`` c: 1 as trained; ``benchmarks.goal_gain`` measures others at forecast time),
-``q(k_col_t[j]) = Normal(CN(state_i, state_j))``, ``q(k_env) = Normal(mu_env, sigma_env)``. The residual
+batch's forecast-time gain c, 1 as trained), ``q(k_col_t[j]) = Normal(CN(state_i, state_j))``, ``q(k_env) = Normal(mu_env, sigma_env)``. The residual
 latents have their own amortised guide in :mod:`models.residual` (phase 2, where the residual is
 observed); when forecasting, the guide draws them from the model's inflated prior and applies the same
 residual, so guide and model roll out identical states. ``sigma_obs_t`` (one per future step) is fixed at 1 px as in the paper or learned by maximum likelihood:
@@ -38,10 +37,8 @@ the paper fixes the likelihood scale at 1, which in pixels makes the KL terms va
 data term (``learn_sigma_obs``, off by default: see ``BNSPConfig.sigma_obs_init``).
 
 The rollout starts from the last observed position and velocity ``v = (p^{H-1} - p^{H-1-n}) / (n dt)``, the mean
-velocity of the last n observed steps, n = the buffer ``velocity_steps``: 1 as trained (the last step;
-``TrainConfig.phase1_velocity_steps``), another value only at forecast time (``inference.svi`` scores c and n on
-validation after phase 2; the forecast of a split takes n from that split's own observed histories and c from
-validation at that n, ``TrainConfig.velocity_rule``). The networks' warm-up and the CVAE's recent positions see the
+velocity of the last n observed steps, n = the batch's ``velocity_steps``: 1 as trained (the last step), another
+value only at forecast time (:mod:`inference.policy`). The networks' warm-up and the CVAE's recent positions see the
 observed history unchanged.
 """
 from __future__ import annotations
@@ -122,6 +119,9 @@ class RolloutBatch:
             setting (an ORACLE: it reads the future): each agent then sees the others at their *true*
             positions where annotated (its own position stays predicted).
         neighbour_future_mask: bool [W, A, F] where ``neighbour_future`` is annotated.
+        goal_gain: c, forecast-time gain on every ``k_goal`` draw: the guide's ``q(k_goal_t)`` becomes
+            ``Normal(c mu, c sigma)`` (1 = as trained; :mod:`inference.policy` chooses it).
+        velocity_steps: n, the rollout starts at the mean velocity of the last n observed steps (1 = as trained).
     """
 
     hist: torch.Tensor
@@ -135,6 +135,8 @@ class RolloutBatch:
     num_windows: int | None = None
     neighbour_future: torch.Tensor | None = None
     neighbour_future_mask: torch.Tensor | None = None
+    goal_gain: float = 1.0
+    velocity_steps: int = 1
 
     @property
     def sample_shape(self) -> torch.Size:
@@ -198,7 +200,8 @@ def true_goals(win: SceneWindows, F: int = F_FUT, H: int = H_OBS):
 
 
 def rollout_batch(win: SceneWindows, grid: ObstacleGrid, goal=None, observe_future: bool = True,
-                  num_windows: int | None = None, ground_truth_neighbours: bool = False) -> RolloutBatch:
+                  num_windows: int | None = None, ground_truth_neighbours: bool = False, goal_gain: float = 1.0,
+                  velocity_steps: int = 1) -> RolloutBatch:
     """Build a :class:`RolloutBatch` from windows (true goals unless ``goal`` [..., W, A, 2] is given).
 
     ``ground_truth_neighbours=True`` is the paper's ORACLE setting: agents see each other at their true
@@ -220,7 +223,8 @@ def rollout_batch(win: SceneWindows, grid: ObstacleGrid, goal=None, observe_futu
         nf, nfm = win.pos[:, :, H:], win.mask[:, :, H:]
     return RolloutBatch(hist=filled, valid=win.rolled, goal=goal, goal_steps=goal_steps, scene_idx=win.scene_idx,
                         grid=grid, future=fut, future_mask=fmask, num_windows=num_windows or len(win),
-                        neighbour_future=nf, neighbour_future_mask=nfm)
+                        neighbour_future=nf, neighbour_future_mask=nfm, goal_gain=float(goal_gain),
+                        velocity_steps=check_velocity_steps(int(velocity_steps)))
 
 
 def check_velocity_steps(n: int, history: int = H_OBS) -> int:
@@ -228,13 +232,6 @@ def check_velocity_steps(n: int, history: int = H_OBS) -> int:
     if not 1 <= n <= history - 1:
         raise ValueError(f"velocity_steps must be between 1 and {history - 1} ({history} observed positions), got {n}")
     return n
-
-
-def _older_checkpoint(state, prefix, *args, **kwargs):
-    """Models saved before the ``goal_gain`` / ``velocity_steps`` buffers existed forecast with gain 1 from the
-    last observed step: load them so."""
-    state.setdefault(prefix + "goal_gain", torch.tensor(1.0))
-    state.setdefault(prefix + "velocity_steps", torch.tensor(1))
 
 
 class BNSP(nn.Module):
@@ -257,13 +254,6 @@ class BNSP(nn.Module):
         self.log_sigma_env = nn.Parameter(torch.tensor(math.log(cfg.sigma_env_init)))
         self.log_sigma_obs = nn.Parameter(torch.full((cfg.future_steps,), math.log(cfg.sigma_obs_init)))
         self.log_sigma_residual = nn.Parameter(torch.tensor(0.0))  # px, scale of the CVAE likelihood
-        # Forecast-time gain c of the goal attraction: q(k_goal_t) = Normal(c GN_mu, c GN_sigma), i.e. k_goal
-        # scaled by c. Training leaves it at 1 (phase 1 learns k_goal given the *true* endpoint);
-        # ``benchmarks.goal_gain`` measures other values with sampled goals on validation and test.
-        self.register_buffer("goal_gain", torch.tensor(1.0))
-        # Forecast-time window n of the initial velocity (mean of the last n observed steps); 1 = as trained.
-        self.register_buffer("velocity_steps", torch.tensor(1))
-        self._register_load_state_dict_pre_hook(_older_checkpoint)
 
     # ----------------------------------------------------------------------------- groups
     def parameter_groups(self) -> dict[str, list[nn.Parameter]]:
@@ -334,13 +324,12 @@ class BNSP(nn.Module):
         valid = batch.valid.expand(*shape, W, A)
         goal = batch.goal
         p = hist[..., -1, :]
-        # 1 except at forecast time; a meta-device model (shapes only, no values) takes the shapes of n = 1
-        n = 1 if self.velocity_steps.is_meta else check_velocity_steps(int(self.velocity_steps), hist.shape[-2])
+        n = check_velocity_steps(batch.velocity_steps, hist.shape[-2])
         v = (hist[..., -1, :] - hist[..., -1 - n, :]) / (n * pc.dt)
         recent = hist[..., -(cfg.residual_history + 1):, :]  # [..., W, A, M+1, 2] for E4
 
         if is_guide:
-            gain = self.goal_gain  # 1 except in a forecast-time measurement (benchmarks.goal_gain); x * 1.0 == x
+            gain = batch.goal_gain  # 1 except at forecast time; x * 1.0 == x
             # The per-agent networks run on the real agents only (packed rows; same numbers).
             rows = RowPacking(batch.valid)
             pk_goal = rows.pack(goal.expand(*shape, W, A, 2))

@@ -65,7 +65,9 @@ def test_cli_distributed_trains_and_rank0_writes_the_run(tmp_path):
     cfg = tmp_path / "tiny.json"
     cfg.write_text(json.dumps({"phase0_steps": 4, "phase0_batch_size": 64, "batch_size": 4, "val_windows": 4,
                                "val_samples": 1, "test_samples": 2, "eval_every": 2, "checkpoint_every": 1,
-                               "eval_chunk": 16, "test_extras": False}))
+                               "eval_chunk": 16, "test_extras": False, "goal": {"members": 1},
+                               "policy_search": {"goal_gains": [1.0], "velocity_steps": [1], "latent_scales": [1.0],
+                                                 "num_candidates": 40}}))
     out = tmp_path / "run"
     proc = _torchrun("-m", "inference.svi", "--distributed", "--data", root, "--config", cfg, "--phase1-steps", 2,
                      "--phase2-steps", 2, "--out", out, "--no-progress")
@@ -74,7 +76,7 @@ def test_cli_distributed_trains_and_rank0_writes_the_run(tmp_path):
     assert proc.stdout.count("run directory:") == 1  # rank 1 is silent
     for f in ("config.json", "checkpoint.pt", "metrics.json", "predictions.npz", "goal_sampler.pt"):
         assert (out / f).exists(), f
-    ck = torch.load(out / "checkpoint.pt", weights_only=False)
+    ck = torch.load(out / "checkpoint.pt", weights_only=True)
     assert ck["phases"]["phase1"]["step"] == 2 and len(ck["phases"]["phase1"]["rng_torch_ranks"]) == 2
     assert not list(out.glob(".*.tmp"))
 

@@ -443,8 +443,8 @@ def test_guide_rollout_equals_the_replayed_model(windows):
 
 
 def test_goal_gain_scales_every_k_goal_draw_and_defaults_to_the_trained_model(windows):
-    """``goal_gain`` c (benchmarks.goal_gain) multiplies each k_goal draw by c at the same noise; c = 1 is the
-    trained model, and a model saved before the buffer existed loads with c = 1."""
+    """The forecast-time goal gain c (a field of the batch, chosen by the forecast policy) multiplies each k_goal
+    draw by c at the same noise; c = 1 is the trained model, and the model itself holds no such choice."""
     from inference.forecast import forecast
 
     win, grid, _ = windows
@@ -453,41 +453,33 @@ def test_goal_gain_scales_every_k_goal_draw_and_defaults_to_the_trained_model(wi
     with torch.no_grad():  # a Goal Network whose k_goal visibly depends on the state (not the init's constant)
         for p in m.goal_net.parameters():
             p.add_(0.05 * torch.randn(p.shape, generator=g))
-    assert float(m.goal_gain) == 1.0
+    assert not any("gain" in k or "velocity" in k for k in m.state_dict())
     runs = {}
     for c in (1.0, 2.0):
-        m.goal_gain.fill_(c)
         torch.manual_seed(5)
-        runs[c] = forecast(m, win, grid, 3, residual=False, goals="oracle", record=True)  # ORACLE goals: test only
+        runs[c] = forecast(m, win, grid, 3, residual=False, goals="oracle", record=True,
+                           goal_gain=c)  # ORACLE goals: test only
     (p1, r1), (p2, r2) = runs[1.0], runs[2.0]
     torch.testing.assert_close(r2["k_goal"][:, :, 0], 2 * r1["k_goal"][:, :, 0])  # first step: same state, 2x
     assert not torch.allclose(p1, p2)  # and the rollout follows the stronger attraction
-    state = m.state_dict()
-    del state["goal_gain"]
-    old = BNSP()
-    old.goal_gain.fill_(3.0)
-    old.load_state_dict(state)
-    assert float(old.goal_gain) == 1.0
 
 
 def test_velocity_steps_start_the_rollout_at_the_mean_velocity_of_the_last_n_observed_steps(windows):
     """``velocity_steps`` n (chosen at forecast time, 1 as trained): the first step's goal force is
     ``k_goal ((p^T - p) / (T dt) - v)`` with ``v = (p^{H-1} - p^{H-1-n}) / (n dt)``; a walker whose last four steps
-    are one straight constant-velocity line forecasts the same at n = 1, 2 and 4; n outside 1..7 is refused; a
-    model saved before the buffer existed loads with n = 1."""
+    are one straight constant-velocity line forecasts the same at n = 1, 2 and 4; n outside 1..7 is refused."""
     from models.bnsp import check_velocity_steps
 
     m = BNSP()
     rb = _batch(windows).without_future()
     pc, hist, valid = m.cfg.physics, rb.hist, rb.valid
-    assert int(m.velocity_steps) == 1
+    assert rb.velocity_steps == 1
     firsts = {}
     for n in (1, 2, 4, 7):
-        m.velocity_steps.fill_(n)
         rec = {}
         pyro.set_rng_seed(0)
         with torch.no_grad():
-            m.guide(rb, record=rec)
+            m.guide(dataclasses.replace(rb, velocity_steps=n), record=rec)
         v = (hist[..., -1, :] - hist[..., -1 - n, :]) / (n * pc.dt)
         want = physics.goal_direction(hist[..., -1, :], v, rb.goal, rb.goal_steps.clamp(min=1.0), pc.dt)
         got = rec["F_goal"][0] / rec["k_goal"][0][..., None]
@@ -503,23 +495,15 @@ def test_velocity_steps_start_the_rollout_at_the_mean_velocity_of_the_last_n_obs
     rs = dataclasses.replace(rb, hist=straight)
     outs = {}
     for n in (1, 2, 4):
-        m.velocity_steps.fill_(n)
         pyro.set_rng_seed(1)
         with torch.no_grad():
-            outs[n] = m.guide(rs)
+            outs[n] = m.guide(dataclasses.replace(rs, velocity_steps=n))
     torch.testing.assert_close(outs[2], outs[1], rtol=1e-4, atol=1e-3)
     torch.testing.assert_close(outs[4], outs[1], rtol=1e-4, atol=1e-3)
 
-    m.velocity_steps.fill_(8)
     with pytest.raises(ValueError, match="between 1 and 7"):
-        m.guide(rb)
+        m.guide(dataclasses.replace(rb, velocity_steps=8))
     assert check_velocity_steps(7) == 7
-    state = m.state_dict()
-    del state["velocity_steps"]
-    old = BNSP()
-    old.velocity_steps.fill_(4)
-    old.load_state_dict(state)
-    assert int(old.velocity_steps) == 1
 
 
 def test_goals_drawn_once_equal_the_goal_function_chunk_by_chunk(train_split):
@@ -527,6 +511,7 @@ def test_goals_drawn_once_equal_the_goal_function_chunk_by_chunk(train_split):
     forecast from the drawn tensor equals the forecast that calls the same goal function per chunk."""
     from inference.forecast import draw_goals, forecast, straight_lines_to_goals
     from inference.goals import model_goals
+    from inference.policy import ForecastPolicy
     from models.goal_sampler import GoalSampler
 
     win, grid = train_split
@@ -534,12 +519,12 @@ def test_goals_drawn_once_equal_the_goal_function_chunk_by_chunk(train_split):
     gs = GoalSampler()
     m = BNSP()
     K, chunk = 3, 4
-    g = draw_goals(sub, model_goals(gs, num_candidates=K, seed=1), K, chunk=chunk)
+    g = draw_goals(sub, model_goals(gs, ForecastPolicy(num_candidates=K), seed=1), K, chunk=chunk)
     assert g.shape == (K, len(sub), sub.num_agents, 2) and not g[:, ~sub.rolled].any()
     torch.manual_seed(2)
     a = forecast(m, sub, grid, K, residual=False, goals=g, chunk=chunk)
     torch.manual_seed(2)
-    b = forecast(m, sub, grid, K, residual=False, goals=model_goals(gs, num_candidates=K, seed=1), chunk=chunk)
+    b = forecast(m, sub, grid, K, residual=False, goals=model_goals(gs, ForecastPolicy(num_candidates=K), seed=1), chunk=chunk)
     torch.testing.assert_close(a, b)
     line = straight_lines_to_goals(sub, g, K)  # the baseline's endpoints are exactly those goals
     end = line[:, :, :, -1][:, sub.scored]

@@ -24,8 +24,10 @@ pytestmark = pytest.mark.filterwarnings("ignore:.*requires_grad=False")
 
 # seed, simulated seconds per split: enough for 16-50 20-frame windows each
 SPLITS = {"train": (1, 30.0), "val": (2, 16.0), "test": (3, 16.0)}
-TINY = {"phase0_steps": 12, "phase0_batch_size": 64, "batch_size": 4, "val_windows": 4, "val_samples": 1, "test_samples": 2, "eval_every": 2,
-        "checkpoint_every": 1, "eval_chunk": 16, "gain_val_windows": 48}
+TINY = {"phase0_steps": 12, "phase0_batch_size": 64, "batch_size": 4, "val_windows": 4, "val_samples": 1, "test_samples": 2,
+        "eval_every": 2, "checkpoint_every": 1, "eval_chunk": 16, "goal": {"members": 1},
+        "policy_search": {"goal_gains": [1.0, 1.5], "velocity_steps": [1, 2], "latent_scales": [0.8, 1.0],
+                          "val_windows": 16, "num_candidates": 60}}
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}  # threads thrash on a busy 2-core box
 
 
@@ -60,7 +62,8 @@ def cli_run(crowd, tmp_path_factory):
 def test_cli_trains_both_phases_and_writes_the_run(cli_run, crowd):
     proc, out = cli_run
     assert proc.returncode == 0, proc.stderr[-2000:]
-    for name in ("config.json", "checkpoint.pt", "metrics.json", "predictions.npz", "predictions_phase1.npz"):
+    for name in ("config.json", "checkpoint.pt", "policy.json", "metrics.json", "predictions.npz",
+                 "predictions_phase1.npz"):
         assert (out / name).is_file(), name
     saved = json.loads((out / "config.json").read_text())
     assert saved["phase1_steps"] == 2 and saved["batch_size"] == TINY["batch_size"]
@@ -75,7 +78,7 @@ def test_cli_trains_both_phases_and_writes_the_run(cli_run, crowd):
     pred = load_predictions(out / "predictions.npz")
     assert pred.meta["goals"] == "model" and pred.meta["K"] == TINY["test_samples"]
     assert pred.pred.shape[1] == TINY["test_samples"]
-    ckpt = torch.load(out / "checkpoint.pt", weights_only=False)
+    ckpt = torch.load(out / "checkpoint.pt", weights_only=True)
     assert ckpt["phases"]["phase1"]["done"] and ckpt["phases"]["phase2"]["done"]
     assert f"run directory: {out}" in proc.stdout
     assert f"wrote {out / 'config.json'}" in proc.stdout
@@ -95,7 +98,7 @@ def test_existing_run_dir_without_resume_is_refused(cli_run, capsys):
 
 
 def _params(run) -> dict:
-    return torch.load(run / "checkpoint.pt", weights_only=False)["model"]
+    return torch.load(run / "checkpoint.pt", weights_only=True)["model"]
 
 
 def _kill_svi_step(monkeypatch, at: int) -> None:
@@ -123,7 +126,7 @@ def test_resume_after_a_kill_continues_from_the_checkpoint(crowd, tmp_path, monk
         svi.main([*argv, "--out", str(run)])
     assert exc.value.code == 130
     monkeypatch.undo()
-    st = torch.load(run / "checkpoint.pt", weights_only=False)["phases"]["phase1"]
+    st = torch.load(run / "checkpoint.pt", weights_only=True)["phases"]["phase1"]
     assert st["step"] == kill_at and not st["done"]
     assert not (run / "metrics.json").exists()
     capsys.readouterr()
@@ -166,8 +169,8 @@ def test_a_run_killed_in_phase_0_resumes_and_is_not_overwritten(crowd, tmp_path,
     from inference.goals import member_file
 
     for name in (member_file(m) for m in range(TrainConfig().goal.members)):  # every member of the default ensemble
-        a = torch.load(run / name, weights_only=False)["model"]
-        b = torch.load(ref / name, weights_only=False)["model"]
+        a = torch.load(run / name, weights_only=True)["model"]
+        b = torch.load(ref / name, weights_only=True)["model"]
         assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), name
 
 
@@ -292,18 +295,19 @@ def test_predict_oracle_and_per_step_oracle_are_labelled(cli_run, tmp_path, caps
 
 
 def test_predict_num_candidates_reaches_the_goal_sampler(cli_run, tmp_path, monkeypatch, capsys):
-    from models.goal_sampler import GoalSampler
+    import inference.goals as goals_mod
+    from inference.policy import load_policy
     from inference.predict import main as predict_main
 
     _, run = cli_run
     seen = []
-    orig = GoalSampler.sample
+    orig = goals_mod.sample_goals
 
-    def spy(self, *a, num_candidates=None, **kw):
-        seen.append(num_candidates)
-        return orig(self, *a, num_candidates=num_candidates, **kw)
+    def spy(sampler, hist, valid, k, policy, **kw):
+        seen.append(policy.num_candidates)
+        return orig(sampler, hist, valid, k, policy, **kw)
 
-    monkeypatch.setattr(GoalSampler, "sample", spy)
+    monkeypatch.setattr(goals_mod, "sample_goals", spy)
     predict_main(["--run", str(run), "--num-samples", "3", "--num-candidates", "40", "--out", str(tmp_path / "a"),
                   "--no-progress", "--no-posterior"])
     assert seen and set(seen) == {40}
@@ -311,9 +315,9 @@ def test_predict_num_candidates_reaches_the_goal_sampler(cli_run, tmp_path, monk
     seen.clear()
     predict_main(["--run", str(run), "--num-samples", "3", "--out", str(tmp_path / "b"), "--no-progress",
                   "--no-posterior"])
-    assert set(seen) == {None}  # the run's own GoalSamplerConfig.num_candidates
-    cfg = json.loads((run / "config.json").read_text())
-    assert load_predictions(tmp_path / "b" / "predictions.npz").meta["goal_candidates"] == cfg["goal"]["num_candidates"]
+    own = load_policy(run).num_candidates  # the run's policy.json
+    assert set(seen) == {own} and own == TINY["policy_search"]["num_candidates"]
+    assert load_predictions(tmp_path / "b" / "predictions.npz").meta["goal_candidates"] == own
     for bad, says in ((["--num-candidates", "0"], ">= 1"), (["--num-candidates", "50", "--goals", "oracle"], "model")):
         with pytest.raises(SystemExit) as e:
             predict_main(["--run", str(run), "--out", str(tmp_path / "c"), "--no-progress", *bad])
@@ -346,32 +350,33 @@ def test_test_goals_are_kept_and_reused_by_the_baseline_and_predict(cli_run, cro
     key matches, and drawing them again gives the very same goals, so the file changes no number."""
     from bnsp_pyro.data import load_split
     from inference.baselines import main as baselines_main
+    import inference.goals as goals_mod
     from inference.config import load_config
     from inference.goals import TEST_GOALS_FILE, draw_run_goals, goals_key, load_test_goals
+    from inference.policy import load_policy
     from inference.predict import main as predict_main
-    from models.goal_sampler import GoalSampler
 
     proc, run0 = cli_run
     assert proc.returncode == 0 and f"{run0 / TEST_GOALS_FILE}" in proc.stdout
     run = tmp_path / "run"
     shutil.copytree(run0, run)
     data, _ = crowd
-    cfg = load_config(run / "config.json")
+    cfg, pol = load_config(str(run / "config.json")), load_policy(run)
     test = load_split(str(data), "test")
     K = TINY["test_samples"]
-    key = goals_key(run, test, cfg.goal, K, cfg.seed, cfg.eval_chunk)
+    key = goals_key(run, test, cfg.goal, pol, K, cfg.seed, cfg.eval_chunk)
     kept = load_test_goals(run, key)
     assert kept is not None and kept.shape == (K, len(test), test.num_agents, 2)
     assert load_test_goals(run, {**key, "K": K + 1}) is None and load_test_goals(run, {**key, "seed": 9}) is None
     calls = []
-    orig = GoalSampler.sample
+    orig = goals_mod.sample_goals
 
-    def spy(self, *a, **kw):
+    def spy(*a, **kw):
         calls.append(1)
-        return orig(self, *a, **kw)
+        return orig(*a, **kw)
 
-    monkeypatch.setattr(GoalSampler, "sample", spy)
-    g, source = draw_run_goals(run, test, cfg, K, log=lambda *a: None)
+    monkeypatch.setattr(goals_mod, "sample_goals", spy)
+    g, source = draw_run_goals(run, test, cfg, pol, K, log=lambda *a: None)
     assert not calls and TEST_GOALS_FILE in source and torch.equal(g, kept)
     args = ["--model", "goal-line", "--run", str(run), "--data", str(data), "--num-samples", str(K)]
     baselines_main([*args, "--out", str(tmp_path / "line_kept")])
@@ -381,7 +386,7 @@ def test_test_goals_are_kept_and_reused_by_the_baseline_and_predict(cli_run, cro
     p_kept = load_predictions(tmp_path / "pred_kept" / "predictions.npz")
     assert TEST_GOALS_FILE in p_kept.meta["goals_from"]
     (run / TEST_GOALS_FILE).unlink()  # now drawn again, from the run's sampler with its seed and chunks
-    g2, source2 = draw_run_goals(run, test, cfg, K, log=lambda *a: None)
+    g2, source2 = draw_run_goals(run, test, cfg, pol, K, log=lambda *a: None)
     assert calls and "drawn" in source2 and torch.equal(g2, kept)
     baselines_main([*args, "--out", str(tmp_path / "line_drawn")])
     kept_line, drawn_line = (load_predictions(tmp_path / d / "predictions.npz") for d in ("line_kept", "line_drawn"))
@@ -391,8 +396,8 @@ def test_test_goals_are_kept_and_reused_by_the_baseline_and_predict(cli_run, cro
     np.testing.assert_array_equal(load_predictions(tmp_path / "pred_drawn" / "predictions.npz").pred, p_kept.pred)
     # --goal-seed: the run's own seed is the run's goals; another seed draws other goals from the same sampler,
     # while the rollouts' noise (--seed) stays as it was
-    g_same, _ = draw_run_goals(run, test, cfg, K, log=lambda *a: None, seed=cfg.seed)
-    g_other, source_other = draw_run_goals(run, test, cfg, K, log=lambda *a: None, seed=cfg.seed + 7)
+    g_same, _ = draw_run_goals(run, test, cfg, pol, K, log=lambda *a: None, seed=cfg.seed)
+    g_other, source_other = draw_run_goals(run, test, cfg, pol, K, log=lambda *a: None, seed=cfg.seed + 7)
     assert torch.equal(g_same, kept) and not torch.equal(g_other, kept) and "not the run's" in source_other
     predict_main(["--run", str(run), "--num-samples", str(K), "--out", str(tmp_path / "pred_gs"), "--no-progress",
                   "--no-posterior", "--goal-seed", str(cfg.seed + 7)])
@@ -457,7 +462,7 @@ def test_real_data_slice_train_predict_evaluate_and_recompute(real_data, tmp_pat
     cfg = tmp_path / "tiny.json"
     # 200 goal candidates per member instead of 3000: the same pipeline (pooled members, the reducer), about a
     # tenth of the goal sampling that made this the slowest test (277 s on one idle core).
-    cfg.write_text(json.dumps({**TINY, "goal": {"num_candidates": 200}}))
+    cfg.write_text(json.dumps(TINY))
     run = tmp_path / "run"
     proc = _cli("--data", data, "--config", cfg, "--phase1-steps", 2, "--phase2-steps", 2, "--out", run,
                 "--no-progress", timeout=900)
@@ -486,58 +491,6 @@ def test_real_data_slice_train_predict_evaluate_and_recompute(real_data, tmp_pat
     assert 0 <= row["cov95"] <= 1 and np.isfinite(row["nll_kde"])
 
 
-def test_goal_candidates_benchmark(cli_run, tmp_path):
-    """``benchmarks.goal_candidates``: per count, the reducer is the validation argmin, and every test number is
-    finite; bad counts and missing runs are one-line errors."""
-    from benchmarks.goal_candidates import main as cand_main
-
-    _, run = cli_run
-    res = cand_main(["--runs", str(run.parent), "--scenes", run.name, "--candidates", "30,60", "--out", str(tmp_path)])
-    counts = res[run.name]["counts"]
-    assert set(counts) == {"30", "60"}
-    for c in counts.values():
-        assert c["reducer"] == min(c["val_endpoint_fde"], key=c["val_endpoint_fde"].get)
-        assert all(np.isfinite(c[k]) for k in ("bnsp_ade", "bnsp_fde", "line_ade", "goal_fde"))
-        assert 0 <= c["bnsp_collision"] <= 1
-    md = (tmp_path / "goal_candidates.md").read_text()
-    assert f"| {run.name} | 30 |" in md and f"| {run.name} | 60 |" in md
-    assert json.loads((tmp_path / "goal_candidates.json").read_text())["scenes"][run.name]["counts"].keys() == counts.keys()
-    for argv, says in ((["--runs", str(run.parent), "--scenes", run.name, "--candidates", "10"], "exceed"),
-                       (["--runs", str(tmp_path), "--scenes", "eth"], "eth")):
-        proc = subprocess.run([sys.executable, "-m", "benchmarks.goal_candidates", *argv], capture_output=True,
-                              text=True, env=ENV)
-        assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1 and says in proc.stderr
-
-
-def test_goal_gain_benchmark_scores_pairs_equal_to_the_runs_own_rows(cli_run, tmp_path):
-    """``benchmarks.goal_gain --velocity-steps 1,2,4 --splits val`` with the run's subset and seed: the (c, n) rows the
-    run scored itself come out equal to its ``metrics.json`` rows, the test split is not forecast, and the gain at
-    the history rule's n over both grids is the argmin of the run's rows and the new ones at that n."""
-    from benchmarks.goal_gain import main as gain_main
-
-    _, run = cli_run
-    gain = json.loads((run / "metrics.json").read_text())["goal_gain"]
-    windows = json.loads((run / "config.json").read_text())["gain_val_windows"]
-    res = gain_main(["--runs", str(run.parent), "--scenes", run.name, "--gains", "1,3", "--velocity-steps", "1,2,4",
-                     "--splits", "val", "--val-windows", str(windows), "--out", str(tmp_path)])[run.name]
-    assert "test" not in res and len(res["val"]["gains"]) == 6
-    a = res["against_run"]
-    assert (a["shared_rows"], a["equal_rows"]) == (3, 3)  # c = 1 at n = 1, 2, 4
-    n = gain["test"]["velocity_steps"]
-    assert a["rule_velocity_steps"] == n and a["run_gain_at_rule"] == gain["test"]["goal_gain"]
-    at = [r for r in gain["val"] if r["velocity_steps"] == n] + [r for r in res["val"]["gains"].values()
-                                                                 if r["gain"] == 3.0 and r["velocity_steps"] == n]
-    assert a["union_gain_at_rule"] == min(at, key=lambda r: r["ade"])["gain"]
-    md = (tmp_path / "goal_gain.md").read_text()
-    assert f"| {run.name} | 3 | 3 | {n} | {a['run_gain_at_rule']:g} | {a['union_gain_at_rule']:g} |" in md
-    three = res["val"]["gains"][f"c=3,n={n}"]
-    assert f"| {run.name} | val ({res['val']['num_scored']}) | {n} |" in md and f"{three['ade']:.4f}" in md
-    # another subset: no row is shared, so no choice over both grids is claimed
-    other = gain_main(["--runs", str(run.parent), "--scenes", run.name, "--gains", "1", "--velocity-steps", "1",
-                       "--splits", "val", "--val-windows", "1", "--out", str(tmp_path / "one")])[run.name]
-    assert other["against_run"]["shared_rows"] == 0 and "union_gain_at_rule" not in other["against_run"]
-
-
 def test_seed_ensemble_trains_extra_members_without_changing_phases_1_and_2(cli_run, crowd, tmp_path):
     """``goal.members = 2``: phase 0 trains a second sampler (``goal_sampler_m1.pt``, seed + 1) from RNG state that
     is put back afterwards, so phases 1-2 end with the very parameters of the default run (one sampler); the test
@@ -553,15 +506,14 @@ def test_seed_ensemble_trains_extra_members_without_changing_phases_1_and_2(cli_
                 "--no-progress")
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "ensemble member 2 of 2 (seed 1)" in proc.stdout and f"{out / 'goal_sampler_m1.pt'}" in proc.stdout
-    g0 = torch.load(out / "goal_sampler.pt", weights_only=False)["model"]
-    g1 = torch.load(out / "goal_sampler_m1.pt", weights_only=False)["model"]
-    single = torch.load(out0 / "goal_sampler.pt", weights_only=False)["model"]
+    g0 = torch.load(out / "goal_sampler.pt", weights_only=True)["model"]
+    g1 = torch.load(out / "goal_sampler_m1.pt", weights_only=True)["model"]
+    single = torch.load(out0 / "goal_sampler.pt", weights_only=True)["model"]
     assert all(torch.equal(g0[k], single[k]) for k in single)  # member 0 is the single run's sampler
     assert not all(torch.equal(g0[k], g1[k]) for k in g0 if g0[k].is_floating_point())
-    a = torch.load(out / "checkpoint.pt", weights_only=False)["model"]
-    b = torch.load(out0 / "checkpoint.pt", weights_only=False)["model"]
-    chosen = ("goal_gain", "velocity_steps")  # forecast-time choices, made on validation with each run's own goals
-    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a if k not in chosen)
+    a = torch.load(out / "checkpoint.pt", weights_only=True)["model"]
+    b = torch.load(out0 / "checkpoint.pt", weights_only=True)["model"]
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     assert not np.array_equal(load_predictions(out / "predictions.npz").pred, load_predictions(out0 / "predictions.npz").pred)
 
     # A trained run with one sampler (the default run, any extra members taken away), its goal.members raised
@@ -574,13 +526,13 @@ def test_seed_ensemble_trains_extra_members_without_changing_phases_1_and_2(cli_
         f.unlink()
     saved = json.loads((up / "config.json").read_text())
     (up / "config.json").write_text(json.dumps({**saved, "goal": {**saved["goal"], "members": 2}}))
-    before = torch.load(up / "checkpoint.pt", weights_only=False)
+    before = torch.load(up / "checkpoint.pt", weights_only=True)
     proc = _cli("--resume", "--out", up, "--no-progress")
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "ensemble member 2 of 2 (seed 1)" in proc.stdout
-    added = torch.load(up / "goal_sampler_m1.pt", weights_only=False)["model"]
+    added = torch.load(up / "goal_sampler_m1.pt", weights_only=True)["model"]
     assert added.keys() == g1.keys() and all(torch.equal(added[k], g1[k]) for k in g1)
-    after = torch.load(up / "checkpoint.pt", weights_only=False)
+    after = torch.load(up / "checkpoint.pt", weights_only=True)
     def same(x, y) -> bool:  # nested dicts / lists of tensors and plain values
         if isinstance(x, torch.Tensor):
             return isinstance(y, torch.Tensor) and torch.equal(x, y)
@@ -592,45 +544,51 @@ def test_seed_ensemble_trains_extra_members_without_changing_phases_1_and_2(cli_
 
     assert all(same(after["phases"][p], before["phases"][p]) for p in ("phase1", "phase2"))
     assert after["model"].keys() == before["model"].keys()
-    assert all(torch.equal(after["model"][k], before["model"][k]) for k in before["model"] if k not in chosen)
-    assert "[goal_gain] choosing c" in proc.stdout  # redone for the new goals (the key holds the samplers' weights)
-    assert after["phases"]["goal_gain"]["key"]["goal_samplers"] != before["phases"]["goal_gain"]["key"]["goal_samplers"]
-    g0_up = torch.load(up / "goal_sampler.pt", weights_only=False)["model"]
+    assert all(torch.equal(after["model"][k], before["model"][k]) for k in before["model"])
+    assert "[policy] goal gain c in" in proc.stdout  # redone for the new goals (the key holds the samplers' weights)
+    from inference.policy import load_selection
+
+    assert len(load_selection(up)["key"]["goal_samplers"]) == 2
+    g0_up = torch.load(up / "goal_sampler.pt", weights_only=True)["model"]
     assert all(torch.equal(g0_up[k], single[k]) for k in single)
 
 
-def test_goal_gain_is_chosen_on_validation_kept_in_the_checkpoint_and_used_by_predict(cli_run, tmp_path):
-    """After phase 2 the run picks the forecast-time goal gain c and initial-velocity window n with the lowest
-    validation best-of-K ADE among ``goal_gains`` x ``velocity_steps`` ((1, 1) first, so it wins ties); the
-    checkpoint's model holds them. The test forecast (``velocity_rule`` "history", the default) takes n from the
-    test histories' backtest and c from validation at that n; ``inference.predict`` of the test split takes the
-    same (``--goal-gain`` and ``--velocity-steps`` override), and the meta of both prediction files names them."""
+def test_the_forecast_policy_is_chosen_on_validation_saved_and_used_by_predict(cli_run, tmp_path):
+    """After phase 2 the run chooses its forecast policy on validation: the goal sampler's latent scale (endpoint
+    error), then at each initial-velocity window n the goal gain c with the lowest validation best-of-K ADE (c = 1
+    listed first, so it wins ties); ``policy.json`` holds them. The test forecast takes n from the test histories'
+    backtest (the history rule) and c at that n; ``inference.predict`` of the test split takes the same
+    (``--goal-gain`` and ``--velocity-steps`` override), and the meta of both prediction files names them. No module
+    of the model holds any of it."""
     from bnsp_pyro.data import load_split
-    from inference.forecast import gain_at_window, history_velocity_window
+    from inference.policy import gains_by_window, history_velocity_window, load_policy, load_selection
     from inference.predict import main as predict_main
 
     proc, run = cli_run
     data = json.loads((run / "config.json").read_text())["data"]
     assert proc.returncode == 0, proc.stderr[-2000:]
-    gain = json.loads((run / "metrics.json").read_text())["goal_gain"]
-    rows = gain["val"]
-    assert [(r["gain"], r["velocity_steps"]) for r in rows] == [(c, n) for c in (1.0, 1.25, 1.5, 2.0) for n in (1, 2, 4)]
-    assert gain["num_scored"] > 0 and all(r["num_agents"] == gain["num_scored"] for r in rows)
-    best = min(rows, key=lambda r: r["ade"])
-    assert (gain["selected"], gain["velocity_steps"]) == (best["gain"], best["velocity_steps"])
+    search, pol, sel = TINY["policy_search"], load_policy(run), load_selection(run)
+    rows = sel["goal_gain"]
+    assert [(r["gain"], r["velocity_steps"]) for r in rows] == [(c, n) for c in search["goal_gains"]
+                                                                 for n in search["velocity_steps"]]
+    assert sel["num_scored"] > 0 and all(r["num_agents"] == sel["num_scored"] for r in rows)
+    assert pol.goal_gains == gains_by_window(rows) and pol.velocity_steps is None  # the history rule
+    for n in search["velocity_steps"]:
+        at = [r for r in rows if r["velocity_steps"] == n]
+        assert pol.goal_gains[n] == min(at, key=lambda r: r["ade"])["gain"]
     assert len({r["ade"] for r in rows if r["velocity_steps"] == 1}) > 1  # the gain changes the forecast
     assert len({r["ade"] for r in rows if r["gain"] == 1.0}) > 1  # and so does the initial velocity
-    ckpt = torch.load(run / "checkpoint.pt", weights_only=False)
-    assert ckpt["phases"]["goal_gain"]["done"] and float(ckpt["model"]["goal_gain"]) == gain["selected"]
-    assert int(ckpt["model"]["velocity_steps"]) == gain["velocity_steps"]
-    n_test, backtest = history_velocity_window(load_split(data, "test"), (1, 2, 4))
-    c_test = gain_at_window(rows, n_test)
-    assert gain["test"] == {"rule": "history", "velocity_steps": n_test, "goal_gain": c_test,
-                            "backtest": {str(k): v for k, v in backtest.items()}}
+    scales = {float(k): v for k, v in sel["latent_scale"].items()}
+    assert set(scales) == set(search["latent_scales"]) and pol.latent_scale == min(scales, key=scales.get)
+    assert pol.num_candidates == search["num_candidates"]
+    state = torch.load(run / "checkpoint.pt", weights_only=True)["model"]
+    assert not any("gain" in k or "velocity" in k or "latent_scale" in k for k in state)
+    n_test, backtest = history_velocity_window(load_split(data, "test"), tuple(search["velocity_steps"]))
+    c_test = pol.goal_gains[n_test]
     meta = load_predictions(run / "predictions.npz").meta
-    assert (meta["goal_gain"], meta["velocity_steps"], meta["velocity_rule"]) == (c_test, n_test, "history")
+    assert (meta["goal_gain"], meta["velocity_steps"]) == (c_test, n_test)
+    assert meta["velocity_backtest"] == {str(k): v for k, v in backtest.items()}
     assert f"goal gain c = {c_test:g}, initial velocity over n = {n_test}" in proc.stdout
-    assert "[velocity] test histories' backtest error by window n" in proc.stdout
 
     preds = {}
     for over in ((), ("--goal-gain", "3.0"), ("--velocity-steps", "7")):
@@ -639,19 +597,17 @@ def test_goal_gain_is_chosen_on_validation_kept_in_the_checkpoint_and_used_by_pr
                       *over])
         preds[over] = load_predictions(out / "predictions.npz")
     base, by_gain, by_n = preds.values()
-    assert (base.meta["goal_gain"], base.meta["velocity_steps"], base.meta["velocity_rule"]) == (c_test, n_test, "history")
-    assert base.meta["velocity_backtest"] == gain["test"]["backtest"]  # the same split, the same histories
-    # an override forecasts with the given value and otherwise the pair validation chose (no rule)
-    assert (by_gain.meta["goal_gain"], by_gain.meta["velocity_steps"]) == (3.0, gain["velocity_steps"])
-    assert (by_n.meta["goal_gain"], by_n.meta["velocity_steps"]) == (gain["selected"], 7)
-    assert by_gain.meta["velocity_rule"] == by_n.meta["velocity_rule"] == "given"
-    assert "velocity_backtest" not in by_gain.meta and "velocity_backtest" not in by_n.meta
+    assert (base.meta["goal_gain"], base.meta["velocity_steps"]) == (c_test, n_test)
+    assert base.meta["velocity_backtest"] == meta["velocity_backtest"]  # the same split, the same histories
+    assert (by_gain.meta["goal_gain"], by_gain.meta["velocity_steps"]) == (3.0, n_test)
+    assert (by_n.meta["goal_gain"], by_n.meta["velocity_steps"]) == (1.0, 7)  # no gain chosen at n = 7
+    assert "velocity_backtest" not in by_n.meta
     assert not np.allclose(base.pred, by_gain.pred) and not np.allclose(base.pred, by_n.pred)
 
 
 def test_a_resumed_finished_run_forecasts_the_test_split_exactly_as_the_run_did(cli_run, tmp_path):
     """``--resume`` of a run whose forecasts were taken away (``benchmarks.accuracy --reforecast``) skips every
-    trained phase and the goal-gain choice, and writes the very same test forecast: the test stage is seeded."""
+    trained phase and the policy choice, and writes the very same test forecast: the test stage is seeded."""
     proc, run = cli_run
     assert proc.returncode == 0
     again = tmp_path / "again"
@@ -660,7 +616,7 @@ def test_a_resumed_finished_run_forecasts_the_test_split_exactly_as_the_run_did(
         (again / f).unlink()
     proc = _cli("--resume", "--out", again, "--no-progress")
     assert proc.returncode == 0, proc.stderr[-2000:]
-    assert "[goal_gain] already chosen on validation" in proc.stdout
+    assert "[policy] already chosen on validation" in proc.stdout
     a, b = load_predictions(run / "predictions.npz"), load_predictions(again / "predictions.npz")
     for k in ("pred", "obs", "gt", "scene", "frame", "agent_id"):
         assert np.array_equal(getattr(a, k), getattr(b, k)), k
@@ -668,15 +624,13 @@ def test_a_resumed_finished_run_forecasts_the_test_split_exactly_as_the_run_did(
 
 
 @pytest.mark.parametrize("key, value, says", [
-    ("goal_gains", [], "non-empty"), ("goal_gains", [1.0, 0.0], "> 0"), ("goal_gains", ["x"], "list of numbers"),
+    ("goal_gains", [], "non-empty"), ("goal_gains", [1.0, 0.0], "> 0"), ("goal_gains", ["x"], "numbers"),
     ("velocity_steps", [], "non-empty"), ("velocity_steps", [1, 8], "between 1 and 7"),
-    ("velocity_steps", [1, 1.5], "integers"), ("velocity_steps", ["x"], "integers"),
-    ("phase1_velocity_steps", 0, "between 1 and 7"), ("phase1_velocity_steps", 2.5, "integer"),
-    ("phase1_velocity_steps", [2], "integer"), ("velocity_rule", "test", "must be one of history, validation"),
-    ("velocity_steps", [1, 5], "backtests windows up to 4")])
-def test_bad_forecast_time_choices_exit_2_with_one_line(key, value, says, tmp_path, capsys):
+    ("velocity_steps", [1, 1.5], "integer"), ("velocity_steps", ["x"], "integer"),
+    ("latent_scales", [0.0], "> 0"), ("velocity_steps", [1, 5], "backtests windows up to 4")])
+def test_bad_policy_search_exits_2_with_one_line(key, value, says, tmp_path, capsys):
     cfg = tmp_path / "bad.json"
-    cfg.write_text(json.dumps({key: value}))
+    cfg.write_text(json.dumps({"policy_search": {key: value}}))
     with pytest.raises(SystemExit) as exc:
         svi.main(["--config", str(cfg), "--out", str(tmp_path / "run"), "--no-progress"])
     assert exc.value.code == 2
@@ -685,29 +639,16 @@ def test_bad_forecast_time_choices_exit_2_with_one_line(key, value, says, tmp_pa
     assert not (tmp_path / "run").exists()
 
 
-def test_phase1_trains_and_validates_with_its_configured_velocity_window(crowd, tmp_path, monkeypatch):
-    """``phase1_velocity_steps`` = n: phase 1's rollouts (training and its validation score) start from the mean
-    velocity of the last n observed steps, phase 2 is unaffected by it, and with ``velocity_steps`` = (n,) the run
-    forecasts with the same n (kept in the checkpoint's buffer and the predictions' meta). No goal sampler (oracle
-    goals, c = 1): the run then forecasts with phase 1's own window."""
-    data, _ = crowd
-    seen = []
-    real_fit = svi.fit
+@pytest.mark.parametrize("budget", ["demo", "quick", "default"])
+def test_budgets_scale_every_phase_and_the_policy_search(budget):
+    """A named budget sets every phase's steps and the policy search; explicit step flags override it."""
+    from inference.config import BUDGETS, budget_config
 
-    def spy(module, spec, *a, **kw):
-        seen.append((spec.name, int(module.velocity_steps)))
-        return real_fit(module, spec, *a, **kw)
-
-    monkeypatch.setattr(svi, "fit", spy)
-    runs = {}
-    for n in (1, 3):
-        cfg = svi.from_dict({**TINY, "data": str(data), "phase0_steps": 0, "phase1_steps": 2, "phase2_steps": 2,
-                             "phase1_velocity_steps": n})
-        res = svi.train(cfg, tmp_path / f"n{n}", resume=False, progress=False, log=lambda *_: None)
-        runs[n] = res
-        assert int(torch.load(tmp_path / f"n{n}" / "checkpoint.pt", weights_only=False)["model"]["velocity_steps"]) == n
-        assert load_predictions(tmp_path / f"n{n}" / "predictions.npz").meta["velocity_steps"] == n
-    assert seen == [("phase1", 1), ("phase2", 1), ("phase1", 3), ("phase2", 3)]
-    # the window changes phase 1's rollouts, hence its validation score (same seed, data and goal sampler)
-    v1, v3 = (runs[n]["phase1"]["best_score"] for n in (1, 3))
-    assert v1 != v3
+    cfg = budget_config(budget)
+    if budget != "default":
+        assert cfg.phase0_steps < 9000 and cfg.phase1_steps < 200 and cfg.phase2_steps < 600
+        assert cfg.policy_search.size <= 6 and cfg.goal.members == 1
+    args = svi.parse_args(["--budget", budget, "--phase1-steps", "7"])
+    got = svi.resolve(args)
+    assert got.phase1_steps == 7 and got.phase0_steps == cfg.phase0_steps and got.policy_search == cfg.policy_search
+    assert set(BUDGETS) == {"demo", "quick", "default"}

@@ -1,6 +1,6 @@
-"""The forecast-time initial-velocity window from the observed histories (``inference.forecast.history_backtest``,
-``TrainConfig.velocity_rule = "history"``): known answers on tracks whose annotation noise is known, and it never
-reads the future."""
+"""The forecast policy's initial-velocity window from the observed histories (``inference.policy.history_backtest``,
+the history rule): known answers on tracks whose annotation noise is known, and it never reads the future; and the
+policy as data (JSON round trip, overrides, one-line errors)."""
 from __future__ import annotations
 
 import numpy as np
@@ -10,8 +10,9 @@ from bnsp_pyro.data.batch import SceneInfo
 from bnsp_pyro.data.tracks import tracks_from_arrays
 from bnsp_pyro.data.transforms import Scale
 from bnsp_pyro.data.windows import make_windows
-from inference.forecast import (apply_velocity_rule, gain_at_window, history_backtest, history_velocity_window)
-from models.bnsp import BNSP, BNSPConfig
+from bnsp_pyro.errors import DataError
+from inference.policy import (ForecastPolicy, gains_by_window, history_backtest, history_velocity_window, load_policy,
+                              save_policy)
 
 CHOICES = (1, 2, 4)
 
@@ -89,31 +90,34 @@ def test_bad_windows_are_refused():
 def test_the_rule_sets_n_from_the_histories_and_c_from_validation_at_that_n():
     rows = [{"gain": c, "velocity_steps": n, "ade": ade} for (c, n), ade in
             {(1.0, 1): 0.30, (1.0, 2): 0.33, (2.0, 1): 0.31, (2.0, 2): 0.32, (1.5, 2): 0.32}.items()]
-    assert gain_at_window(rows, 1) == 1.0
-    assert gain_at_window(rows, 2) == 2.0  # the first of two equal scores
-    with pytest.raises(ValueError, match="n = 4"):
-        gain_at_window(rows, 4)
-    m = BNSP(BNSPConfig())
-    m.goal_gain.fill_(1.0)
-    m.velocity_steps.fill_(1)
+    gains = gains_by_window(rows)
+    assert gains == {1: 1.0, 2: 2.0}  # at n = 2 the first of two equal scores
+    pol = ForecastPolicy(goal_gains=gains)
     jittery = _windows(zigzag(0.05))
-    assert apply_velocity_rule(m, jittery, "validation", rows, (1, 2)) is None
-    assert (float(m.goal_gain), int(m.velocity_steps)) == (1.0, 1)  # left as validation chose them
-    rec = apply_velocity_rule(m, jittery, "history", rows, (1, 2))
-    assert (rec["velocity_steps"], rec["goal_gain"]) == (2, 2.0) == (int(m.velocity_steps), float(m.goal_gain))
+    rec = pol.resolve(jittery)
+    assert (rec["velocity_steps"], rec["goal_gain"]) == (2, 2.0)
     assert rec["backtest"]["1"] > rec["backtest"]["2"]
-    smooth = apply_velocity_rule(m, _windows(circle), "history", rows, (1, 2))
+    smooth = pol.resolve(_windows(circle))
     assert (smooth["velocity_steps"], smooth["goal_gain"]) == (1, 1.0)
-    with pytest.raises(ValueError, match="unknown velocity rule"):
-        apply_velocity_rule(m, jittery, "test", rows, (1, 2))
+    fixed = ForecastPolicy(goal_gains=gains, velocity_steps=2).resolve(_windows(circle))
+    assert fixed == {"goal_gain": 2.0, "velocity_steps": 2}  # a fixed window: no backtest
 
 
-def test_runs_saved_before_the_rule_keep_the_validation_choice_and_new_configs_take_the_history_rule():
-    from inference.config import TrainConfig, from_dict, to_dict
-
-    assert TrainConfig().velocity_rule == "history"
-    d = to_dict(TrainConfig())
-    assert from_dict(d).velocity_rule == "history"
-    del d["velocity_rule"]  # a run's config.json saved before the rule existed: forecast as it was forecast
-    assert from_dict(d).velocity_rule == "validation"
-    assert from_dict({"data": "synthetic"}).velocity_rule == "history"  # a user's partial config: the default
+def test_policy_overrides_round_trip_and_bad_files(tmp_path):
+    pol = ForecastPolicy(goal_gains={1: 1.0, 2: 1.5, 4: 2.0}, latent_scale=0.8, num_candidates=500)
+    save_policy(tmp_path, pol, {"note": "test"})
+    assert load_policy(tmp_path) == pol
+    assert pol.override(goal_gain=3.0).goal_gains == {1: 3.0, 2: 3.0, 4: 3.0}
+    over = pol.override(velocity_steps=2)
+    assert over.velocity_steps == 2 and over.goal_gains == {2: 1.5}
+    assert pol.override(num_candidates=7).num_candidates == 7
+    for text, says in (("{", "not valid JSON"), ('{"goal_gains": {"1": -1}}', "> 0"),
+                       ('{"reducer": "mean"}', "reducer"), ('{"frobnicate": 1}', "unknown policy keys"),
+                       ('{"goal_gains": {"x": 1}}', "integers")):
+        (tmp_path / "policy.json").write_text(text)
+        with pytest.raises(DataError, match=says) as e:
+            load_policy(tmp_path)
+        assert "policy.json" in str(e.value) and "\n" not in str(e.value)
+    (tmp_path / "policy.json").unlink()
+    with pytest.raises(DataError, match="missing"):
+        load_policy(tmp_path)

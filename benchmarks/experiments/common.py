@@ -213,11 +213,11 @@ def train_or_reuse(spec: str, budget: str, seed: int, runs: Path = RUNS_DIR, pro
 
 def load_trained(run: Path):
     """(TrainConfig, BNSP, goal function from the history alone) of a finished run."""
-    from inference.goals import goal_source
-    from inference.predict import load_run
+    from inference.api import Forecaster
+    from inference.goals import model_goals
 
-    cfg, model = load_run(run)
-    return cfg, model, goal_source(run, seed=cfg.seed)
+    fc = Forecaster.load(run)
+    return fc.cfg, fc.model, model_goals(fc.sampler, fc.policy, seed=fc.cfg.seed)
 
 
 # ---------------------------------------------------------------------------------------------- provenance

@@ -49,11 +49,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
 from bnsp_pyro import physics
 from bnsp_pyro.data.batch import DT, H_OBS
 from bnsp_pyro.errors import DataError, cli_errors
+from bnsp_pyro.io import progress_bar
 from bnsp_pyro.obstacles import build_obstacle_grid, lookup
 from benchmarks.experiments import common
 
@@ -264,7 +264,7 @@ class Simulator:
             k_env = torch.distributions.Normal(bn.mu_env, bn.sigma_env).sample()
         traj, present = [crowd.p.clone()], [crowd.alive.clone()]
         entry, entry_step = torch.zeros(A, 2), torch.full((A,), -1, dtype=torch.long)
-        for t in tqdm(range(self.steps), desc=f"sim HNP {A}", disable=not progress, leave=False):
+        for t in progress_bar(range(self.steps), progress, desc=f"sim HNP {A}", leave=False):
             # ---- spawn the next batch where there is room (vectorised over the batch)
             waiting = (~crowd.spawned).nonzero().squeeze(-1)
             if waiting.numel():
