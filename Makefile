@@ -1,23 +1,40 @@
-# Two commands a new user needs: `make demo` and `make test`. Both install into .venv first if needed.
+# Commands a new user needs: `make demo`, `make notebooks` and `make test`. Each installs into .venv first
+# if needed (JupyterLab included, for the notebooks).
 PY ?= python3
 VENV := .venv
 VPY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test bench-speed bench-accuracy bench-train bench-recovery clean
+.PHONY: install demo notebooks test bench-speed bench-accuracy bench-train bench-recovery clean
 
 $(STAMP): pyproject.toml
 	test -x $(VPY) || $(PY) -m venv $(VENV)
 	$(VPY) -m pip install -q --upgrade pip
 	# torch first and pinned: the CPU wheel is on disk; an unpinned torch pulls a multi-GB CUDA build.
 	$(VPY) -m pip install -q torch==2.13.0
-	$(VPY) -m pip install -q -e '.[test]'
+	$(VPY) -m pip install -q -e '.[test,notebook]'
 	touch $(STAMP)
 
 install: $(STAMP)
 
 demo: $(STAMP)
 	$(VPY) -m inference.svi
+
+# JupyterLab on notebooks/, pointed (BNSP_RUN) at the newest run under runs/ that holds a posterior.nc
+# (an explicit BNSP_RUN=<run dir> wins). Stop it with Ctrl-C. As root (a container) it needs --allow-root.
+notebooks: $(STAMP)
+	@run="$${BNSP_RUN:-}"; \
+	if [ -z "$$run" ]; then \
+	  nc=$$(ls -t runs/*/posterior.nc 2>/dev/null | head -n 1); \
+	  newest=$$(ls -td runs/*/ 2>/dev/null | head -n 1); \
+	  if [ -n "$$nc" ]; then run=$$(dirname "$$nc"); \
+	  elif [ -n "$$newest" ]; then \
+	    echo "error: no run under runs/ holds a posterior.nc: run '$(VPY) -m inference.predict --run $${newest%/}' first" >&2; exit 1; \
+	  else echo "error: no run under runs/: run 'make demo' first" >&2; exit 1; fi; \
+	fi; \
+	echo "notebooks on the run $$run (BNSP_RUN)"; \
+	root=; [ "$$(id -u)" = 0 ] && root=--allow-root; \
+	BNSP_RUN="$$run" exec $(VENV)/bin/jupyter lab $$root notebooks/
 
 # -n auto: one pytest worker per core (each test runs one torch thread); --dist loadfile keeps a file's
 # tests, and so its module fixtures (small trained runs), on one worker.

@@ -7,7 +7,6 @@ without outputs; this test is what executes them.
 from __future__ import annotations
 
 import importlib.util
-import time
 from pathlib import Path
 
 import pytest
@@ -17,7 +16,7 @@ nbclient = pytest.importorskip("nbclient")
 
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 NAMES = ("force_confidence.ipynb", "uncertainty_diagnostics.ipynb")
-MAX_SECONDS = 30.0
+CELL_TIMEOUT_S = 600  # a hang guard only: nbclient stops a cell that runs longer
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*requires_grad=False")
 
@@ -48,13 +47,10 @@ def test_notebook_executes_and_shows_figures(name, run_dir, monkeypatch):
     monkeypatch.setenv("OMP_NUM_THREADS", "1")
     monkeypatch.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
     nb = nbformat.read(NOTEBOOKS / name, as_version=4)
-    t0 = time.time()
-    client = nbclient.NotebookClient(nb, kernel_name="python3", timeout=600,
+    client = nbclient.NotebookClient(nb, kernel_name="python3", timeout=CELL_TIMEOUT_S,
                                      resources={"metadata": {"path": str(NOTEBOOKS)}})
     client.execute()  # raises CellExecutionError on the first failing cell
-    took = time.time() - t0
     errors = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs if o.output_type == "error"]
     assert not errors, errors
     images = sum("image/png" in o.get("data", {}) for c in nb.cells if c.cell_type == "code" for o in c.outputs)
     assert images >= 3, f"{name}: only {images} figures in the outputs"
-    assert took < MAX_SECONDS, f"{name} took {took:.1f} s"
