@@ -18,7 +18,7 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 demo: $(STAMP)
-	$(VPY) -m inference.svi
+	OMP_NUM_THREADS=1 $(VPY) -m inference.svi --budget demo
 
 # JupyterLab on notebooks/, pointed (BNSP_RUN) at the newest run under runs/ that holds a posterior.nc
 # (an explicit BNSP_RUN=<run dir> wins). Stop it with Ctrl-C. As root (a container) it needs --allow-root.

@@ -22,7 +22,6 @@ Everything is computed on the split's scored agents, none filtered. Writes JSON 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import time
 from dataclasses import replace
@@ -42,7 +41,6 @@ ORDERS = ("decollided", "ordered", "unordered")
 SPEED_BINS = ((0.0, 0.1), (0.1, 0.3), (0.3, 0.8), (0.8, float("inf")))  # world units per second
 
 
-@contextlib.contextmanager
 def _per_agent(windows, pred_world):
     a = from_windows(windows, pred_world, layout="KWA")
     pred, gt, obs = (np.asarray(a[k]) for k in ("pred", "gt", "obs"))  # [N, K, F, 2], [N, F, 2], [N, H, 2]

@@ -206,10 +206,11 @@ def work_predictive(data: str, stride: int, repeats: int, seed: int) -> dict:
                                   "residual": residual}
     # The goal sampler's cost, for completeness (the passes above use oracle goals).
     from inference.goals import model_goals
+    from inference.policy import ForecastPolicy
     from models.goal_sampler import GoalSampler, GoalSamplerConfig
 
     sampler = GoalSampler(GoalSamplerConfig())
-    gfn = model_goals(sampler, seed=seed)
+    gfn = model_goals(sampler, ForecastPolicy(), seed=seed)
     t = time.perf_counter()
     for s0 in range(0, len(win), 32):
         gfn(win.index(torch.arange(s0, min(s0 + 32, len(win)))), K)

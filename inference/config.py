@@ -46,6 +46,8 @@ class TrainConfig:
     val_samples: int = 5            # K for validation best-of-K ADE (oracle goals: phase 1 learns paths given goals)
     test_samples: int = 20          # K for the final test evaluation (best-of-20)
     eval_chunk: int = 32            # windows per forward pass when evaluating
+    test_windows: int | None = None  # test windows forecast at the end: None = the whole split (every benchmark
+                                    # table); a number = a seeded subset of that many, said so in the output
     test_extras: bool = True        # also forecast the test split with phase 1 only and with ORACLE goals
     policy_search: PolicySearch = field(default_factory=PolicySearch)  # forecast-time choices tried on validation
     model: BNSPConfig = field(default_factory=BNSPConfig)
@@ -57,15 +59,24 @@ class TrainConfig:
 # ``demo`` shows what the model learns in a few minutes. Explicit step flags override a budget's steps.
 BUDGETS: dict[str, dict] = {
     "default": {},
-    "quick": {"phase0_steps": 300, "phase1_steps": 40, "phase2_steps": 60, "eval_every": 20, "checkpoint_every": 20,
-              "val_windows": 32, "test_extras": False, "goal": {"members": 1},
+    "quick": {"phase0_steps": 200, "phase1_steps": 30, "phase2_steps": 30, "eval_every": 15, "checkpoint_every": 15,
+              "val_windows": 16, "test_windows": 24, "test_extras": False, "goal": {"members": 1},
               "policy_search": {"goal_gains": [1.0], "velocity_steps": [1, 2, 4], "latent_scales": [1.0],
-                                "val_windows": 32, "num_candidates": 200}},
-    "demo": {"phase0_steps": 1500, "phase1_steps": 150, "phase2_steps": 300, "val_windows": 48, "test_extras": False,
-             "goal": {"members": 1},
-             "policy_search": {"goal_gains": [1.0, 1.5], "velocity_steps": [1, 2, 4], "latent_scales": [0.8, 1.0],
-                               "val_windows": 48, "num_candidates": 500}},
+                                "val_windows": 16, "num_candidates": 200}},
+    "demo": {"phase0_steps": 600, "phase1_steps": 60, "phase2_steps": 60, "eval_every": 20, "checkpoint_every": 20,
+             "val_windows": 24, "test_windows": 48, "test_extras": False, "goal": {"members": 1},
+             "policy_search": {"goal_gains": [1.0], "velocity_steps": [1, 2, 4], "latent_scales": [0.8, 1.0],
+                               "val_windows": 24, "num_candidates": 500}},
 }
+
+
+def budget_for_steps(phase1_steps: int | None) -> str:
+    """The budget a run with only explicit step flags gets: the smallest whose phase 1 is at least as long (so a
+    tiny run gets a tiny policy search and one goal sampler), ``default`` without a phase-1 flag."""
+    if phase1_steps is None:
+        return "default"
+    fits = [(budget_config(n).phase1_steps, n) for n in BUDGETS if budget_config(n).phase1_steps >= phase1_steps]
+    return min(fits)[1] if fits else "default"
 
 
 def to_dict(cfg) -> dict:

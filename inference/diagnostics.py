@@ -430,7 +430,7 @@ def aleatoric_vs_epistemic_figure_for(ctx: RunDiagnostics, i: int, num_samples: 
     from bnsp_pyro.plots import aleatoric_vs_epistemic_figure
 
     both = aleatoric_vs_epistemic(ctx, i, num_samples, seed)
-    oracle = " (ORACLE goals)" if _goals(ctx, seed) == "oracle" else ""
+    oracle = " (ORACLE goals)" if ctx.pred.meta.get("goals") == "oracle" else ""
     view = agent_view(ctx, i)  # the same neighbours, back in world units
     to_world = ctx.windows.scenes[int(ctx.windows.scene_idx[ctx.rows[i][0]])].transform.to_world
     nb = view.get("neighbours")

@@ -38,6 +38,7 @@ from models.residual import (ResidualBatch, no_residual_nll, residual_errors, re
                              residual_neg_elbo, residual_rms, teacher_forced)
 
 ORACLE = "oracle goals"
+POSTERIOR_MAX_ROWS = 100_000  # scored agents x K up to which the test pass also writes posterior.nc
 
 
 @dataclass
@@ -207,6 +208,10 @@ def test(cfg: TrainConfig, out: Path, model: BNSP, sampler, pol: ForecastPolicy,
     """Forecast and score the test split once; writes ``predictions.npz`` (and ``predictions_phase1.npz`` with
     ``test_extras``) and the test goals. Returns the test section of ``metrics.json``."""
     test_w, grid = data.test, data.grids["test"]
+    if cfg.test_windows is not None and cfg.test_windows < len(test_w):
+        log(f"the budget forecasts a seeded subset of {cfg.test_windows} of the {len(test_w)} test windows "
+            f"(test_windows; None = the whole split, as every benchmark table)")
+        test_w = seeded_windows(test_w, cfg.test_windows, cfg.seed)
     chosen = pol.resolve(test_w) if sampler is not None else {"goal_gain": 1.0, "velocity_steps": 1}
     c, n = chosen["goal_gain"], chosen["velocity_steps"]
     pyro.set_rng_seed(cfg.seed + 2)
@@ -222,7 +227,9 @@ def test(cfg: TrainConfig, out: Path, model: BNSP, sampler, pol: ForecastPolicy,
         goals = draw_goals(test_w, model_goals(sampler, pol, seed=cfg.seed), cfg.test_samples, chunk=cfg.eval_chunk)
         save_test_goals(out, goals, goals_key(out, test_w, cfg.goal, pol, cfg.test_samples, cfg.seed, cfg.eval_chunk))
     ev = dict(chunk=cfg.eval_chunk, device=device, progress=progress, goal_gain=c, velocity_steps=n)
-    pred = forecast(model, test_w, grid, cfg.test_samples, residual=True, goals=goals, desc="test", **ev)
+    record = int(test_w.num_scored) * cfg.test_samples <= POSTERIOR_MAX_ROWS
+    pred = forecast(model, test_w, grid, cfg.test_samples, residual=True, goals=goals, desc="test", record=record, **ev)
+    pred, rec = pred if record else (pred, None)
     rows = {"phase1+2": score(test_w, pred), "straight_line_to_true_goal (oracle)": straight_line_to_goal(test_w)}
     meta = {"units": test_w.scenes[0].unit, "K": cfg.test_samples, "goals": "model" if sampler is not None else "oracle",
             "neighbours": "predicted", "selection": "best-of-k", "run_id": out.name, "model": "bnsp (phase 1+2)",
@@ -230,7 +237,16 @@ def test(cfg: TrainConfig, out: Path, model: BNSP, sampler, pol: ForecastPolicy,
             "goal_gain": c, "velocity_steps": n, "policy": pol.to_json(), "seed": cfg.seed + 2}
     if "backtest" in chosen:
         meta["velocity_backtest"] = chosen["backtest"]
-    save_predictions(out / "predictions.npz", **from_windows(test_w, pred, layout="KWA"), meta=meta)
+    if cfg.test_windows is not None:
+        meta["test_windows"] = [len(test_w), len(data.test)]
+    arrays = from_windows(test_w, pred, layout="KWA")
+    save_predictions(out / "predictions.npz", **arrays, meta=meta)
+    if rec is not None:  # posterior.nc beside it (inference.predict writes it for larger splits)
+        from inference.posterior import build_posterior, save_posterior
+
+        save_posterior(build_posterior(arrays["pred"].numpy(), np.asarray(arrays["obs"]), np.asarray(arrays["gt"]),
+                                       arrays["scene"], arrays["frame"], arrays["agent_id"],
+                                       {k: v.numpy() for k, v in rec.items()}, meta), out / "posterior.nc")
     if sampler is not None:
         rows["goal sampler + straight line"] = score(test_w, straight_lines_to_goals(test_w, goals, cfg.test_samples))
     if cfg.test_extras:
@@ -242,4 +258,5 @@ def test(cfg: TrainConfig, out: Path, model: BNSP, sampler, pol: ForecastPolicy,
             pred_o = forecast(model, test_w, grid, cfg.test_samples, residual=True, goals="oracle",
                               desc="test oracle goals", **ev)
             rows["phase1+2 with oracle goals (oracle)"] = score(test_w, pred_o)
-    return {"test": rows, "test_residual": res, "test_policy": chosen, "test_elapsed_s": time.time() - t0}
+    return {"test": rows, "test_residual": res, "test_policy": chosen, "test_elapsed_s": time.time() - t0,
+            "test_windows": [len(test_w), len(data.test)], "posterior": rec is not None}

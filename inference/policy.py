@@ -287,8 +287,8 @@ def choose_policy(model, sampler, val: SceneWindows, grid, search: PolicySearch,
                 + f" (validation best-of-20 endpoint FDE) -> {scale:g}")
         policy = dataclasses.replace(base, latent_scale=scale)
         steps = tuple(int(n) for n in search.velocity_steps)
-        if search.size == 1:
-            gains = {steps[0]: float(search.goal_gains[0])}
+        if len(search.goal_gains) == 1:  # nothing to score: the history rule alone picks n at forecast time
+            gains = {n: float(search.goal_gains[0]) for n in steps}
         else:
             sub = seeded_windows(val, search.val_windows, seed)
             log(f"[policy] goal gain c in {', '.join(f'{c:g}' for c in search.goal_gains)} at initial-velocity "

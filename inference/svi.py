@@ -23,7 +23,7 @@ from bnsp_pyro.data.paths import REPO_ROOT
 from bnsp_pyro.errors import DataError, cli_errors
 from bnsp_pyro.runtime import machine
 from inference import distributed, phases
-from inference.config import BUDGETS, TrainConfig, from_dict, load_config, to_dict
+from inference.config import BUDGETS, TrainConfig, budget_for_steps, from_dict, load_config, to_dict
 from inference.fit import Checkpoint
 from inference.goals import TEST_GOALS_FILE, member_file
 from inference.policy import POLICY_FILE
@@ -34,8 +34,9 @@ def parse_args(argv=None):
     ap = argparse.ArgumentParser(prog="python -m inference.svi", description=__doc__.split("\n")[0])
     ap.add_argument("--data", help="synthetic (default), eth_ucy:<scene>, sdd, sdd:nsp, or a path")
     ap.add_argument("--out", help="run directory (default runs/<data>-<timestamp>)")
-    ap.add_argument("--budget", choices=list(BUDGETS), default="default",
-                    help="named budget that sizes phases 0-2 and the policy search (default: default)")
+    ap.add_argument("--budget", choices=list(BUDGETS), default=None,
+                    help="named budget that sizes phases 0-2, the policy search and the test pass (default: default; "
+                         "with only step flags, the smallest budget whose phase 1 is at least --phase1-steps)")
     ap.add_argument("--config", help="JSON file of TrainConfig fields on top of the budget (see inference/config.py)")
     ap.add_argument("--phase0-steps", type=int, help="goal sampler SVI steps per member (0 = no goal sampler)")
     ap.add_argument("--phase1-steps", type=int)
@@ -53,17 +54,23 @@ def parse_args(argv=None):
 
 
 def resolve(args) -> TrainConfig:
-    cfg = load_config(args.config, args.budget)
+    budget = args.budget
+    if budget is None and args.config is None and args.phase1_steps is not None:
+        budget = budget_for_steps(args.phase1_steps)
+        print(f"budget {budget} (the smallest whose phase 1 has at least --phase1-steps {args.phase1_steps}; "
+              f"--budget sets it)")
+    cfg = load_config(args.config, budget or "default")
     over = {"data": args.data, "phase0_steps": args.phase0_steps, "phase1_steps": args.phase1_steps,
             "phase2_steps": args.phase2_steps, "batch_size": args.batch_size, "test_samples": args.num_samples,
             "device": args.device, "seed": args.seed}
     cfg = dataclasses.replace(cfg, **{k: v for k, v in over.items() if v is not None})
     if cfg.device == "cuda" and not torch.cuda.is_available():
         raise DataError("--device cuda: no CUDA device is available on this machine")
-    for k in ("batch_size", "test_samples", "val_samples", "eval_every", "checkpoint_every", "goal.members"):
+    for k in ("batch_size", "test_samples", "val_samples", "eval_every", "checkpoint_every", "goal.members",
+              "test_windows"):
         v = getattr(cfg.goal, "members") if k == "goal.members" else getattr(cfg, k)
-        if v < 1:
-            raise DataError(f"config: {k} must be >= 1")
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
+            raise DataError(f"config: {k} must be an integer >= 1, got {v!r}")
     return cfg
 
 
@@ -150,10 +157,15 @@ def report(cfg: TrainConfig, out: Path, result: dict, data, model: BNSP, sampler
     from inference.forecast import score
 
     rows = result["test"]
-    cv = score(data.test, constant_velocity(data.test.world).movedim(-3, 0))
+    test_w = data.test if result["test_windows"][0] == len(data.test) else \
+        phases.seeded_windows(data.test, result["test_windows"][0], cfg.seed)
+    cv = score(test_w, constant_velocity(test_w.world).movedim(-3, 0))
     unit, label = result["units"], "model goals" if sampler is not None else phases.ORACLE
     log("")
-    log(f"test results, {cfg.data}, {data.test.num_scored} agents, {unit}, best-of-{cfg.test_samples}, {label}")
+    n, total = result["test_windows"]
+    sub = f" (a seeded subset of {n} of {total} test windows)" if n < total else ""
+    log(f"test results, {cfg.data}, {rows['phase1+2']['num_agents']} agents{sub}, {unit}, best-of-{cfg.test_samples}, "
+        f"{label}")
     log(f"  {'model':44s} {'ADE':>7s} {'FDE':>7s} {'ADEmean':>8s} {'FDEmean':>8s}")
     order = [("goal sampler + straight line", "goal sampler + straight line"), ("phase1", f"BNSP phase 1 ({label})"),
              ("phase1+2", f"BNSP phase 1+2 ({label})"),
@@ -180,6 +192,7 @@ def report(cfg: TrainConfig, out: Path, result: dict, data, model: BNSP, sampler
     files += ["predictions_phase1.npz"] if "phase1" in rows else []
     files += [member_file(m) for m in range(0 if sampler is None else 1 + len(sampler.pool))]
     files += [TEST_GOALS_FILE] if sampler is not None else []
+    files += ["posterior.nc"] if result.get("posterior") else []
     log(f"wrote {', '.join(str(out / f) for f in files)}")
 
 

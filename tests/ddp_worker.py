@@ -18,7 +18,7 @@ from bnsp_pyro.obstacles import grid_for_scenes
 from inference import distributed
 from inference.config import TrainConfig
 from inference.fit import Checkpoint, PhaseSpec, fit
-from inference.svi import _batcher
+from inference.phases import _batcher
 from models.bnsp import BNSP, rollout_batch
 
 STEPS = 4
@@ -42,7 +42,7 @@ def main(out: str) -> None:
     model = BNSP()
     grid = grid_for_scenes(win.scenes, model.cfg.physics)
     cfg = TrainConfig(batch_size=8, seed=0)
-    batches = _batcher(win, grid, cfg, "cpu", lambda w: rollout_batch(w, grid, num_windows=len(win)))
+    batches = _batcher(win, cfg, "cpu", lambda w: rollout_batch(w, grid, num_windows=len(win)))
     guide = AtMean()(model.guide)
 
     # 1. the gradient of the first global batch

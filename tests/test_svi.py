@@ -165,10 +165,9 @@ def test_a_run_killed_in_phase_0_resumes_and_is_not_overwritten(crowd, tmp_path,
     svi.main([*argv, "--out", str(run), "--resume"])
     ref = tmp_path / "ref"
     svi.main([*argv, "--out", str(ref)])
-    from inference.config import TrainConfig
     from inference.goals import member_file
 
-    for name in (member_file(m) for m in range(TrainConfig().goal.members)):  # every member of the default ensemble
+    for name in (member_file(m) for m in range(TINY["goal"]["members"])):  # every member of the ensemble
         a = torch.load(run / name, weights_only=True)["model"]
         b = torch.load(ref / name, weights_only=True)["model"]
         assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), name

@@ -6,10 +6,10 @@ scores the seeded 300-window test subset; ``quick`` also shortens training (600/
 phases 0/1/2, about 5 min per SDD model); ``smoke`` is for tests (seconds of training, meaningless numbers).
 Every result file states the budget it was produced with.
 
-Experiment data specs. ``inference.svi.train`` loads its three splits with ``load_split(cfg.data, split)``;
+Experiment data specs. ``inference.svi.train`` loads its three splits (``inference.phases.load_data``) with ``load_split(cfg.data, split)``;
 the experiments need splits it does not name (all of ETH/UCY as one training set, a fraction of the
 training windows, another dataset as the test set, a capped test set), so :func:`train_or_reuse` runs
-``train`` in-process with ``inference.svi.load_split`` replaced by :func:`load_experiment_split`, which
+``train`` in-process with ``inference.phases.load_split`` replaced by :func:`load_experiment_split`, which
 understands ``exp:train=<source>,test=<source>[,train_fraction=f][,test_windows=n][,seed=s]`` and
 hands every other spec to :func:`bnsp_pyro.data.load_split`. Sources:
 
@@ -167,9 +167,14 @@ def load_experiment_split(spec: str, split: str) -> SceneWindows:
 
 # ---------------------------------------------------------------------------------------------- training
 def budget_config(budget: str, spec: str, seed: int) -> dict:
+    """The TrainConfig fields of an experiment at a budget: ``quick`` and ``smoke`` start from inference.svi's quick
+    budget (one goal sampler, a small policy search), the others from its default."""
+    from inference.config import BUDGETS as SVI_BUDGETS, merge
+
     if budget not in BUDGETS:
         raise DataError(f"--budget: unknown {budget!r} (choose from {', '.join(BUDGETS)})")
-    return {"data": spec, "seed": seed, **BUDGETS[budget]["train"]}
+    base = {k: v for k, v in SVI_BUDGETS["quick"].items() if k != "test_windows"} if budget in ("quick", "smoke") else {}
+    return merge({**base, "data": spec, "seed": seed}, BUDGETS[budget]["train"])
 
 
 def run_name(spec: str, budget: str) -> str:
@@ -189,7 +194,7 @@ def train_or_reuse(spec: str, budget: str, seed: int, runs: Path = RUNS_DIR, pro
     Returns:
         (run directory, its metrics.json, training + test wall seconds of the run).
     """
-    from inference import svi
+    from inference import phases, svi
     from inference.config import from_dict
 
     cfg_d = budget_config(budget, spec, seed)
@@ -206,7 +211,7 @@ def train_or_reuse(spec: str, budget: str, seed: int, runs: Path = RUNS_DIR, pro
     log(f"training {spec} ({budget} budget) into {run}" + (" (resuming)" if resume else ""))
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
-    with mock.patch.object(svi, "load_split", load_experiment_split):
+    with mock.patch.object(phases, "load_split", load_experiment_split):
         metrics = svi.train(cfg, run, resume=resume, progress=progress, log=log)
     return run, metrics, float(metrics["wall_time_s"])
 
