@@ -27,24 +27,16 @@ pytestmark = [pytest.mark.filterwarnings("ignore:.*requires_grad=False"),
               pytest.mark.filterwarnings("ignore::PendingDeprecationWarning")]
 
 SPLITS = {"train": (1, 30.0), "val": (2, 16.0), "test": (3, 16.0)}
-TINY = {"phase0_steps": 12, "phase0_batch_size": 64, "batch_size": 4, "val_windows": 4, "val_samples": 1,
-        "test_samples": 3, "eval_every": 2, "checkpoint_every": 1, "eval_chunk": 16}
-ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+from conftest import ENV, tiny_config, write_crowd
 
 
 def make_tiny_run(root):
     """Simulated crowd folder + a 2+2-step run + ``inference.predict`` (K = 4): the run directory."""
-    from bnsp_pyro.data.synthetic import SyntheticConfig, simulate_record
     from inference import svi
     from inference.predict import main as predict_main
 
-    data = root / "crowd"
-    for split, (seed, seconds) in SPLITS.items():
-        rec = simulate_record(SyntheticConfig(seed=seed, duration_s=seconds))
-        (data / split).mkdir(parents=True)
-        rows = np.column_stack([rec.frame, rec.agent_id, rec.xy_px / SyntheticConfig.px_per_m])
-        np.savetxt(data / split / "plaza.txt", rows, fmt=["%d", "%d", "%.4f", "%.4f"])
-    (root / "tiny.json").write_text(json.dumps(TINY))
+    data = write_crowd(root / "crowd", SPLITS)
+    tiny_config(root / "tiny.json", test_samples=3)
     run = root / "run"
     threads = torch.get_num_threads()
     torch.set_num_threads(1)

@@ -280,7 +280,9 @@ def test_simulation_command_end_to_end_on_a_tiny_run(real_data, tmp_path):
     cfg = tmp_path / "tiny.json"
     cfg.write_text(json.dumps({"phase0_steps": 4, "phase0_batch_size": 32, "batch_size": 4, "val_windows": 4,
                                "val_samples": 1, "test_samples": 2, "eval_every": 2, "checkpoint_every": 2,
-                               "test_extras": False}))
+                               "test_extras": False, "goal": {"members": 1},
+                               "policy_search": {"goal_gains": [1.0], "velocity_steps": [1], "latent_scales": [1.0],
+                                                 "num_candidates": 40}}))
     svi.main(["--data", str(tmp_path / "crowd"), "--config", str(cfg), "--phase1-steps", "2", "--phase2-steps", "2",
               "--out", str(tmp_path / "run"), "--no-progress"])
     out = tmp_path / "results"

@@ -22,27 +22,14 @@ from inference import svi
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*requires_grad=False")
 
-# seed, simulated seconds per split: enough for 16-50 20-frame windows each
-SPLITS = {"train": (1, 30.0), "val": (2, 16.0), "test": (3, 16.0)}
-TINY = {"phase0_steps": 12, "phase0_batch_size": 64, "batch_size": 4, "val_windows": 4, "val_samples": 1, "test_samples": 2,
-        "eval_every": 2, "checkpoint_every": 1, "eval_chunk": 16, "goal": {"members": 1},
-        "policy_search": {"goal_gains": [1.0, 1.5], "velocity_steps": [1, 2], "latent_scales": [0.8, 1.0],
-                          "val_windows": 16, "num_candidates": 60}}
-ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}  # threads thrash on a busy 2-core box
+from conftest import ENV, TINY, tiny_config, write_crowd
 
 
 @pytest.fixture(scope="module")
 def crowd(tmp_path_factory):
     """A ``train/ val/ test/`` folder of simulated tracks (metres, frame step 10) and a tiny config."""
     root = tmp_path_factory.mktemp("crowd")
-    for split, (seed, seconds) in SPLITS.items():
-        rec = simulate_record(SyntheticConfig(seed=seed, duration_s=seconds))
-        (root / split).mkdir()
-        rows = np.column_stack([rec.frame, rec.agent_id, rec.xy_px / SyntheticConfig.px_per_m])
-        np.savetxt(root / split / "plaza.txt", rows, fmt=["%d", "%d", "%.4f", "%.4f"])
-    cfg = root / "tiny.json"
-    cfg.write_text(json.dumps(TINY))
-    return root, cfg
+    return write_crowd(root), tiny_config(root / "tiny.json")
 
 
 def _cli(*args, timeout=600):
