@@ -181,3 +181,119 @@ def collision_rate(traj: torch.Tensor, valid: torch.Tensor, radius: float) -> di
         "pairs": pairs,
         "num_windows": int(has.sum()),
     }
+
+
+# ----------------------------------------------------------------------------------------------------- calibration
+LEVELS = (0.5, 0.8, 0.95)                       # headline nominal levels
+GRID = tuple(np.round(np.arange(0.05, 0.96, 0.05), 2))  # the calibration curve's levels
+LOG_PDF_FLOOR = -20.0                           # Trajectron++ log_pdf_lower_bound
+RIDGE = 1e-6                                    # relative ridge on sample covariances (x trace / 2)
+ABS_RIDGE = 1e-12                               # absolute floor, unit^2 (identical samples)
+
+
+def _cov(x: np.ndarray) -> np.ndarray:
+    """Unbiased covariance over axis -2 with a small ridge: [..., K, 2] -> [..., 2, 2]."""
+    d = x - x.mean(-2, keepdims=True)
+    c = np.einsum("...ki,...kj->...ij", d, d) / max(x.shape[-2] - 1, 1)
+    tr = np.trace(c, axis1=-2, axis2=-1)[..., None, None] / 2
+    return c + (RIDGE * tr + ABS_RIDGE) * np.eye(2)
+
+
+def _mahalanobis2(x: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """Squared Mahalanobis distance: x [..., M, 2], mean [..., 2], cov [..., 2, 2] -> [..., M]."""
+    d = x - mean[..., None, :]
+    sol = np.linalg.solve(cov[..., None, :, :], d[..., None])[..., 0]
+    return (d * sol).sum(-1)
+
+
+def gaussian_threshold(level, K: int | None) -> np.ndarray:
+    """Squared-Mahalanobis radius of the central region of mass ``level`` of a 2-D Gaussian predictive.
+
+    ``K`` samples estimate mean and covariance (Hotelling T^2 predictive region); ``K=None`` = known
+    Gaussian (chi^2 with 2 dof: ``-2 ln(1 - level)``).
+    """
+    q = np.asarray(level, float)
+    if K is None:
+        return -2 * np.log1p(-q)
+    if K < 3:
+        raise ValueError(f"the Gaussian region needs K >= 3 samples, got {K}")
+    return (K + 1) / K * (K - 1) * ((1 - q) ** (-2.0 / (K - 2)) - 1)
+
+
+def central_region_coverage(samples, truth, levels=GRID, method: str = "gaussian", per_step: bool = False):
+    """Empirical coverage of central predictive regions of the positions.
+
+    Args:
+        samples: [N, K, F, 2] predicted positions (any unit); truth: [N, F, 2] in the same unit.
+        levels: [L] nominal masses in (0, 1).
+        method: ``"gaussian"`` (Hotelling region of a Gaussian fit, K >= 3) or ``"rank"`` (distribution-free
+            rank of the truth among the pooled K + 1 points); see the module docstring.
+        per_step: return [L, F] (per future step) instead of [L] (pooled over agents and steps).
+
+    Returns:
+        float array [L] or [L, F]: the fraction of (agent, step) truths inside the region of each mass.
+    """
+    s = np.asarray(samples, float).transpose(0, 2, 1, 3)  # [N, F, K, 2]
+    y = np.asarray(truth, float)  # [N, F, 2]
+    lv = np.asarray(levels, float)
+    K = s.shape[2]
+    if method == "gaussian":
+        d2 = _mahalanobis2(y[..., None, :], s.mean(-2), _cov(s))[..., 0]  # [N, F]
+        inside = d2[None] <= gaussian_threshold(lv, K)[:, None, None]  # [L, N, F]
+    elif method == "rank":
+        if K < 3:  # K + 1 <= 3 points in 2-D all lie at one Mahalanobis distance from their mean
+            raise ValueError(f"the rank region needs K >= 3 samples, got {K}")
+        pool = np.concatenate([s, y[..., None, :]], -2)  # [N, F, K+1, 2]
+        d2 = _mahalanobis2(pool, pool.mean(-2), _cov(pool))  # [N, F, K+1]
+        below = (d2[..., :K] < d2[..., K:]).sum(-1) + 0.5 * (d2[..., :K] == d2[..., K:]).sum(-1)  # r - 1
+        inside = np.clip(lv[:, None, None] * (K + 1) - below[None], 0, 1)  # [L, N, F]
+    else:
+        raise ValueError(f"unknown coverage method {method!r} (gaussian or rank)")
+    return inside.mean(1) if per_step else inside.mean((1, 2))
+
+
+def kde_nll(samples, truth, log_pdf_floor: float = LOG_PDF_FLOOR) -> dict:
+    """Sample-based NLL of the truth under a Gaussian KDE of the samples (Trajectron++, Scott's rule).
+
+    Args:
+        samples: [N, K, F, 2]; truth: [N, F, 2], one unit (densities are per unit^2).
+
+    Returns:
+        ``{"nll": float (mean over agents and steps), "per_step": [F]}``, nats.
+    """
+    s = np.asarray(samples, float).transpose(0, 2, 1, 3)  # [N, F, K, 2]
+    y = np.asarray(truth, float)
+    K = s.shape[2]
+    if K < 3:
+        raise ValueError(f"the KDE NLL needs K >= 3 samples, got {K}")
+    bw = K ** (-2.0 / (2 + 4))  # Scott's factor squared, d = 2
+    cov = _cov(s) * bw  # [N, F, 2, 2]
+    d2 = _mahalanobis2(s, y, cov)  # [N, F, K]: kernel centred on each sample, evaluated at the truth
+    logdet = np.linalg.slogdet(cov)[1]  # [N, F]
+    logk = -0.5 * d2 - np.log(2 * np.pi) - 0.5 * logdet[..., None]
+    m = logk.max(-1, keepdims=True)
+    logpdf = (m[..., 0] + np.log(np.exp(logk - m).sum(-1))) - np.log(K)  # [N, F]
+    nll = -np.maximum(logpdf, log_pdf_floor)
+    return {"nll": float(nll.mean()), "per_step": nll.mean(0)}
+
+
+def calibration(samples, truth, levels=GRID) -> dict:
+    """Coverage (both methods, where K allows) and KDE NLL: the numbers of ``index.md``."""
+    K = np.asarray(samples).shape[1]
+    out = {"K": int(K), "levels": [float(x) for x in levels]}
+    if K >= 3:
+        out["rank"] = central_region_coverage(samples, truth, levels, "rank").tolist()
+        out["gaussian"] = central_region_coverage(samples, truth, levels, "gaussian").tolist()
+        out["gaussian_per_step"] = central_region_coverage(samples, truth, levels, "gaussian", per_step=True)
+        out.update({f"kde_{k}": v for k, v in kde_nll(samples, truth).items()})
+    return out
+
+
+# ------------------------------------------------------------------------------------ a run
+
+
+def per_step_oracle(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """At each step, the sample nearest the truth: [N, K, F, 2] -> [N, 1, F, 2]. An ORACLE (it reads the truth)."""
+    d = np.linalg.norm(pred - gt[:, None], axis=-1)  # [N, K, F]
+    k = d.argmin(1)  # [N, F]
+    return np.take_along_axis(pred, k[:, None, :, None], 1)

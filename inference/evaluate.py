@@ -156,7 +156,7 @@ def evaluate_predictions(p: Predictions) -> dict:
         return r
 
     def calib(r: dict, agents: np.ndarray) -> dict:
-        from inference.diagnostics import central_region_coverage, kde_nll
+        from bnsp_pyro.metrics import central_region_coverage, kde_nll
 
         if p.num_samples < 3 or not agents.any():
             r.update({f"cov{int(100 * q)}": math.nan for q in COVERAGE_LEVELS}, nll_kde=math.nan)

@@ -10,7 +10,7 @@ from typing import Callable
 
 import torch
 
-from bnsp_pyro.data.batch import SceneWindows
+from bnsp_pyro.data.batch import F_FUT, H_OBS, SceneWindows
 from bnsp_pyro.io import progress_bar
 from bnsp_pyro.metrics import ade_fde
 from bnsp_pyro.obstacles import ObstacleGrid
@@ -204,3 +204,27 @@ def goal_gain_scores(bnsp: BNSP, windows: SceneWindows, grid: ObstacleGrid, goal
                         goal_gain=c, velocity_steps=n)
         rows.append({"gain": c, "velocity_steps": n, **score(windows, pred)})
     return rows
+
+
+def constant_velocity(world: torch.Tensor, num_samples: int = 1, angle_std: float = 0.0,
+                      generator: torch.Generator | None = None) -> torch.Tensor:
+    """Constant-velocity futures from the last observed step, optionally with rotated velocities.
+
+    Args:
+        world: float [..., H + F, 2] or [..., H, 2] positions, world units (only steps H-2, H-1 are read).
+        num_samples: K samples per agent.
+        angle_std: std of the rotation angle in radians (0: deterministic CV, every sample identical).
+        generator: random source for the angles.
+
+    Returns:
+        float32 [..., K, F, 2] futures, world units.
+    """
+    last = world[..., H_OBS - 1, :].double()  # [..., 2]
+    step = last - world[..., H_OBS - 2, :].double()  # [..., 2] displacement per 0.4 s step
+    step = step.unsqueeze(-2).expand(*step.shape[:-1], num_samples, 2)  # [..., K, 2]
+    if angle_std > 0:
+        theta = torch.randn(step.shape[:-1], generator=generator, dtype=torch.float64) * angle_std  # [..., K]
+        c, s = theta.cos(), theta.sin()
+        step = torch.stack([c * step[..., 0] - s * step[..., 1], s * step[..., 0] + c * step[..., 1]], -1)
+    t = torch.arange(1, F_FUT + 1, dtype=torch.float64)[:, None]  # [F, 1]
+    return (last.unsqueeze(-2).unsqueeze(-2) + t * step.unsqueeze(-2)).float()  # [..., K, F, 2]

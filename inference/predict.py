@@ -23,17 +23,11 @@ import torch
 
 from bnsp_pyro.data import load_split
 from bnsp_pyro.errors import DataError, cli_errors
+from bnsp_pyro.metrics import per_step_oracle
 from bnsp_pyro.predictions import from_windows, save_predictions
 from inference.api import Forecaster
 from inference.forecast import score
 from inference.posterior import build_posterior, save_posterior
-
-
-def per_step_oracle(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
-    """At each step, the sample nearest the truth: [N, K, F, 2] -> [N, 1, F, 2]. An ORACLE."""
-    d = np.linalg.norm(pred - gt[:, None], axis=-1)  # [N, K, F]
-    k = d.argmin(1)  # [N, F]
-    return np.take_along_axis(pred, k[:, None, :, None], 1)
 
 
 def parse_args(argv=None):

@@ -153,8 +153,7 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
 def report(cfg: TrainConfig, out: Path, result: dict, data, model: BNSP, sampler, log=print) -> None:
     """The closing table: test ADE/FDE of every row beside constant velocity, what was learned (beside the truth on
     the synthetic crowd), and the files written."""
-    from inference.baselines import constant_velocity
-    from inference.forecast import score
+    from inference.forecast import constant_velocity, score
 
     rows = result["test"]
     test_w = data.test if result["test_windows"][0] == len(data.test) else \

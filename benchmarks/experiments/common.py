@@ -379,7 +379,7 @@ def score_arrays(pred: np.ndarray, gt: np.ndarray) -> dict:
         pred: float [N, K, F, 2] world units; gt: float [N, F, 2].
     """
     from bnsp_pyro.metrics import ade_fde
-    from inference.predict import per_step_oracle
+    from bnsp_pyro.metrics import per_step_oracle
 
     pred, gt = np.asarray(pred), np.asarray(gt)
     best = ade_fde(torch.as_tensor(pred), torch.as_tensor(gt))
@@ -400,7 +400,7 @@ def score_npz(path: Path) -> dict:
 def cv_baseline(windows: SceneWindows) -> dict:
     """Constant velocity (K = 1) on the same windows, world units."""
     from bnsp_pyro.predictions import from_windows
-    from inference.baselines import constant_velocity
+    from inference.forecast import constant_velocity
 
     arr = from_windows(windows, constant_velocity(windows.world), layout="WAK")  # [W, A, 1, F, 2]
     return score_arrays(arr["pred"].numpy(), arr["gt"].numpy())
@@ -439,7 +439,7 @@ def write_summary(out: Path = RESULTS_DIR) -> Path:
 def per_agent_ade(pred: np.ndarray, gt: np.ndarray) -> dict:
     """Per-agent best-of-K ADE and ultra-sampling (ORACLE) ADE, float [N] each (world units)."""
     from bnsp_pyro.metrics import ade_fde
-    from inference.predict import per_step_oracle
+    from bnsp_pyro.metrics import per_step_oracle
 
     pred, gt = np.asarray(pred), np.asarray(gt)
     best = ade_fde(torch.as_tensor(pred), torch.as_tensor(gt))["ade_per_agent"].numpy()
