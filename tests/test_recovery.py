@@ -1,0 +1,35 @@
+"""Parameter recovery: phase 1 on a crowd simulated from the model's own goal form, with truths away from the priors
+(its own file, so that pytest-xdist runs its three-minute fixture beside the other files)."""
+from __future__ import annotations
+
+import pytest
+
+pytestmark = pytest.mark.filterwarnings("ignore:.*requires_grad=False")
+
+RECOVERY_STEPS = 400  # the criteria hold here (benchmarks/results/recovery); ~3 min on one core
+
+
+@pytest.fixture(scope="module")
+def recovery():
+    """Phase 1 fitted briefly on the recovery crowd (model's goal form; truths k_goal ~ N(0.85, 0.15),
+    k_env = 110 against the priors N(1.12, 0.13) and N(65, 10)); see benchmarks/recovery.py."""
+    from benchmarks.recovery import fit_recovery
+
+    return fit_recovery(steps=RECOVERY_STEPS, batch_size=16, seed=0, progress=False, log=lambda *a: None)
+
+
+@pytest.mark.slow  # the fixture trains ~3 min on one core
+def test_recovery_moves_the_coefficients_from_the_priors_towards_the_truth(recovery):
+    res = recovery
+    assert res["steps"] == RECOVERY_STEPS
+    mu, prior, truth = res["q_k_env"]["mean"], res["prior"]["k_env"][0], res["truth"]["k_env"]
+    assert mu > prior + 0.2 * (truth - prior), res["q_k_env"]  # q(k_env) left the prior, towards 110
+    assert res["truth"]["k_col_mean"] == pytest.approx(50.0, abs=1.0)
+    assert res["k_col_learned_mean"] == pytest.approx(res["truth"]["k_col_mean"], rel=0.2)
+
+
+@pytest.mark.slow
+def test_recovery_criteria_of_the_issue(recovery):
+    """The issue's criteria: 90% interval of q(k_env) holds the truth; mean learned k_goal within 15%."""
+    assert recovery["k_env_in_interval90"], recovery["q_k_env"]
+    assert recovery["k_goal_within_15pct"], (recovery["k_goal_learned_mean_all_steps"], recovery["truth"])
