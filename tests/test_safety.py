@@ -202,10 +202,14 @@ def test_progress_bar_needs_both_the_flag_and_a_terminal(monkeypatch):
     assert progress_bar(total=3).disable
 
 
-def test_the_package_has_no_unsafe_torch_load_left_in_these_modules():
-    """The loaders this change owns read through ``load_checkpoint`` (others are switched separately)."""
+def test_no_module_loads_a_checkpoint_unsafely():
+    """Every ``torch.load`` of the package, its benchmarks and tests runs with ``weights_only=True`` (through
+    ``load_checkpoint`` or explicitly): an unrestricted unpickler runs whatever a shared run holds."""
+    import re
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
-    for rel in ("inference/fit.py", "bnsp_pyro/io.py"):
-        assert "weights_only=False" not in (root / rel).read_text(), rel
+    unsafe = re.compile(r"weights_only\s*=\s*" + "False")
+    for sub in ("bnsp_pyro", "models", "inference", "benchmarks", "tests", "notebooks"):
+        for f in (root / sub).rglob("*.py"):
+            assert not unsafe.search(f.read_text()), f
