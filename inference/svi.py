@@ -96,7 +96,10 @@ def open_run(cfg: TrainConfig, out: Path, resume: bool, log=print) -> TrainConfi
     if resume:
         if not started or not cfg_path.exists():
             raise DataError(f"{out}: --resume but no checkpoint.pt, {member_file(0)} or config.json there")
-        saved = from_dict(json.loads(cfg_path.read_text()), str(cfg_path))
+        try:
+            saved = from_dict(json.loads(cfg_path.read_text()), str(cfg_path))
+        except DataError as err:
+            raise DataError(f"{err} (the run was made by another version of bnsp-pyro: start a new run)") from None
         if saved != dataclasses.replace(cfg, device=saved.device):
             log(f"note: resuming with the run's saved config {cfg_path} (command-line changes ignored)")
         cfg = dataclasses.replace(saved, device=cfg.device)
