@@ -209,14 +209,21 @@ def figure(res: dict, path: Path) -> None:
     plt.close(fig)
 
 
+STEPS_BY_BUDGET = {"default": 400, "demo": 200, "quick": 60}  # the criteria are checked at the default
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.recovery", description=__doc__.split("\n")[0])
-    ap.add_argument("--steps", type=int, default=400, help="phase-1 SVI steps (default 400)")
+    ap.add_argument("--budget", choices=list(STEPS_BY_BUDGET), default="default",
+                    help="named budget: phase-1 SVI steps " + ", ".join(f"{k} {v}" for k, v in STEPS_BY_BUDGET.items()))
+    ap.add_argument("--steps", type=int, default=None, help="phase-1 SVI steps (overrides --budget)")
     ap.add_argument("--batch-size", type=int, default=16)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="benchmarks/results/recovery")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
+    if args.steps is None:
+        args.steps = STEPS_BY_BUDGET[args.budget]
     torch.set_num_threads(1)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
