@@ -110,7 +110,7 @@ class SyntheticConfig:
     physics: PhysicsConfig = field(default_factory=PhysicsConfig)
 
 
-# The crowd for parameter recovery (benchmarks/recovery.py, tests/test_model.py): the model's goal form,
+# The crowd for parameter recovery (benchmarks/recovery.py, tests/test_recovery.py): the model's goal form,
 # truths away from the priors (k_goal prior N(1.1216, 0.1255), k_env prior N(65, 10)), no position noise.
 # Nine pillars instead of the default obstacles, so that ~10% of agent-steps feel the environment force.
 PILLARS = ((6.0, 6.0, 0.6), (10.0, 10.0, 0.8), (14.0, 14.0, 0.6), (6.0, 14.0, 0.6), (14.0, 6.0, 0.6),
