@@ -471,6 +471,15 @@ def markdown(res: dict) -> str:
                   f"| sdd:nsp, Y-net goals, no neighbours | **{_pair(r['bnsp'], 2)}** | 6.46/10.49 | 6.52/10.61 | 7.85/11.85 |"]
     if "sdd" in rows:
         lines += ["", f"SDD (a) with our own goals against Y-net's 7.85/11.85 px: {_pair(rows['sdd']['bnsp'], 2)} px."]
+    timed = [(s, r["wall_s"]) for s, r in rows.items() if r.get("wall_s")]
+    if timed:
+        keys = ("load", "phase0", "phase1", "phase2", "policy", "test")
+        lines += ["", "Wall seconds of each run's stages (`metrics.json[\"wall_s\"]`; one torch thread; a resumed run "
+                  "counts only what it ran):", "", "| scene | " + " | ".join(keys) + " |",
+                  "|---|" + "---|" * len(keys)]
+        lines += [f"| {s} | " + " | ".join(f"{w.get(k, float('nan')):.0f}" for k in keys) + " |" for s, w in timed]
+        lines += ["", f"This invocation: {res['wall_time_s']:.0f} s wall; runs reused: "
+                  f"{'yes' if res.get('reused') else 'no'}."]
     orc = [(s, r) for s, r in rows.items() if r.get("oracle_settings (ORACLE)")]
     if orc:
         lines += ["", "**ORACLE evaluation settings** (for comparison with the paper's protocol only; not forecasts): the "

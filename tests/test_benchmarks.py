@@ -45,6 +45,9 @@ def test_markdown_states_the_numbers_the_average_and_what_is_missing():
     assert "0.200/0.350" in md and "0.012/0.030" in md and "-0.020 (0.004)" in md  # a row, its s.e., the paired diff
     assert "0.220/0.350" in md and "0.006/0.010" in md  # the average and its standard error
     assert "eth c = 1.5, n = 1" in md and "hotel c = 1, n = 2" in md  # each run's policy at test time
+    timed = markdown({**res, "reused": False, "rows": {"zara1": {**rows["zara1"], "wall_s": {
+        "load": 2.0, "phase0": 1234.0, "phase1": 300.0, "phase2": 150.0, "policy": 700.0, "test": 140.0}}}})
+    assert "| zara1 | 2 | 1234 | 300 | 150 | 700 | 140 |" in timed and "runs reused: no" in timed
     partial = markdown({**res, "rows": {"zara1": rows["zara1"]}})
     assert "eth, hotel, univ, zara2" in partial and "0.230/0.350" in partial
 
