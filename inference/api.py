@@ -11,7 +11,6 @@ samples for the same run, seed and windows.
 """
 from __future__ import annotations
 
-import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path

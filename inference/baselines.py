@@ -24,7 +24,7 @@ from pathlib import Path
 
 import torch
 
-from bnsp_pyro.data import DT, F_FUT, H_OBS, expand_spec, experiment_name, load_split
+from bnsp_pyro.data import DT, expand_spec, experiment_name, load_split
 from bnsp_pyro.data.batch import SceneWindows
 from inference.forecast import constant_velocity  # noqa: F401  (the baseline itself)
 from bnsp_pyro.errors import DataError, cli_errors

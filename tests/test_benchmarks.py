@@ -7,9 +7,7 @@ import os
 import subprocess
 import sys
 
-import numpy as np
 import pytest
-import torch
 
 from benchmarks.accuracy import PAPER, markdown
 

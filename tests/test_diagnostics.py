@@ -5,8 +5,6 @@ folder and a tiny config, a few SVI steps), then run ``inference.predict`` on it
 """
 from __future__ import annotations
 
-import json
-import os
 import subprocess
 import sys
 

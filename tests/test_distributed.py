@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 import torch
 
-from bnsp_pyro.data.synthetic import SyntheticConfig, simulate_record
 from bnsp_pyro.errors import DataError
 from inference import distributed
 
@@ -56,12 +55,9 @@ def test_two_gloo_processes_equal_one_process_on_the_same_global_batch(tmp_path)
 
 
 def test_cli_distributed_trains_and_rank0_writes_the_run(tmp_path):
-    root = tmp_path / "crowd"
-    for split, (seed, seconds) in {"train": (1, 30.0), "val": (2, 16.0), "test": (3, 16.0)}.items():
-        rec = simulate_record(SyntheticConfig(seed=seed, duration_s=seconds))
-        (root / split).mkdir(parents=True)
-        rows = np.column_stack([rec.frame, rec.agent_id, rec.xy_px / SyntheticConfig.px_per_m])
-        np.savetxt(root / split / "plaza.txt", rows, fmt=["%d", "%d", "%.4f", "%.4f"])
+    from conftest import write_crowd
+
+    root = write_crowd(tmp_path / "crowd")
     cfg = tmp_path / "tiny.json"
     cfg.write_text(json.dumps({"phase0_steps": 4, "phase0_batch_size": 64, "batch_size": 4, "val_windows": 4,
                                "val_samples": 1, "test_samples": 2, "eval_every": 2, "checkpoint_every": 1,

@@ -269,14 +269,10 @@ def test_simulation_command_end_to_end_on_a_tiny_run(real_data, tmp_path):
     a 4-second simulation on coupa_0; the command writes its JSON, markdown, plot, GIF and summary."""
     import json
 
-    from bnsp_pyro.data.synthetic import SyntheticConfig, simulate_record
+    from conftest import write_crowd
     from inference import svi
 
-    for split, (seed, seconds) in {"train": (1, 24.0), "val": (2, 12.0), "test": (3, 12.0)}.items():
-        rec = simulate_record(SyntheticConfig(seed=seed, duration_s=seconds))
-        (tmp_path / "crowd" / split).mkdir(parents=True)
-        rows = np.column_stack([rec.frame, rec.agent_id, rec.xy_px / SyntheticConfig.px_per_m])
-        np.savetxt(tmp_path / "crowd" / split / "plaza.txt", rows, fmt=["%d", "%d", "%.4f", "%.4f"])
+    write_crowd(tmp_path / "crowd", {"train": (1, 24.0), "val": (2, 12.0), "test": (3, 12.0)})
     cfg = tmp_path / "tiny.json"
     cfg.write_text(json.dumps({"phase0_steps": 4, "phase0_batch_size": 32, "batch_size": 4, "val_windows": 4,
                                "val_samples": 1, "test_samples": 2, "eval_every": 2, "checkpoint_every": 2,

@@ -6,7 +6,6 @@ by the synthetic generator, so a whole run (both phases and the test evaluation)
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import subprocess
 import sys
@@ -16,7 +15,6 @@ import pyro
 import pytest
 import torch
 
-from bnsp_pyro.data.synthetic import SyntheticConfig, simulate_record
 from bnsp_pyro.predictions import load_predictions
 from inference import svi
 
