@@ -203,15 +203,20 @@ def policy(cfg: TrainConfig, out: Path, model: BNSP, sampler, data: Data, traine
     return pol, selection
 
 
+def test_split(cfg: TrainConfig, data: Data) -> SceneWindows:
+    """The test windows the run forecasts: the whole split, or the budget's seeded subset (``test_windows``)."""
+    n = cfg.test_windows
+    return data.test if n is None or n >= len(data.test) else seeded_windows(data.test, n, cfg.seed)
+
+
 def test(cfg: TrainConfig, out: Path, model: BNSP, sampler, pol: ForecastPolicy, data: Data, r_train: ResidualBatch,
          device, progress=True, log=print) -> dict:
     """Forecast and score the test split once; writes ``predictions.npz`` (and ``predictions_phase1.npz`` with
     ``test_extras``) and the test goals. Returns the test section of ``metrics.json``."""
-    test_w, grid = data.test, data.grids["test"]
-    if cfg.test_windows is not None and cfg.test_windows < len(test_w):
-        log(f"the budget forecasts a seeded subset of {cfg.test_windows} of the {len(test_w)} test windows "
+    test_w, grid = test_split(cfg, data), data.grids["test"]
+    if len(test_w) < len(data.test):
+        log(f"the budget forecasts a seeded subset of {len(test_w)} of the {len(data.test)} test windows "
             f"(test_windows; None = the whole split, as every benchmark table)")
-        test_w = seeded_windows(test_w, cfg.test_windows, cfg.seed)
     chosen = pol.resolve(test_w) if sampler is not None else {"goal_gain": 1.0, "velocity_steps": 1}
     c, n = chosen["goal_gain"], chosen["velocity_steps"]
     pyro.set_rng_seed(cfg.seed + 2)

@@ -29,9 +29,9 @@ import torch
 
 from bnsp_pyro.data.batch import H_OBS, SceneWindows
 from bnsp_pyro.errors import DataError
+from bnsp_pyro.goal_reduction import REDUCERS
 
 POLICY_FILE = "policy.json"
-REDUCERS = ("kmeans", "kmedians")
 
 BACKTEST_HORIZONS = (1, 2)  # steps ahead each observed position is predicted from, inside the history
 BACKTEST_LONGEST = H_OBS - 1 - max(BACKTEST_HORIZONS) - 1  # p^{j-h-n} must exist for j = H-2: n <= H - 4

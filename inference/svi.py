@@ -159,8 +159,7 @@ def report(cfg: TrainConfig, out: Path, result: dict, data, model: BNSP, sampler
     from inference.forecast import constant_velocity, score
 
     rows = result["test"]
-    test_w = data.test if result["test_windows"][0] == len(data.test) else \
-        phases.seeded_windows(data.test, result["test_windows"][0], cfg.seed)
+    test_w = phases.test_split(cfg, data)
     cv = score(test_w, constant_velocity(test_w.world).movedim(-3, 0))
     unit, label = result["units"], "model goals" if sampler is not None else phases.ORACLE
     log("")
