@@ -69,6 +69,9 @@ SMOKE = {"phase0_steps": 20, "phase0_batch_size": 64, "phase1_steps": 2, "phase2
 BUDGET_NAMES = ("default", "quick", "demo", "smoke")
 
 
+LONGEST_FIRST = ("univ", "sdd", "zara2", "zara1", "hotel", "eth")  # training order of train_all
+
+
 def parse_args(argv=None):
     ap = argparse.ArgumentParser(prog="python -m benchmarks.accuracy", description=__doc__.split("\n")[0])
     ap.add_argument("--scenes", default=",".join(SPECS), help="comma list of " + ", ".join(SPECS))
@@ -118,9 +121,9 @@ def _finished(run: Path) -> bool:
 
 def _started(run: Path) -> bool:
     """A run that ``inference.svi --resume`` continues: phases 1-2's checkpoint, or only phase 0's (killed in phase 0)."""
-    from inference.goals import member_file
+    from inference.goals import GOAL_SAMPLER_FILE
 
-    return (run / "checkpoint.pt").exists() or (run / member_file(0)).exists()
+    return (run / "checkpoint.pt").exists() or (run / GOAL_SAMPLER_FILE).exists()
 
 
 def _launch(cmd: list[str], log: Path) -> subprocess.Popen:
@@ -173,6 +176,9 @@ def train_all(args, runs: Path) -> dict[str, float]:
         cmd = [sys.executable, "-m", "inference.svi", "--budget", budget, "--config", str(_config_file(runs, scene, args)),
                "--out", str(run), "--no-progress", *cmd_extra]
         todo.append((scene, cmd))
+    # Longest first (measured: univ's test split has 38k rolled agents, SDD's 17k, zara2's 9k, ...), so that with
+    # --jobs 2 the two cores finish close together instead of one waiting on a long experiment started last.
+    todo.sort(key=lambda t: LONGEST_FIRST.index(t[0]) if t[0] in LONGEST_FIRST else len(LONGEST_FIRST))
     walls, running = {}, {}
     while todo or running:
         while todo and len(running) < args.jobs:

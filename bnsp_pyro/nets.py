@@ -477,3 +477,35 @@ class ResidualCVAE(nn.Module):
             float [..., 2] residual, px.
         """
         return self.d6(torch.cat([z, cond_feat], -1)) * self.cfg.residual_scale
+
+
+class MemberLinear(nn.Module):
+    """S independent ``nn.Linear(d_in, d_out)`` layers (the members of a seed ensemble) applied in one batched
+    matrix product: x [S, ..., d_in] -> [S, ..., d_out], member s's rows through member s's weights.
+
+    Each member's weights are initialised as ``nn.Linear``'s; ``weight`` is [S, d_out, d_in] and ``bias``
+    [S, d_out], so ``weight[s]`` is what ``nn.Linear.weight`` would be.
+    """
+
+    def __init__(self, members: int, d_in: int, d_out: int, bias: bool = True):
+        super().__init__()
+        layers = [nn.Linear(d_in, d_out, bias=bias) for _ in range(members)]
+        self.weight = nn.Parameter(torch.stack([lin.weight.detach() for lin in layers]))
+        self.bias = nn.Parameter(torch.stack([lin.bias.detach() for lin in layers])) if bias else None
+
+    def forward(self, x: Tensor) -> Tensor:
+        S, d_out, d_in = self.weight.shape
+        flat = x.reshape(S, -1, d_in)
+        wt = self.weight.transpose(1, 2)
+        y = torch.bmm(flat, wt) if self.bias is None else torch.baddbmm(self.bias.unsqueeze(1), flat, wt)
+        return y.reshape(*x.shape[:-1], d_out)
+
+
+def member_mlp(members: int, dims: tuple[int, ...]) -> nn.Sequential:
+    """:func:`mlp` with :class:`MemberLinear` layers: S independent MLPs, one batched pass (inputs [S, ..., d0])."""
+    layers: list[nn.Module] = []
+    for i in range(len(dims) - 1):
+        layers.append(MemberLinear(members, dims[i], dims[i + 1]))
+        if i < len(dims) - 2:
+            layers.append(nn.ReLU(inplace=True))
+    return nn.Sequential(*layers)

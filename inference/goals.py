@@ -30,12 +30,6 @@ POLICY_GOAL_FIELDS = ("latent_scale", "num_candidates", "reducer", "order_by_bea
 SAMPLE_CHUNK_ELEMS = 1 << 23  # candidates x agents per decoder / reducer block (bounds memory)
 
 
-def member_file(m: int) -> str:
-    """The checkpoint of member ``m`` of a seed ensemble (``GoalSamplerConfig.members``); member 0 is
-    :data:`GOAL_SAMPLER_FILE`."""
-    return GOAL_SAMPLER_FILE if m == 0 else f"goal_sampler_m{m}.pt"
-
-
 def observed_history(windows: SceneWindows) -> tuple[Tensor, Tensor]:
     """Prediction input: (hist [W, A, H, 2] px with gaps filled, rolled bool [W, A]); reads no future."""
     from models.bnsp import fill_history
@@ -51,11 +45,11 @@ def sample_goals(sampler: GoalSampler, hist: Tensor, valid: Tensor, num_samples:
     """K goals per agent from the history alone (its own, and with ``social_neighbours`` its neighbours' last two
     observed positions), drawn as ``policy`` says.
 
-    Every member of the seed ensemble (``sampler`` and its :attr:`~models.goal_sampler.GoalSampler.pool`) draws
-    ``policy.num_candidates`` decoder means per agent at ``policy.latent_scale``; the pooled candidates are reduced
-    to K centres by ``policy.reducer`` (:func:`bnsp_pyro.goal_reduction.reduce_candidates`). With
-    ``num_candidates <= K`` there is no reduction: each member draws K and the k-th goal is member k mod S's k-th
-    draw. Then each agent's K goals are sorted by bearing in its heading frame (``policy.order_by_bearing``) and
+    The S members of the seed ensemble (``sampler.num_members``, drawn in one batched pass) draw
+    ``policy.num_candidates`` decoder means per agent between them (``ceil(num_candidates / S)`` each) at
+    ``policy.latent_scale``; the pooled candidates are reduced to K centres by ``policy.reducer``
+    (:func:`bnsp_pyro.goal_reduction.reduce_candidates`). With ``num_candidates <= K`` there is no reduction: each
+    member draws K and the k-th goal is member k mod S's k-th draw. Then each agent's K goals are sorted by bearing in its heading frame (``policy.order_by_bearing``) and
     permuted to lower the conflicts of the joint samples (``policy.decollide``); neither changes any agent's own
     best-of-K or sample-mean metric. Only ``valid`` agents are computed; the others get their last observed
     position (finite padding). Agents are drawn in blocks that bound memory, each block vectorised.
@@ -77,10 +71,9 @@ def sample_goals(sampler: GoalSampler, hist: Tensor, valid: Tensor, num_samples:
     """
     cfg = sampler.cfg
     K = int(num_samples)
-    N = int(policy.num_candidates)
-    cluster = N > K
-    if not cluster:
-        N = K
+    S = sampler.num_members
+    cluster = int(policy.num_candidates) > K
+    N = -(-int(policy.num_candidates) // S) if cluster else K  # per member: the pooled count split among them
     if policy.reducer not in REDUCERS:
         raise ValueError(f"reducer must be one of {REDUCERS}, got {policy.reducer!r}")
     scale = float(policy.latent_scale)
@@ -90,27 +83,21 @@ def sample_goals(sampler: GoalSampler, hist: Tensor, valid: Tensor, num_samples:
     B = vw.numel()
     if B == 0:
         return out
-    members = (sampler, *sampler.pool)
-    if any(m.cfg.social_neighbours != cfg.social_neighbours for m in members):
-        raise ValueError("GoalSampler.pool: every member must read the same number of neighbours")
     nbr = nbr_mask = None
     if cfg.social_neighbours > 0:
         nbr, nbr_mask = neighbour_offsets(hist, valid if present is None else present, cfg.social_neighbours)
     width = max(cfg.dec_hidden)
-    chunk = max(1, SAMPLE_CHUNK_ELEMS // (N * max(width, 2 * K)))
+    chunk = max(1, SAMPLE_CHUNK_ELEMS // (S * N * max(width, 2 * K)))
     res = []
     for s in range(0, B, chunk):
         bw, ba = vw[s:s + chunk], va[s:s + chunk]
-        hb = (hist[bw, ba], None if nbr is None else nbr[bw, ba], None if nbr is None else nbr_mask[bw, ba], N,
-              generator, scale)
-        g, origin, R = sampler.candidates(*hb)  # [b, N, 2]
-        if sampler.pool:  # every member draws N
-            g = torch.cat([g] + [m.candidates(*hb)[0] for m in sampler.pool], 1)  # [b, S N, 2]
-            if not cluster:  # K raw draws, the k-th from member k mod S
-                k = torch.arange(K, device=g.device)
-                g = g.reshape(g.shape[0], len(members), N, 2)[:, k % len(members), k]
-        if cluster:
-            g = reduce_candidates(g, K, policy.reducer, generator)  # [b, K, 2]
+        g, origin, R = sampler.candidates(hist[bw, ba], None if nbr is None else nbr[bw, ba],
+                                          None if nbr is None else nbr_mask[bw, ba], N, generator, scale)  # [b, S, N, 2]
+        if cluster:  # the members' candidates pooled, then reduced to K
+            g = reduce_candidates(g.flatten(1, 2), K, policy.reducer, generator)  # [b, K, 2]
+        else:  # K raw draws, the k-th from member k mod S
+            k = torch.arange(K, device=g.device)
+            g = g[:, k % S, k]
         if policy.order_by_bearing:
             g = order_by_bearing(g, origin, R)
         res.append(g)
@@ -135,31 +122,23 @@ def model_goals(sampler: GoalSampler, policy, seed: int = 0):
 
 # --------------------------------------------------------------------------------------------------- run files
 def load_goal_sampler(run: Path, cfg: GoalSamplerConfig, device="cpu") -> GoalSampler:
-    """The run's trained goal sampler; with ``cfg.members`` > 1 the other members of its seed ensemble in
-    its :attr:`~models.goal_sampler.GoalSampler.pool`."""
+    """The run's trained goal sampler: its seed ensemble of ``cfg.members`` members, frozen, in eval mode."""
     path = Path(run) / GOAL_SAMPLER_FILE
     if not path.exists():
         raise DataError(f"{path}: this run has no goal sampler (trained with phase0_steps = 0?); "
                         "use --goals oracle (labelled as an oracle)")
-    members = []
-    for m in range(max(int(cfg.members), 1)):
-        p = Path(run) / member_file(m)
-        if not p.exists():
-            raise DataError(f"{p}: missing: the run's config asks for a seed ensemble of {cfg.members} goal "
-                            f"samplers; finish phase 0 with python -m inference.svi --resume --out {run}")
-        state = load_checkpoint(p)  # weights_only=True; a one-line DataError naming the file
-        if not isinstance(state.get("model"), dict):
-            raise DataError(f"{p}: not a goal-sampler checkpoint (it has no 'model' entry)")
-        gs = GoalSampler(cfg)
-        try:
-            gs.load_state_dict(state["model"])
-        except RuntimeError as err:
-            first = next((ln.strip() for ln in str(err).splitlines()[1:] if ln.strip()), str(err).strip())
-            raise DataError(f"{p}: its parameters do not fit the run's goal-sampler config ({first})") from None
-        gs.train_only()
-        members.append(gs.eval())
-    members[0].pool = members[1:]
-    return members[0].to(device)
+    state = load_checkpoint(path)  # weights_only=True; a one-line DataError naming the file
+    if not isinstance(state.get("model"), dict):
+        raise DataError(f"{path}: not a goal-sampler checkpoint (it has no 'model' entry)")
+    gs = GoalSampler(cfg, members=max(int(cfg.members), 1))
+    try:
+        gs.load_state_dict(state["model"])
+    except RuntimeError as err:
+        first = next((ln.strip() for ln in str(err).splitlines()[1:] if ln.strip()), str(err).strip())
+        raise DataError(f"{path}: its parameters do not fit the run's goal-sampler config of {gs.num_members} "
+                        f"member(s) ({first}); a run from an older bnsp-pyro version must be trained again") from None
+    gs.train_only()
+    return gs.eval().to(device)
 
 
 def goal_source(run: Path, policy=None, device="cpu", seed: int = 0):
@@ -206,12 +185,12 @@ def _file_sha256(path: Path) -> str:
 
 
 def sampler_fingerprint(sampler) -> list[str]:
-    """SHA-256 of each seed-ensemble member's weights and buffers (the head, then :attr:`pool`), by value: equal
-    for the same trained sampler however often its file was written again (JSON-serialisable)."""
+    """SHA-256 of each seed-ensemble member's weights and buffers (:meth:`GoalSampler.member_states`), by value:
+    equal for the same trained sampler however often its file was written again (JSON-serialisable)."""
     out = []
-    for m in (sampler, *sampler.pool):
+    for st in sampler.member_states():
         h = hashlib.sha256()
-        for k, v in sorted(m.state_dict().items()):
+        for k, v in sorted(st.items()):
             h.update(k.encode())
             h.update(v.detach().cpu().contiguous().numpy().tobytes())
         out.append(h.hexdigest())
@@ -228,7 +207,7 @@ def goals_key(run: Path, windows, cfg: GoalSamplerConfig, policy, num_samples: i
     goal_cfg = {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(cfg).items()}
     return {"windows": windows_fingerprint(windows), "K": int(num_samples), "seed": int(seed), "chunk": int(chunk),
             "policy": policy_goal_fields(policy), "goal_config": goal_cfg,
-            "samplers": [_file_sha256(Path(run) / member_file(m)) for m in range(max(int(cfg.members), 1))]}
+            "samplers": [_file_sha256(Path(run) / GOAL_SAMPLER_FILE)]}
 
 
 def save_test_goals(run: Path, goals: torch.Tensor, key: dict) -> Path:

@@ -1,8 +1,8 @@
 """Phase 0: training the goal sampler (:class:`models.goal_sampler.GoalSampler`), and its validation metric.
 
-:func:`train_goal_sampler` fits one goal CVAE with the shared fit loop (:func:`inference.fit.fit`, phase
-``"phase0"``) on the scored agents of the training windows, with early stopping on the best-of-20 endpoint FDE of a
-fixed validation subset (:func:`validation_subset`, :func:`endpoint_fde`). It returns the trained weights only: the
+:func:`train_goal_sampler` fits a seed ensemble of goal CVAEs as one batched model with the shared fit loop
+(:func:`inference.fit.fit`, phase ``"phase0"``) on the scored agents of the training windows, with a decaying learning
+rate and early stopping on the pooled ensemble's best-of-20 endpoint FDE of a fixed validation subset (:func:`validation_subset`, :func:`endpoint_fde`). It returns the trained weights only: the
 prior scale and the reducer a forecast uses are the forecast policy's (``inference.policy.choose_policy``, which
 scores the latent scales with :func:`latent_scale_scores`).
 """
@@ -89,17 +89,13 @@ def latent_scale_scores(sampler: GoalSampler, val: SceneWindows, scales, seed: i
 
     Each scale is scored with ``val_candidates`` candidates reduced by k-means and a generator seeded with ``seed``,
     on :func:`validation_subset` ``(val, val_agents, seed)``: the phase-0 validation metric at another prior scale.
-    ``sampler`` is scored alone, without the other members of its seed ensemble (its ``pool``), as each member is
-    validated in phase 0. A CVAE's aggregate posterior is narrower than its prior, so a scale below 1 (a
+    ``sampler``'s first member is scored alone, without the other members of its seed ensemble. A CVAE's aggregate posterior is narrower than its prior, so a scale below 1 (a
     PECNet-style truncation) usually wins.
     """
     sub = validation_subset(val, val_agents, seed)
-    pool, sampler.pool = sampler.pool, []
-    try:
-        return {s: endpoint_fde(sampler, sub, 20, num_candidates=val_candidates, latent_scale=s, reducer="kmeans",
-                                generator=torch.Generator().manual_seed(seed))["fde"] for s in scales}
-    finally:
-        sampler.pool = pool
+    head = sampler.select([0]) if sampler.num_members > 1 else sampler
+    return {s: endpoint_fde(head, sub, 20, num_candidates=val_candidates, latent_scale=s, reducer="kmeans",
+                            generator=torch.Generator().manual_seed(seed))["fde"] for s in scales}
 
 
 def _pack_agents(hist: Tensor, valid: Tensor, goal: Tensor, per_row: int,
@@ -121,27 +117,36 @@ def _pack_agents(hist: Tensor, valid: Tensor, goal: Tensor, per_row: int,
 
 
 def train_goal_sampler(train: SceneWindows, val: SceneWindows, cfg: GoalSamplerConfig = GoalSamplerConfig(),
-                       steps: int = 9000, batch_size: int = 512, lr: float = 1e-3, ckpt: Checkpoint | None = None,
+                       steps: int = 3000, batch_size: int = 512, lr: float = 1e-3, ckpt: Checkpoint | None = None,
                        seed: int = 0, log: Callable = print, progress: bool = True, eval_every: int = 250,
                        patience: int = 6, val_agents: int = 2000, val_candidates: int = 200,
-                       checkpoint_every: int = 250, time_limit_s: float | None = None) -> tuple[GoalSampler, dict]:
-    """Phase 0: fit one goal sampler with :func:`inference.fit.fit` (PhaseSpec ``"phase0"``).
+                       checkpoint_every: int = 250, time_limit_s: float | None = None,
+                       final_lr_ratio: float = 1.0, seeds: tuple[int, ...] | None = None) -> tuple[GoalSampler, dict]:
+    """Phase 0: fit a seed ensemble of goal samplers as one batched model with :func:`inference.fit.fit` (PhaseSpec
+    ``"phase0"``): one SVI step trains every member on its own batch.
 
-    Training batches are ``batch_size`` scored agents (packed :data:`PACK_PER_ROW` to a pseudo-window), each agent's
-    offsets scaled by its own factor of each step's seeded draw when ``cfg.scale_augment`` > 0; neighbours are every
-    agent observed at the last observed frame, as at prediction. Validation is the best-of-20 endpoint FDE in world
-    units on a fixed subset of about ``val_agents`` scored agents of ``val`` (:func:`validation_subset`), with
-    ``val_candidates`` candidates reduced by k-means at the trained prior's scale 1; early stopping on it.
+    Member s is initialised from ``seeds[s]`` (:meth:`GoalSampler.from_seeds`) and reads its own batches: each step
+    ``batch_size`` scored agents (packed :data:`PACK_PER_ROW` to a pseudo-window) in its own seeded order, each
+    agent's offsets scaled by its own factor of the step's seeded draw when ``cfg.scale_augment`` > 0. Neighbours
+    are every agent observed at the last observed frame, as at prediction. The learning rate decays from ``lr`` to
+    ``lr * final_lr_ratio`` over the ``steps`` (``ClippedAdam``'s per-step factor). Validation is the pooled
+    ensemble's best-of-20 endpoint FDE in world units (what a forecast draws from) on a fixed subset of about
+    ``val_agents`` scored agents of ``val`` (:func:`validation_subset`), with ``val_candidates`` candidates per
+    member reduced by k-means at the trained prior's scale 1; the best step is kept, with early stopping on it.
 
     Args:
-        ckpt: an :class:`inference.fit.Checkpoint` holding this sampler (resume); None -> a temporary one.
+        ckpt: an :class:`inference.fit.Checkpoint` holding this ensemble (resume); None -> a temporary one.
+        seeds: the members' seeds (default ``(seed,)``: one sampler); ``seed`` seeds the training's own draws.
         time_limit_s: stop after this many seconds of training (wall clock), keeping the best so far.
 
     Returns:
-        (the sampler with its best validation parameters, frozen; the phase state dict of ``fit``).
+        (the ensemble with its best validation parameters, frozen; the phase state dict of ``fit``).
     """
+    seeds = (int(seed),) if seeds is None else tuple(int(s) for s in seeds)
+    sampler = GoalSampler.from_seeds(cfg, seeds) if ckpt is None else ckpt.module
+    if sampler.num_members != len(seeds):
+        raise ValueError(f"train_goal_sampler: {len(seeds)} seeds for a sampler of {sampler.num_members} members")
     pyro.set_rng_seed(seed)
-    sampler = GoalSampler(cfg) if ckpt is None else ckpt.module
     tmp = None
     if ckpt is None:
         tmp = tempfile.TemporaryDirectory()
@@ -156,18 +161,25 @@ def train_goal_sampler(train: SceneWindows, val: SceneWindows, cfg: GoalSamplerC
     rows_per_batch = max(1, batch_size // per_row)
     per_epoch = max(rows // rows_per_batch, 1)
 
-    def batches(step: int) -> GoalBatch:
+    def member_rows(member_seed: int, step: int) -> Tensor:
         epoch, k = divmod(step, per_epoch)
-        perm = torch.randperm(rows, generator=torch.Generator().manual_seed(seed * 100003 + epoch))
-        i = distributed.shard(perm[k * rows_per_batch:(k + 1) * rows_per_batch])
-        hist, goal, nb = data.hist[i], data.goal[i], None if data.nbr is None else data.nbr[i]
+        perm = torch.randperm(rows, generator=torch.Generator().manual_seed(member_seed * 100003 + epoch))
+        return distributed.shard(perm[k * rows_per_batch:(k + 1) * rows_per_batch])
+
+    def member_scale(member_seed: int, step: int, shape) -> Tensor:
+        g = torch.Generator().manual_seed(member_seed * 100003 + 7919 * step + 1)  # the step's own draw (resume)
+        return torch.exp((2 * torch.rand(shape, generator=g) - 1) * cfg.scale_augment)
+
+    def batches(step: int) -> GoalBatch:
+        idx = torch.stack([member_rows(s, step) for s in seeds])  # [S, R]
+        hist, goal = data.hist[idx], data.goal[idx]  # [S, R, per_row, H, 2], [S, R, per_row, 2]
+        nb = None if data.nbr is None else data.nbr[idx]
         if cfg.scale_augment > 0:
-            g = torch.Generator().manual_seed(seed * 100003 + 7919 * step + 1)  # the step's own draw (resume)
-            s = torch.exp((2 * torch.rand(hist.shape[:2], generator=g) - 1) * cfg.scale_augment)  # [R, per_row]
-            hist, goal, nb = scale_about_last(hist, goal, nb, s)
-        return GoalBatch(hist.to(dev), data.valid[i].to(dev), goal.to(dev), rows,
+            sc = torch.stack([member_scale(s, step, hist.shape[1:3]) for s in seeds])  # [S, R, per_row]
+            hist, goal, nb = scale_about_last(hist, goal, nb, sc)
+        return GoalBatch(hist.to(dev), data.valid[idx].to(dev), goal.to(dev), rows,
                          None if nb is None else nb.to(dev),
-                         None if data.nbr is None else data.nbr_mask[i].to(dev))
+                         None if data.nbr is None else data.nbr_mask[idx].to(dev))
 
     val_sub = validation_subset(val, val_agents, seed)
     t_start = time.time()
@@ -175,16 +187,19 @@ def train_goal_sampler(train: SceneWindows, val: SceneWindows, cfg: GoalSamplerC
     def validate() -> dict:
         m = endpoint_fde(sampler, val_sub, 20, num_candidates=val_candidates, reducer="kmeans",
                          generator=torch.Generator().manual_seed(seed))
+        sig = sampler.sigma_goal.detach()
         out = {"score": m["fde"], "val_fde20": m["fde"], "val_fde_mean": m["fde_mean"],
-               "sigma_goal_px": float(sampler.sigma_goal)}
-        log(f"[phase0] val best-of-20 endpoint FDE {m['fde']:.4f} (mean {m['fde_mean']:.3f}), "
-            f"sigma_goal {float(sampler.sigma_goal):.1f} px, {time.time() - t_start:.0f} s")
+               "sigma_goal_px": float(sig.mean())}
+        log(f"[phase0] val best-of-20 endpoint FDE {m['fde']:.4f} (mean {m['fde_mean']:.3f}) of "
+            f"{len(seeds)} member(s), sigma_goal {', '.join(f'{float(x):.1f}' for x in sig)} px, "
+            f"{time.time() - t_start:.0f} s")
         if time_limit_s is not None and time.time() - t_start > time_limit_s:
             spec.num_steps = 0  # fit's loop stops after this evaluation
         return out
 
     spec = PhaseSpec("phase0", sampler.model, sampler.guide, [("goal_sampler",)], lr, batches, validate, steps,
-                     eval_every=eval_every, checkpoint_every=checkpoint_every, patience=patience)
+                     eval_every=eval_every, checkpoint_every=checkpoint_every, patience=patience,
+                     final_lr_ratio=final_lr_ratio)
     try:
         st = fit(sampler, spec, ckpt, sampler.train_only, log=log, progress=progress)
     finally:

@@ -30,7 +30,7 @@ from inference import distributed
 from inference.config import TrainConfig, to_dict
 from inference.fit import Checkpoint, PhaseSpec, fit
 from inference.forecast import draw_goals, forecast, score, seeded_windows, straight_line_to_goal, straight_lines_to_goals
-from inference.goals import goals_key, member_file, model_goals, save_test_goals, sampler_fingerprint
+from inference.goals import GOAL_SAMPLER_FILE, goals_key, model_goals, save_test_goals, sampler_fingerprint
 from inference.policy import ForecastPolicy, choose_policy, load_policy, load_selection, save_policy, POLICY_FILE
 from models.bnsp import BNSP, rollout_batch
 from models.goal_sampler import GoalSampler
@@ -66,34 +66,30 @@ def load_data(cfg: TrainConfig, device, log=print) -> Data:
 
 
 def phase0(cfg: TrainConfig, out: Path, data: Data, device, progress=True, log=print) -> GoalSampler | None:
-    """The goal sampler: member 0 from the run's seed, member m from ``seed + m`` (so a member added to a trained
-    run later is the one a fresh run would train); the RNG state is put back afterwards, so phases 1-2 draw the
-    same whatever the ensemble size. ``None`` when ``phase0_steps`` is 0 (oracle goals)."""
+    """The goal sampler: a seed ensemble of ``cfg.goal.members`` members trained as one batched model, member m
+    initialised from ``seed + m`` (:func:`inference.phase0.train_goal_sampler`); the RNG state is put back
+    afterwards, so phases 1-2 draw the same whatever phase 0 did. ``None`` when ``phase0_steps`` is 0 (oracle
+    goals)."""
     from inference.phase0 import train_goal_sampler
 
     if cfg.phase0_steps <= 0:
         log("no goal sampler (phase0_steps = 0): validation and test use oracle goals")
         return None
-    log(f"phase 0: goal sampler, {cfg.goal.members} member(s) x {cfg.phase0_steps} SVI steps, batch "
-        f"{cfg.phase0_batch_size} agents")
-    every = max(cfg.phase0_steps // 6, 1)
-
-    def member(m: int) -> GoalSampler:
-        if m > 0:
-            pyro.set_rng_seed(cfg.seed + m)
-            log(f"phase 0, ensemble member {m + 1} of {cfg.goal.members} (seed {cfg.seed + m})")
-        gs = GoalSampler(cfg.goal).to(device)
-        ckpt = Checkpoint(out / member_file(m), gs, extra={"config": to_dict(cfg)})
-        gs, _ = train_goal_sampler(data.train, data.val, cfg.goal, steps=cfg.phase0_steps,
-                                   batch_size=cfg.phase0_batch_size, lr=cfg.lr_phase0, ckpt=ckpt, seed=cfg.seed + m,
-                                   log=log, progress=progress, eval_every=every, checkpoint_every=every)
-        return gs
-
-    sampler = member(0)
+    S = max(int(cfg.goal.members), 1)
+    log(f"phase 0: goal sampler, a seed ensemble of {S} (seeds {cfg.seed}..{cfg.seed + S - 1}) trained as one "
+        f"batched model, {cfg.phase0_steps} SVI steps of {cfg.phase0_batch_size} agents per member, lr "
+        f"{cfg.lr_phase0:g} decaying to {cfg.lr_phase0 * cfg.phase0_final_lr_ratio:g}")
+    every = max(cfg.phase0_steps // cfg.phase0_evals, 1)
     rng = pyro.util.get_rng_state()
-    sampler.pool = [member(m) for m in range(1, cfg.goal.members)]
+    gs = GoalSampler.from_seeds(cfg.goal, [cfg.seed + m for m in range(S)]).to(device)
+    ckpt = Checkpoint(out / GOAL_SAMPLER_FILE, gs, extra={"config": to_dict(cfg)})
+    gs, _ = train_goal_sampler(data.train, data.val, cfg.goal, steps=cfg.phase0_steps,
+                               batch_size=cfg.phase0_batch_size, lr=cfg.lr_phase0, ckpt=ckpt, seed=cfg.seed,
+                               seeds=tuple(cfg.seed + m for m in range(S)), log=log, progress=progress,
+                               eval_every=every, checkpoint_every=every, patience=cfg.patience,
+                               final_lr_ratio=cfg.phase0_final_lr_ratio)
     pyro.util.set_rng_state(rng)
-    return sampler
+    return gs.eval()
 
 
 def _batcher(windows: SceneWindows, cfg: TrainConfig, device, build):

@@ -94,7 +94,7 @@ class PolicySearch:
     velocity_steps: tuple[int, ...] = (1, 2, 4)
     latent_scales: tuple[float, ...] = (0.6, 0.8, 1.0)
     val_windows: int = 192       # seeded validation subset of the goal-gain search (K = the test K)
-    num_candidates: int = 3000   # the policy's candidate count (not searched: more cover the endpoints better)
+    num_candidates: int = 3000   # candidates per agent, pooled over the goal sampler's members (not searched)
 
     def __post_init__(self):
         for name in ("goal_gains", "latent_scales"):
@@ -114,7 +114,7 @@ class PolicySearch:
 
     @property
     def size(self) -> int:
-        return len(self.goal_gains) * len(self.velocity_steps)
+        return len(self.goal_gains)  # forecasts of the gain search (one n is scored)
 
 
 # ----------------------------------------------------------------------------------------------------- checks, I/O
@@ -257,9 +257,10 @@ def choose_policy(model, sampler, val: SceneWindows, grid, search: PolicySearch,
     """The forecast policy of a trained run, chosen on validation data only.
 
     The goal sampler's ``latent_scale`` first (best-of-20 endpoint error of a fixed validation subset,
-    :func:`inference.phase0.latent_scale_scores`), then, with goals drawn at that scale, the goal gain c at every
-    initial-velocity window n (:func:`inference.forecast.goal_gain_scores` on ``search.val_windows`` seeded
-    validation windows, best-of-K ADE with model goals and predicted neighbours). Without a goal sampler (oracle
+    :func:`inference.phase0.latent_scale_scores`), then, with goals drawn at that scale, the goal gain c
+    (:func:`inference.forecast.goal_gain_scores` on ``search.val_windows`` seeded validation windows, best-of-K ADE
+    with model goals and predicted neighbours) at the initial-velocity window n that the history rule picks on those
+    validation histories; the chosen c serves every n of ``search.velocity_steps``. Without a goal sampler (oracle
     goals) nothing is chosen. The RNG state is put back, so that what follows does not depend on the search.
 
     Returns:
@@ -291,16 +292,19 @@ def choose_policy(model, sampler, val: SceneWindows, grid, search: PolicySearch,
             gains = {n: float(search.goal_gains[0]) for n in steps}
         else:
             sub = seeded_windows(val, search.val_windows, seed)
-            log(f"[policy] goal gain c in {', '.join(f'{c:g}' for c in search.goal_gains)} at initial-velocity "
-                f"windows n in {', '.join(map(str, steps))} on {len(sub)} validation windows "
-                f"({int(sub.num_scored)} scored agents), best-of-{num_samples} ADE with model goals ...")
+            # c is scored at the one window n the history rule picks on these validation histories, and that c
+            # serves every n (a forecast's own split may pick another n): one forecast per gain, not per pair
+            n_val = history_velocity_window(sub, steps)[0] if len(steps) > 1 else steps[0]
+            log(f"[policy] goal gain c in {', '.join(f'{c:g}' for c in search.goal_gains)} at the initial-velocity "
+                f"window n = {n_val} (the history rule on these validation histories) on {len(sub)} validation "
+                f"windows ({int(sub.num_scored)} scored agents), best-of-{num_samples} ADE with model goals ...")
             goals = draw_goals(sub, model_goals(sampler, policy, seed=seed), num_samples, chunk=chunk)
             rows = goal_gain_scores(model, sub, grid, goals, search.goal_gains, num_samples, seed=seed, chunk=chunk,
-                                    device=device, progress=progress, velocity_steps=steps)
-            gains = gains_by_window(rows)
-            record.update(goal_gain=rows, val_windows=len(sub), num_scored=int(sub.num_scored))
-            log("[policy] " + " | ".join(f"c={r['gain']:g},n={r['velocity_steps']}: {r['ade']:.4f}" for r in rows)
-                + " -> " + ", ".join(f"n={n}: c={c:g}" for n, c in sorted(gains.items())))
+                                    device=device, progress=progress, velocity_steps=(n_val,))
+            c = gains_by_window(rows)[n_val]
+            gains = {n: c for n in steps}
+            record.update(goal_gain=rows, val_windows=len(sub), num_scored=int(sub.num_scored), scored_at_n=n_val)
+            log("[policy] " + " | ".join(f"c={r['gain']:g}: {r['ade']:.4f}" for r in rows) + f" -> c = {c:g}")
     finally:
         pyro.util.set_rng_state(rng)
     policy = dataclasses.replace(policy, goal_gains=gains, velocity_steps=None if len(gains) > 1 else steps[0])

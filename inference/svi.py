@@ -25,7 +25,7 @@ from bnsp_pyro.runtime import machine
 from inference import distributed, phases
 from inference.config import BUDGETS, TrainConfig, budget_for_steps, from_dict, load_config, to_dict
 from inference.fit import Checkpoint
-from inference.goals import TEST_GOALS_FILE, member_file
+from inference.goals import GOAL_SAMPLER_FILE, TEST_GOALS_FILE
 from inference.policy import POLICY_FILE
 from models.bnsp import BNSP, rollout_batch
 
@@ -92,10 +92,10 @@ def open_run(cfg: TrainConfig, out: Path, resume: bool, log=print) -> TrainConfi
     out.mkdir(parents=True, exist_ok=True)
     cfg_path = out / "config.json"
     # A run killed in phase 0 has only the goal sampler's checkpoint (phase 0 resumes from it): it is a started run.
-    started = [p.name for p in (out / "checkpoint.pt", out / member_file(0)) if p.exists()]
+    started = [p.name for p in (out / "checkpoint.pt", out / GOAL_SAMPLER_FILE) if p.exists()]
     if resume:
         if not started or not cfg_path.exists():
-            raise DataError(f"{out}: --resume but no checkpoint.pt, {member_file(0)} or config.json there")
+            raise DataError(f"{out}: --resume but no checkpoint.pt, {GOAL_SAMPLER_FILE} or config.json there")
         try:
             saved = from_dict(json.loads(cfg_path.read_text()), str(cfg_path))
         except DataError as err:
@@ -191,7 +191,7 @@ def report(cfg: TrainConfig, out: Path, result: dict, data, model: BNSP, sampler
         log(f"    {name:7s} {val:9.3f}" + (f"   simulated {true:g}" if true is not None else ""))
     files = ["config.json", "checkpoint.pt", POLICY_FILE, "metrics.json", "predictions.npz"]
     files += ["predictions_phase1.npz"] if "phase1" in rows else []
-    files += [member_file(m) for m in range(0 if sampler is None else 1 + len(sampler.pool))]
+    files += [] if sampler is None else [GOAL_SAMPLER_FILE]
     files += [TEST_GOALS_FILE] if sampler is not None else []
     files += ["posterior.nc"] if result.get("posterior") else []
     log(f"wrote {', '.join(str(out / f) for f in files)}")

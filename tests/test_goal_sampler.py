@@ -202,9 +202,9 @@ def test_phase0_trains_checkpoints_resumes_and_scores_latent_scales(tmp_path):
     assert not set(FORECAST_BUFFERS) & set(saved)
     scores = latent_scale_scores(gs, val, (0.5, 1.0), seed=0, val_agents=100, val_candidates=50)
     assert list(scores) == [0.5, 1.0] and scores[1.0] == st["best_score"]
-    gs.pool = [GoalSampler(SMALL)]  # the other members are not drawn: each member is scored alone
-    assert latent_scale_scores(gs, val, (0.5, 1.0), seed=0, val_agents=100, val_candidates=50) == scores
-    assert len(gs.pool) == 1
+    ens = GoalSampler(SMALL, members=2)  # the first member scored alone: the others are not drawn
+    ens.load_member_states([gs.member_states()[0], GoalSampler(SMALL).state_dict()])
+    assert latent_scale_scores(ens, val, (0.5, 1.0), seed=0, val_agents=100, val_candidates=50) == scores
     again = Checkpoint(tmp_path / "ckpt.pt", GoalSampler(SMALL))  # resume: the phase is already done
     gs2, st2 = train_goal_sampler(train, val, SMALL, ckpt=again, **kw)
     assert st2["best_step"] == st["best_step"]
@@ -443,61 +443,135 @@ def test_policy_decollides_by_default_without_changing_any_agents_goals():
     torch.testing.assert_close(a[:, valid].sort(0).values, b[:, valid].sort(0).values)
 
 
+def _two_clouds() -> GoalSampler:
+    """Two members: the second's goals lie about 50 L = 5000 px from the agent, the first's near it."""
+    near, far = GoalSampler.from_seeds(SMALL, [0]), GoalSampler.from_seeds(SMALL, [1])
+    with torch.no_grad():
+        far.dec[-1].bias += 50.0
+    ens = GoalSampler(SMALL, members=2)
+    ens.load_member_states([near.state_dict(), far.state_dict()])
+    return ens
+
+
 def test_seed_ensemble_pools_every_members_candidates():
-    """``GoalSampler.pool`` (``GoalSamplerConfig.members`` > 1): every member draws ``num_candidates`` and the
-    reducer sees them all; without a reducer the k-th raw draw is member k mod S's; the first member's state
-    dict is unchanged by the pool, and moving the sampler moves the members."""
+    """A seed ensemble (``members`` > 1): every member draws ``num_candidates`` in one batched pass and the reducer
+    sees them all; without a reducer the k-th raw draw is member k mod S's."""
     p = policy(order_by_bearing=False, decollide=False, num_candidates=100)
     pos, valid = toy(W=4, A=3)
     hist, last = pos[:, :, :H_OBS], pos[:, :, H_OBS - 1]
-    torch.manual_seed(0)
-    near, far = GoalSampler(SMALL), GoalSampler(SMALL)
-    with torch.no_grad():
-        far.dec[-1].bias += 50.0  # this member's goals lie about 50 L = 5000 px from the agent
-    keys = set(near.state_dict())
-    near.pool = [far]
-    assert set(near.state_dict()) == keys
+    ens = _two_clouds()
     dist = lambda g: (g - last).norm(dim=-1)[:, valid]  # noqa: E731  [K, N]
-    alone = GoalSampler(SMALL)
-    alone.load_state_dict(near.state_dict())
-    assert (dist(sample_goals(alone, hist, valid, 2, p)) < 2000).all()  # one member: every goal near
-    pooled = dist(sample_goals(near, hist, valid, 2, p, generator=gen(1))).sort(0).values
+    assert (dist(sample_goals(ens.select([0]), hist, valid, 2, p)) < 2000).all()  # one member: every goal near
+    pooled = dist(sample_goals(ens, hist, valid, 2, p, generator=gen(1))).sort(0).values
     assert (pooled[0] < 2000).all() and (pooled[1] > 2000).all()  # one centre per member's cloud
-    rawd = dist(sample_goals(near, hist, valid, 4, dataclasses.replace(p, num_candidates=4)))
+    rawd = dist(sample_goals(ens, hist, valid, 4, dataclasses.replace(p, num_candidates=4)))
     assert (rawd[0::2] < 2000).all() and (rawd[1::2] > 2000).all()  # draw k from member k mod 2
-    near.double()
-    assert far.dec[-1].bias.dtype == torch.float64
+    ens.double()
+    assert ens.dec[-1].bias.dtype == torch.float64
 
 
-def test_load_goal_sampler_needs_every_member(tmp_path):
-    """A run whose config asks for a seed ensemble loads every member file, and one missing is a one-line
-    ``DataError`` naming the file."""
+def test_batched_candidates_are_each_members_own_shapes_seeds_and_independence():
+    """The batched draw: [b, S, n, 2]; member s's candidates are exactly what member s alone draws from the same z
+    (so no member reads another's weights), and the same generator state gives the same candidates."""
+    from bnsp_pyro.goal_features import neighbour_offsets, to_px
+
+    pos, valid = toy(W=3, A=4)
+    nb, nm = neighbour_offsets(pos[:, :, :H_OBS], valid, SMALL.social_neighbours)
+    hist, nb, nm = pos[:, :, :H_OBS][valid], nb[valid], nm[valid]  # [b, H, 2], [b, M, 2, 2], [b, M]
+    ens = _two_clouds()
+    g, origin, R = ens.candidates(hist, nb, nm, 7, generator=gen(3))
+    assert g.shape == (hist.shape[0], 2, 7, 2) and origin.shape == (hist.shape[0], 2) and R.shape[-2:] == (2, 2)
+    assert torch.equal(g, ens.candidates(hist, nb, nm, 7, generator=gen(3))[0])  # seeded: reproducible
+    assert not torch.equal(g, ens.candidates(hist, nb, nm, 7, generator=gen(4))[0])
+    z = torch.randn(2, 7, hist.shape[0], SMALL.z_dim, generator=gen(3))  # the draw candidates() makes
+    for s in range(2):
+        one = ens.select([s])
+        c, o, r = one.encode(hist[None], nb[None], nm[None])
+        y = one.decode(z[s:s + 1], c[:, None])  # [1, n, b, 2]
+        alone = to_px(y[0], o[0], r[0], SMALL.length_scale_px).transpose(0, 1)  # [b, n, 2]
+        torch.testing.assert_close(g[:, s], alone)
+    other = _two_clouds()
+    with torch.no_grad():
+        for prm in other.parameters():
+            prm[1].add_(torch.randn_like(prm[1]))  # change member 1 only
+    g2 = other.candidates(hist, nb, nm, 7, generator=gen(3))[0]
+    assert torch.equal(g2[:, 0], g[:, 0]) and not torch.equal(g2[:, 1], g[:, 1])
+
+
+def _tiny_phase0(seeds, **over):
+    from bnsp_pyro.data import load_split
+    from inference.phase0 import train_goal_sampler
+
+    win = load_split("synthetic", "val")
+    train, val = win.index(slice(0, 40)), win.index(slice(40, 60))
+    kw = dict(steps=4, batch_size=64, lr=1e-2, seed=0, log=lambda *a: None, progress=False, eval_every=2,
+              val_agents=100, val_candidates=50, seeds=seeds)
+    kw.update(over)
+    return train_goal_sampler(train, val, SMALL, **kw)
+
+
+def test_ensemble_training_one_batched_model_shapes_independence_and_seeds():
+    """Phase 0 trains S members as one model: the site shapes carry the members plate; each member's weights are
+    the same whatever the other members are (its own seed, batches and gradient); the same seeds give the same
+    ensemble; and its first member is initialised as one sampler built from that seed."""
+    from inference.phase0 import PACK_PER_ROW
+
+    a, st = _tiny_phase0((0, 1))
+    assert a.num_members == 2 and a.log_sigma_excess.shape == (2,) and st["step"] == 4
+    assert not any(p.requires_grad for p in a.parameters())
+    b, _ = _tiny_phase0((0, 1))
+    assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))  # seeded
+    # Member 1 from another seed: member 0 must not notice (validated once, at the end: the kept step is the
+    # pooled ensemble's best, which both members share).
+    a, _ = _tiny_phase0((0, 1), eval_every=4)
+    c, _ = _tiny_phase0((0, 7), eval_every=4)
+    for k, x in a.state_dict().items():
+        torch.testing.assert_close(x[0], c.state_dict()[k][0], rtol=0, atol=1e-6, msg=k)
+    assert any(not torch.allclose(x[1], c.state_dict()[k][1]) for k, x in a.state_dict().items())
+    init = GoalSampler.from_seeds(SMALL, (0, 1)).member_states()[0]
+    torch.manual_seed(0)
+    assert all(torch.equal(init[k], v) for k, v in GoalSampler(SMALL).state_dict().items())
+    # The batch and the sites: [S, W, A, ...] with the members plate at dim -4.
+    pos, valid = toy(W=2, A=PACK_PER_ROW)
+    ens = GoalSampler(SMALL, members=3)
+    batch = GoalBatch(pos[None, :, :, :H_OBS].expand(3, -1, -1, -1, -1), valid.expand(3, -1, -1),
+                      pos[None, :, :, -1].expand(3, -1, -1, -1), num_windows=20)
+    guide_tr = poutine.trace(ens.guide).get_trace(batch)
+    model_tr = poutine.trace(poutine.replay(ens.model, trace=guide_tr)).get_trace(batch)
+    shapes = {n: tuple(x["fn"].batch_shape) for n, x in model_tr.nodes.items() if x["type"] == "sample"
+              and n in (GOAL_Z, S.GOAL)}
+    assert shapes == {GOAL_Z: (3, 2, PACK_PER_ROW, 1), S.GOAL: (3, 2, PACK_PER_ROW, 1)}
+    # one member's loss has no gradient in another member's weights
+    lp = model_tr.nodes[S.GOAL]["fn"].log_prob(model_tr.nodes[S.GOAL]["value"])[0].sum()
+    grads = torch.autograd.grad(lp, [ens.dec[-1].weight], allow_unused=True)[0]
+    assert grads[0].abs().sum() > 0 and grads[1:].abs().sum() == 0
+
+
+def test_load_goal_sampler_reads_the_whole_ensemble_from_one_file(tmp_path):
+    """A run's goal sampler is one file holding every member; a file for another ensemble size or another config
+    is a one-line ``DataError`` naming the file."""
     from bnsp_pyro.errors import DataError
-    from inference.goals import GOAL_SAMPLER_FILE, load_goal_sampler, member_file
+    from inference.goals import GOAL_SAMPLER_FILE, load_goal_sampler
 
     cfg = dataclasses.replace(SMALL, members=3)
-    for m in (0, 1):
-        torch.save({"model": GoalSampler(cfg).state_dict()}, tmp_path / member_file(m))
-    assert member_file(0) == GOAL_SAMPLER_FILE
-    with pytest.raises(DataError, match="goal_sampler_m2.pt: missing"):
-        load_goal_sampler(tmp_path, cfg)
-    torch.save({"model": GoalSampler(cfg).state_dict()}, tmp_path / member_file(2))
+    torch.save({"model": GoalSampler(cfg, members=3).state_dict()}, tmp_path / GOAL_SAMPLER_FILE)
     gs = load_goal_sampler(tmp_path, cfg)
-    assert len(gs.pool) == 2 and not any(p.requires_grad for m in (gs, *gs.pool) for p in m.parameters())
-    assert len(load_goal_sampler(tmp_path, dataclasses.replace(SMALL, members=1)).pool) == 0
-    torch.save({"model": GoalSampler(SOCIAL).state_dict()}, tmp_path / member_file(2))  # another config's weights
-    with pytest.raises(DataError, match="goal_sampler_m2.pt: its parameters do not fit"):
+    assert gs.num_members == 3 and not any(p.requires_grad for p in gs.parameters())
+    with pytest.raises(DataError, match=f"{GOAL_SAMPLER_FILE}: its parameters do not fit .* 1 member"):
+        load_goal_sampler(tmp_path, dataclasses.replace(SMALL, members=1))
+    torch.save({"model": GoalSampler(SOCIAL, members=3).state_dict()}, tmp_path / GOAL_SAMPLER_FILE)
+    with pytest.raises(DataError, match=f"{GOAL_SAMPLER_FILE}: its parameters do not fit"):
         load_goal_sampler(tmp_path, cfg)
 
 
 def test_goals_key_follows_the_policys_goal_fields(tmp_path):
     """The cached test goals are keyed on the goal fields of the policy (not on the gain or velocity window)."""
     from bnsp_pyro.data import load_split
-    from inference.goals import goals_key, member_file
+    from inference.goals import GOAL_SAMPLER_FILE, goals_key
 
     win = load_split("synthetic", "val").index(slice(0, 2))
     cfg = dataclasses.replace(SMALL, members=1)
-    torch.save({"model": GoalSampler(cfg).state_dict()}, tmp_path / member_file(0))
+    torch.save({"model": GoalSampler(cfg).state_dict()}, tmp_path / GOAL_SAMPLER_FILE)
 
     def key(**kw):
         return goals_key(tmp_path, win, cfg, policy(**kw), 20, 0, 32)

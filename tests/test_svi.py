@@ -150,12 +150,9 @@ def test_a_run_killed_in_phase_0_resumes_and_is_not_overwritten(crowd, tmp_path,
     svi.main([*argv, "--out", str(run), "--resume"])
     ref = tmp_path / "ref"
     svi.main([*argv, "--out", str(ref)])
-    from inference.goals import member_file
-
-    for name in (member_file(m) for m in range(TINY["goal"]["members"])):  # every member of the ensemble
-        a = torch.load(run / name, weights_only=True)["model"]
-        b = torch.load(ref / name, weights_only=True)["model"]
-        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), name
+    a = torch.load(run / "goal_sampler.pt", weights_only=True)["model"]  # every member of the ensemble
+    b = torch.load(ref / "goal_sampler.pt", weights_only=True)["model"]
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
 def test_resume_without_checkpoint_is_an_error(crowd, tmp_path, capsys):
@@ -475,11 +472,11 @@ def test_real_data_slice_train_predict_evaluate_and_recompute(real_data, tmp_pat
     assert 0 <= row["cov95"] <= 1 and np.isfinite(row["nll_kde"])
 
 
-def test_seed_ensemble_trains_extra_members_without_changing_phases_1_and_2(cli_run, crowd, tmp_path):
-    """``goal.members = 2``: phase 0 trains a second sampler (``goal_sampler_m1.pt``, seed + 1) from RNG state that
-    is put back afterwards, so phases 1-2 end with the very parameters of the default run (one sampler); the test
-    goals then come from both members, and the run is named in the outputs. A member added later by ``--resume``
-    is the same member."""
+def test_seed_ensemble_is_one_batched_sampler_and_leaves_phases_1_and_2_unchanged(cli_run, crowd, tmp_path):
+    """``goal.members = 2``: phase 0 trains both members as one batched model in one file (every weight with a
+    leading member dim of 2), from RNG state that is put back afterwards, so phases 1-2 end with the very
+    parameters of the default run (one sampler); the test goals then come from both members. Raising the members
+    of a trained run and resuming is a one-line error, not a silent retraining."""
     proc0, out0 = cli_run
     assert proc0.returncode == 0, proc0.stderr[-2000:]
     data, _ = crowd
@@ -489,63 +486,40 @@ def test_seed_ensemble_trains_extra_members_without_changing_phases_1_and_2(cli_
     proc = _cli("--data", data, "--config", cfg, "--phase1-steps", 2, "--phase2-steps", 2, "--out", out,
                 "--no-progress")
     assert proc.returncode == 0, proc.stderr[-2000:]
-    assert "ensemble member 2 of 2 (seed 1)" in proc.stdout and f"{out / 'goal_sampler_m1.pt'}" in proc.stdout
-    g0 = torch.load(out / "goal_sampler.pt", weights_only=True)["model"]
-    g1 = torch.load(out / "goal_sampler_m1.pt", weights_only=True)["model"]
+    assert "a seed ensemble of 2 (seeds 0..1) trained as one batched model" in proc.stdout
+    g = torch.load(out / "goal_sampler.pt", weights_only=True)["model"]
     single = torch.load(out0 / "goal_sampler.pt", weights_only=True)["model"]
-    assert all(torch.equal(g0[k], single[k]) for k in single)  # member 0 is the single run's sampler
-    assert not all(torch.equal(g0[k], g1[k]) for k in g0 if g0[k].is_floating_point())
+    assert g.keys() == single.keys()
+    assert all(g[k].shape == (2, *single[k].shape[1:]) and single[k].shape[0] == 1 for k in g)
+    assert not torch.equal(g["dec.0.weight"][0], g["dec.0.weight"][1])
     a = torch.load(out / "checkpoint.pt", weights_only=True)["model"]
     b = torch.load(out0 / "checkpoint.pt", weights_only=True)["model"]
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     assert not np.array_equal(load_predictions(out / "predictions.npz").pred, load_predictions(out0 / "predictions.npz").pred)
-
-    # A trained run with one sampler (the default run, any extra members taken away), its goal.members raised
-    # to 2 and resumed: it trains the missing member only, and that is the very member the fresh two-member run
-    # trained (its own seed and initial weights); nothing trained before changes. The forecast-time goal gain is
-    # chosen again: it depends on the goals, which now come from both members.
-    up = tmp_path / "upgraded"
-    shutil.copytree(out0, up)
-    for f in up.glob("goal_sampler_m*.pt"):
-        f.unlink()
-    saved = json.loads((up / "config.json").read_text())
-    (up / "config.json").write_text(json.dumps({**saved, "goal": {**saved["goal"], "members": 2}}))
-    before = torch.load(up / "checkpoint.pt", weights_only=True)
-    proc = _cli("--resume", "--out", up, "--no-progress")
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    assert "ensemble member 2 of 2 (seed 1)" in proc.stdout
-    added = torch.load(up / "goal_sampler_m1.pt", weights_only=True)["model"]
-    assert added.keys() == g1.keys() and all(torch.equal(added[k], g1[k]) for k in g1)
-    after = torch.load(up / "checkpoint.pt", weights_only=True)
-    def same(x, y) -> bool:  # nested dicts / lists of tensors and plain values
-        if isinstance(x, torch.Tensor):
-            return isinstance(y, torch.Tensor) and torch.equal(x, y)
-        if isinstance(x, dict):
-            return isinstance(y, dict) and x.keys() == y.keys() and all(same(x[k], y[k]) for k in x)
-        if isinstance(x, (list, tuple)):
-            return type(x) is type(y) and len(x) == len(y) and all(same(u, v) for u, v in zip(x, y))
-        return x == y
-
-    assert all(same(after["phases"][p], before["phases"][p]) for p in ("phase1", "phase2"))
-    assert after["model"].keys() == before["model"].keys()
-    assert all(torch.equal(after["model"][k], before["model"][k]) for k in before["model"])
-    assert "[policy] goal gain c in" in proc.stdout  # redone for the new goals (the key holds the samplers' weights)
     from inference.policy import load_selection
 
-    assert len(load_selection(up)["key"]["goal_samplers"]) == 2
-    g0_up = torch.load(up / "goal_sampler.pt", weights_only=True)["model"]
-    assert all(torch.equal(g0_up[k], single[k]) for k in single)
+    assert len(load_selection(out)["key"]["goal_samplers"]) == 2  # one fingerprint per member
+
+    up = tmp_path / "upgraded"
+    shutil.copytree(out0, up)
+    saved = json.loads((up / "config.json").read_text())
+    (up / "config.json").write_text(json.dumps({**saved, "goal": {**saved["goal"], "members": 2}}))
+    proc = _cli("--resume", "--out", up, "--no-progress")
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr
+    assert "goal_sampler.pt" in proc.stderr and "do not fit" in proc.stderr
 
 
 def test_the_forecast_policy_is_chosen_on_validation_saved_and_used_by_predict(cli_run, tmp_path):
     """After phase 2 the run chooses its forecast policy on validation: the goal sampler's latent scale (endpoint
-    error), then at each initial-velocity window n the goal gain c with the lowest validation best-of-K ADE (c = 1
-    listed first, so it wins ties); ``policy.json`` holds them. The test forecast takes n from the test histories'
+    error), then the goal gain c with the lowest validation best-of-K ADE (c = 1 listed first, so it wins ties) at the
+    initial-velocity window n the history rule picks on the validation histories, for every n; ``policy.json`` holds
+    them. The test forecast takes n from the test histories'
     backtest (the history rule) and c at that n; ``inference.predict`` of the test split takes the same
     (``--goal-gain`` and ``--velocity-steps`` override), and the meta of both prediction files names them. No module
     of the model holds any of it."""
     from bnsp_pyro.data import load_split
-    from inference.policy import gains_by_window, history_velocity_window, load_policy, load_selection
+    from inference.forecast import seeded_windows
+    from inference.policy import history_velocity_window, load_policy, load_selection
     from inference.predict import main as predict_main
 
     proc, run = cli_run
@@ -553,15 +527,14 @@ def test_the_forecast_policy_is_chosen_on_validation_saved_and_used_by_predict(c
     assert proc.returncode == 0, proc.stderr[-2000:]
     search, pol, sel = TINY["policy_search"], load_policy(run), load_selection(run)
     rows = sel["goal_gain"]
-    assert [(r["gain"], r["velocity_steps"]) for r in rows] == [(c, n) for c in search["goal_gains"]
-                                                                 for n in search["velocity_steps"]]
+    val_sub = seeded_windows(load_split(data, "val"), search["val_windows"], TINY.get("seed", 0))
+    n_val = history_velocity_window(val_sub, tuple(search["velocity_steps"]))[0]
+    assert sel["scored_at_n"] == n_val  # the gains are scored at the n the history rule picks on validation
+    assert [(r["gain"], r["velocity_steps"]) for r in rows] == [(c, n_val) for c in search["goal_gains"]]
     assert sel["num_scored"] > 0 and all(r["num_agents"] == sel["num_scored"] for r in rows)
-    assert pol.goal_gains == gains_by_window(rows) and pol.velocity_steps is None  # the history rule
-    for n in search["velocity_steps"]:
-        at = [r for r in rows if r["velocity_steps"] == n]
-        assert pol.goal_gains[n] == min(at, key=lambda r: r["ade"])["gain"]
-    assert len({r["ade"] for r in rows if r["velocity_steps"] == 1}) > 1  # the gain changes the forecast
-    assert len({r["ade"] for r in rows if r["gain"] == 1.0}) > 1  # and so does the initial velocity
+    best = min(rows, key=lambda r: r["ade"])["gain"]
+    assert pol.goal_gains == {n: best for n in search["velocity_steps"]} and pol.velocity_steps is None
+    assert len({r["ade"] for r in rows}) > 1  # the gain changes the forecast
     scales = {float(k): v for k, v in sel["latent_scale"].items()}
     assert set(scales) == set(search["latent_scales"]) and pol.latent_scale == min(scales, key=scales.get)
     assert pol.num_candidates == search["num_candidates"]
