@@ -61,11 +61,11 @@ class TrainConfig:
 # ``demo`` shows what the model learns in a few minutes. Explicit step flags override a budget's steps.
 BUDGETS: dict[str, dict] = {
     "default": {},
-    "quick": {"phase0_steps": 200, "lr_phase0": 1e-3, "phase0_final_lr_ratio": 1.0, "phase1_steps": 30, "phase2_steps": 30, "eval_every": 15, "checkpoint_every": 15,
+    "quick": {"phase0_steps": 200, "lr_phase0": 1e-3, "phase0_final_lr_ratio": 1.0, "phase0_evals": 6, "phase1_steps": 30, "phase2_steps": 30, "eval_every": 15, "checkpoint_every": 15,
               "val_windows": 16, "test_windows": 24, "test_extras": False, "goal": {"members": 1},
               "policy_search": {"goal_gains": [1.0], "velocity_steps": [1, 2, 4], "latent_scales": [1.0],
                                 "val_windows": 16, "num_candidates": 200}},
-    "demo": {"phase0_steps": 600, "lr_phase0": 1e-3, "phase0_final_lr_ratio": 1.0, "phase1_steps": 60, "phase2_steps": 60, "eval_every": 20, "checkpoint_every": 20,
+    "demo": {"phase0_steps": 600, "lr_phase0": 1e-3, "phase0_final_lr_ratio": 1.0, "phase0_evals": 6, "phase1_steps": 60, "phase2_steps": 60, "eval_every": 20, "checkpoint_every": 20,
              "val_windows": 24, "test_windows": 48, "test_extras": False, "goal": {"members": 1},
              "policy_search": {"goal_gains": [1.0], "velocity_steps": [1, 2, 4], "latent_scales": [0.8, 1.0],
                                "val_windows": 24, "num_candidates": 500}},

@@ -36,7 +36,7 @@ def _one_thread():
 CROWD_SPLITS = {"train": (1, 30.0), "val": (2, 16.0), "test": (3, 16.0)}
 # Training settings of every tiny run in the suite: a few steps of each phase, one goal sampler and a small policy
 # search, so that a whole run (training, policy, test forecast) takes seconds.
-TINY = {"phase0_steps": 12, "phase0_batch_size": 64, "batch_size": 4, "val_windows": 4, "val_samples": 1,
+TINY = {"phase0_steps": 12, "phase0_batch_size": 64, "phase0_evals": 4, "batch_size": 4, "val_windows": 4, "val_samples": 1,
         "test_samples": 2, "eval_every": 2, "checkpoint_every": 1, "eval_chunk": 16, "goal": {"members": 1},
         "policy_search": {"goal_gains": [1.0, 1.5], "velocity_steps": [1, 2], "latent_scales": [0.8, 1.0],
                           "val_windows": 16, "num_candidates": 60}}
