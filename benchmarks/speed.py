@@ -113,6 +113,120 @@ def predictive_flops(f: dict, config: str, agent_samples: int, pair_steps: float
     return float(total)
 
 
+# ------------------------------------------------------------------------------------ one scene, end to end
+def goal_sampler_macs(gcfg) -> dict:
+    """Multiply-adds of the goal CVAE per agent: the history code (E_h and the neighbour encoder over M slots), the
+    guide's encoder, and one decoded candidate (the c-part of its first layer is shared by an agent's candidates)."""
+    M = gcfg.social_neighbours
+    code = mlp_macs((2 * 7, *gcfg.hist_hidden, gcfg.feat_dim))
+    if M > 0:
+        code += M * mlp_macs((4, *gcfg.nbr_hidden)) + gcfg.nbr_hidden[-1] * gcfg.feat_dim
+    h0 = gcfg.dec_hidden[0]
+    return {"code": code, "posterior": mlp_macs((2 + gcfg.feat_dim, *gcfg.enc_hidden, 2 * gcfg.z_dim)),
+            "code_proj": gcfg.feat_dim * h0, "candidate": gcfg.z_dim * h0 + mlp_macs((*gcfg.dec_hidden, 2))}
+
+
+def end_to_end(run: Path, speed: dict, rate_1thread: float) -> dict:
+    """The "one scene, end to end" row: each stage's wall seconds of a finished ``inference.svi`` run (its
+    ``metrics.json["wall_s"]``) beside the floor of that stage's matrix products at the one-thread matmul rate.
+
+    The flops are counted from the run's config, the phases' step counts in its checkpoints and its data: phase 0
+    ``steps x members x batch x 3 x`` (the goal CVAE's forward, the history code twice: guide and model) plus the
+    validations' candidates; phase 1 ``steps x`` the phase-1 step flops of this benchmark's batch-16 training row
+    plus its validations (K = 5, oracle goals, no residual); phase 2 the teacher-forced residuals of the training
+    split plus ``steps x`` the phase-2 step flops; the policy the latent-scale endpoints, the goal candidates of
+    the validation subset and one forecast per searched gain; the test pass the residuals, the goal candidates and
+    the K = 20 forecast of every rolled-out agent. Real neighbour pairs per agent-step are those this benchmark's
+    predictive pass counted. The k-means/k-medians reduction is elementwise work and is not in any floor.
+    """
+    import torch
+
+    from bnsp_pyro.data import load_split
+    from bnsp_pyro.io import load_checkpoint
+    from inference.config import from_dict
+    from inference.forecast import seeded_windows
+    from inference.phases import test_split
+
+    cfg = from_dict(json.loads((run / "config.json").read_text()), str(run / "config.json"))
+    metrics = json.loads((run / "metrics.json").read_text())
+    wall = metrics["wall_s"]
+    f = speed["flops"]
+    pairs = speed["predictive"]["configs"]["full"]["pairs_per_agent_step"]
+    tr = next(t for t in speed["training"] if t["batch_size"] == DEFAULT_BATCH and t.get("processes", 1) == 1)
+    rate2 = speed["matmul_gflops"] * 1e9  # the training row's floors are at that rate
+    step1, step2 = tr["phase1"]["floor_s"] * rate2, tr["phase2"]["floor_s"] * rate2  # flops per SVI step
+    splits = {s: load_split(cfg.data, s) for s in ("train", "val", "test")}
+    steps = {p: s["step"] for p, s in load_checkpoint(run / "checkpoint.pt")["phases"].items()}
+    steps["phase0"] = load_checkpoint(run / "goal_sampler.pt")["phases"]["phase0"]["step"]
+    g = goal_sampler_macs(cfg.goal)
+    S = max(int(cfg.goal.members), 1)
+    K = cfg.test_samples
+
+    def forecast_flops(w, k, config="full"):
+        rolled = int(w.rolled.sum())
+        return predictive_flops(f, config, rolled * k, pairs * rolled * k * 12, 12, samples=k)
+
+    def teacher_forced(w):  # one step of the physics from every true state (phase 2's residuals)
+        scored = int(w.scored.sum())
+        return scored * 12 * (f["goal_net_per_agent_step"] + f["collision_net_per_agent_step"]
+                              + pairs * f["collision_net_per_pair_step"])
+
+    def candidates_flops(agents, n):
+        return 2 * agents * (S * (g["code"] + g["code_proj"]) + n * g["candidate"])
+
+    val_sub = seeded_windows(splits["val"], cfg.val_windows, cfg.seed)
+    n_val = 1 + len(metrics["phase1"]["history"])  # validations of phase 1 (plus the best's)
+    evals0 = max(cfg.phase0_steps // cfg.phase0_evals, 1)
+    pol = cfg.policy_search
+    pol_sub = seeded_windows(splits["val"], pol.val_windows, cfg.seed)
+    test_w = test_split(cfg, type("D", (), {"test": splits["test"]})())
+    flops = {
+        "phase0": steps["phase0"] * S * cfg.phase0_batch_size * 3 * 2 * (2 * g["code"] + g["posterior"] + g["code_proj"]
+                                                                          + g["candidate"])
+                  + (steps["phase0"] // evals0) * candidates_flops(2000, 200),
+        "phase1": steps["phase1"] * step1 + n_val * forecast_flops(val_sub, cfg.val_samples, "forces"),
+        "phase2": teacher_forced(splits["train"]) + teacher_forced(val_sub) + steps["phase2"] * step2,
+        "policy": len(pol.latent_scales) * candidates_flops(2000, 200)
+                  + candidates_flops(int(pol_sub.rolled.sum()), pol.num_candidates)
+                  + (len(pol.goal_gains) if len(pol.goal_gains) > 1 else 0) * forecast_flops(pol_sub, K),
+        "test": teacher_forced(test_w) + candidates_flops(int(test_w.rolled.sum()), pol.num_candidates)
+                + forecast_flops(test_w, K),
+    }
+    rows = {}
+    for stage in ("load", "phase0", "phase1", "phase2", "policy", "test"):
+        r = {"seconds": float(wall[stage])}
+        if stage in flops:
+            r.update(gflop=flops[stage] / 1e9, floor_s=flops[stage] / rate_1thread,
+                     ratio_to_floor=float(wall[stage]) / (flops[stage] / rate_1thread))
+        rows[stage] = r
+    total_flops = sum(flops.values())
+    return {"run": str(run), "data": cfg.data, "threads": 1, "matmul_gflops_1thread": rate_1thread / 1e9,
+            "phase_steps": steps, "goal_members": S, "test_rolled_agents": int(test_w.rolled.sum()),
+            "stages": rows, "total_s": float(metrics["wall_time_s"]),
+            "total_floor_s": total_flops / rate_1thread,
+            "total_ratio_to_floor": float(metrics["wall_time_s"]) / (total_flops / rate_1thread)}
+
+
+def end_to_end_markdown(e: dict) -> list[str]:
+    st = e["phase_steps"]
+    lines = ["", f"## One scene, end to end ({e['data']}, `{e['run']}`)", "",
+             f"Each stage of one `inference.svi` run (one torch thread; {e['goal_members']} goal sampler(s); SVI steps "
+             f"run: phase 0 {st['phase0']}, phase 1 {st['phase1']}, phase 2 {st['phase2']}; {e['test_rolled_agents']} "
+             f"rolled-out test agents), beside the floor of its matrix products at this machine's one-thread matmul "
+             f"rate ({e['matmul_gflops_1thread']:.0f} GFLOP/s; counts in `benchmarks.speed.end_to_end`; the k-means "
+             "reduction of the goal candidates is elementwise work, in no "
+             "floor).", "", "| stage | seconds | GFLOP | floor s | time / floor |", "|---|---|---|---|---|"]
+    for stage, r in e["stages"].items():
+        if "floor_s" in r:
+            lines.append(f"| {stage} | {r['seconds']:.0f} | {r['gflop']:.0f} | {r['floor_s']:.0f} | "
+                         f"{r['ratio_to_floor']:.1f} |")
+        else:
+            lines.append(f"| {stage} | {r['seconds']:.0f} | | | |")
+    lines.append(f"| **all** | **{e['total_s']:.0f}** | | {e['total_floor_s']:.0f} | "
+                 f"{e['total_ratio_to_floor']:.1f} |")
+    return lines
+
+
 # ------------------------------------------------------------------------------------------ helpers
 def matmul_rate(n: int = 2048, reps: int = 5) -> float:
     """Best float32 ``n x n @ n x n`` rate, GFLOP/s, at torch's current thread count."""
@@ -498,6 +612,8 @@ def markdown(res: dict) -> str:
     lines += ["", "![scaling](speed.png)", "", "## The issue's targets", "", "| target | measured | holds |", "|---|---|---|"]
     for t in res["targets"]:
         lines.append(f"| {t['target']} | {t['value']:.2f} | {'yes' if t['holds'] else '**no**'} |")
+    if res.get("end_to_end"):
+        lines += end_to_end_markdown(res["end_to_end"])
     lines.append("")
     return "\n".join(lines)
 
@@ -544,6 +660,10 @@ def main(argv=None) -> dict:
                     help="also time data-parallel training at batch 16 with this many 1-thread processes under "
                          "torchrun (default: --threads when it is > 1; 0 = off)")
     ap.add_argument("--out", type=Path, default=RESULTS, help="folder for speed.json, speed.md, speed.png")
+    ap.add_argument("--end-to-end", type=Path, default=None, metavar="RUN",
+                    help="only add the 'one scene, end to end' row: the stage seconds of the finished default-budget "
+                         "inference.svi run RUN (e.g. runs/accuracy/zara1) beside their flop floors, into the "
+                         "existing speed.json and speed.md")
     ap.add_argument("--worker", choices=["predictive", "training", "scaling", "matmul"], help=argparse.SUPPRESS)
     ap.add_argument("--arg", type=int, default=0, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -565,6 +685,8 @@ def main(argv=None) -> dict:
 
     from models.bnsp import BNSPConfig
 
+    if args.end_to_end is not None:
+        return add_end_to_end(args)
     t0 = time.perf_counter()
     load0 = os.getloadavg()[0]
     common = ["--budget", args.budget, "--data", args.data, "--seed", str(args.seed)]
@@ -610,5 +732,33 @@ def main(argv=None) -> dict:
     return res
 
 
+def add_end_to_end(args) -> dict:
+    """``--end-to-end RUN``: the end-to-end row of a finished run, merged into the existing ``speed.json``/``.md``."""
+    from bnsp_pyro.errors import DataError
+
+    run = args.end_to_end
+    for name in ("config.json", "metrics.json", "checkpoint.pt", "goal_sampler.pt"):
+        if not (run / name).exists():
+            raise DataError(f"{run / name}: missing: --end-to-end needs a finished inference.svi run with a goal sampler")
+    path = args.out / "speed.json"
+    if not path.exists():
+        raise DataError(f"{path}: missing: run python -m benchmarks.speed first (the row reuses its flop counts)")
+    res = json.loads(path.read_text())
+    rate = _subprocess(["--worker", "matmul", "--budget", "smoke"], 1)["gflops"] * 1e9
+    res["end_to_end"] = end_to_end(run, res, rate)
+    res["end_to_end"]["command"] = "python -m benchmarks.speed --end-to-end " + str(run)
+    path.write_text(json.dumps(res, indent=2) + "\n")
+    md = markdown(res)
+    (args.out / "speed.md").write_text(md)
+    print("\n".join(end_to_end_markdown(res["end_to_end"])))
+    print(f"wrote {path}, {args.out / 'speed.md'}")
+    return res
+
+
 if __name__ == "__main__":
-    main()
+    from bnsp_pyro.errors import DataError as _DataError
+
+    try:
+        main()
+    except _DataError as err:
+        sys.exit(f"error: {err}")

@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -67,6 +68,38 @@ def test_speed_flop_model_counts_the_paper_networks_by_hand():
     assert forces == goal + 10 * 12 * f["collision_net_per_agent_step"] + 10 / 5 * f["warmup_collision_per_agent"] \
         + 7.0 * f["collision_net_per_pair_step"]  # 10 agent-samples of 2 agents x 5 samples
     assert predictive_flops(f, "full", 10, 7.0, 12, samples=5) == forces + 10 * 12 * f["cvae_decode_per_agent_step"]
+
+
+def test_speed_goal_sampler_macs_by_hand_and_the_end_to_end_row(tmp_path):
+    """The goal CVAE's multiply-adds by hand, and the end-to-end row of a tiny finished run: one row per stage, each
+    timed stage with a positive floor and time / floor = seconds / floor."""
+    import json
+
+    from benchmarks.speed import end_to_end, end_to_end_markdown, goal_sampler_macs
+    from inference import svi
+    from models.goal_sampler import GoalSamplerConfig
+
+    from conftest import TINY, write_crowd
+
+    g = goal_sampler_macs(GoalSamplerConfig())
+    assert g["code"] == (14 * 128 + 128 * 128 + 128 * 64) + 8 * (4 * 64 + 64 * 64) + 64 * 64
+    assert g["posterior"] == 66 * 128 + 128 * 128 + 128 * 32 and g["code_proj"] == 64 * 128
+    assert g["candidate"] == 16 * 128 + 128 * 128 + 128 * 2
+    data = write_crowd(tmp_path / "crowd")
+    cfg = tmp_path / "tiny.json"
+    cfg.write_text(json.dumps(TINY))
+    run = tmp_path / "run"
+    svi.main(["--data", str(data), "--config", str(cfg), "--phase1-steps", "2", "--phase2-steps", "2", "--out",
+              str(run), "--no-progress"])
+    speed = json.loads((Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "speed" / "speed.json").read_text())
+    e = end_to_end(run, speed, 50e9)
+    assert list(e["stages"]) == ["load", "phase0", "phase1", "phase2", "policy", "test"]
+    assert e["phase_steps"] == {"phase0": TINY["phase0_steps"], "phase1": 2, "phase2": 2}
+    for stage in ("phase0", "phase1", "phase2", "policy", "test"):
+        r = e["stages"][stage]
+        assert r["floor_s"] > 0 and abs(r["ratio_to_floor"] - r["seconds"] / r["floor_s"]) < 1e-9
+    md = "\n".join(end_to_end_markdown(e))
+    assert "| phase0 |" in md and "| **all** |" in md
 
 
 def test_speed_dense_crowd_gives_every_agent_many_neighbours():
