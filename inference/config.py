@@ -25,12 +25,12 @@ class TrainConfig:
     device: str = "cpu"
     threads: int = 1                # torch CPU threads (0 = torch's default). One, because small LSTM steps run
                                     # many times slower with two threads on a loaded 2-core machine
-    phase0_steps: int = 3000        # goal sampler (phase 0) SVI steps, every ensemble member in each; 0 = no goal
+    phase0_steps: int = 9000        # goal sampler (phase 0) SVI steps, every ensemble member in each; 0 = no goal
                                     # sampler (forecasts then need --goals oracle)
     phase0_batch_size: int = 512    # scored agents per member per phase-0 SVI step
-    lr_phase0: float = 2e-3
-    phase0_final_lr_ratio: float = 0.05  # phase 0's learning rate decays geometrically to lr_phase0 times this
-    phase0_evals: int = 12          # validations of phase 0 (the best is kept; early stopping after `patience`)
+    lr_phase0: float = 1e-3         # constant: 3000 steps at 2e-3 decaying to 1e-4 cost 0.014/0.035 m on zara2
+                                    # (docs/goal_sampler.md)
+    phase0_evals: int = 6           # validations of phase 0 (the best is kept; early stopping after `patience`)
     batch_size: int = 16            # windows per SVI step
     phase1_steps: int = 200
     phase2_steps: int = 600         # cheap (one-step residuals); the zero-initialised CVAE needs a few hundred
@@ -61,11 +61,11 @@ class TrainConfig:
 # ``demo`` shows what the model learns in a few minutes. Explicit step flags override a budget's steps.
 BUDGETS: dict[str, dict] = {
     "default": {},
-    "quick": {"phase0_steps": 200, "lr_phase0": 1e-3, "phase0_final_lr_ratio": 1.0, "phase0_evals": 6, "phase1_steps": 30, "phase2_steps": 30, "eval_every": 15, "checkpoint_every": 15,
+    "quick": {"phase0_steps": 200, "phase1_steps": 30, "phase2_steps": 30, "eval_every": 15, "checkpoint_every": 15,
               "val_windows": 16, "test_windows": 24, "test_extras": False, "goal": {"members": 1},
               "policy_search": {"goal_gains": [1.0], "velocity_steps": [1, 2, 4], "latent_scales": [1.0],
                                 "val_windows": 16, "num_candidates": 200}},
-    "demo": {"phase0_steps": 600, "lr_phase0": 1e-3, "phase0_final_lr_ratio": 1.0, "phase0_evals": 6, "phase1_steps": 60, "phase2_steps": 60, "eval_every": 20, "checkpoint_every": 20,
+    "demo": {"phase0_steps": 600, "phase1_steps": 60, "phase2_steps": 60, "eval_every": 20, "checkpoint_every": 20,
              "val_windows": 24, "test_windows": 48, "test_extras": False, "goal": {"members": 1},
              "policy_search": {"goal_gains": [1.0], "velocity_steps": [1, 2, 4], "latent_scales": [0.8, 1.0],
                                "val_windows": 24, "num_candidates": 500}},

@@ -78,7 +78,7 @@ def phase0(cfg: TrainConfig, out: Path, data: Data, device, progress=True, log=p
     S = max(int(cfg.goal.members), 1)
     log(f"phase 0: goal sampler, a seed ensemble of {S} (seeds {cfg.seed}..{cfg.seed + S - 1}) trained as one "
         f"batched model, {cfg.phase0_steps} SVI steps of {cfg.phase0_batch_size} agents per member, lr "
-        f"{cfg.lr_phase0:g} decaying to {cfg.lr_phase0 * cfg.phase0_final_lr_ratio:g}")
+        f"{cfg.lr_phase0:g}")
     every = max(cfg.phase0_steps // cfg.phase0_evals, 1)
     rng = pyro.util.get_rng_state()
     gs = GoalSampler.from_seeds(cfg.goal, [cfg.seed + m for m in range(S)]).to(device)
@@ -86,8 +86,7 @@ def phase0(cfg: TrainConfig, out: Path, data: Data, device, progress=True, log=p
     gs, _ = train_goal_sampler(data.train, data.val, cfg.goal, steps=cfg.phase0_steps,
                                batch_size=cfg.phase0_batch_size, lr=cfg.lr_phase0, ckpt=ckpt, seed=cfg.seed,
                                seeds=tuple(cfg.seed + m for m in range(S)), log=log, progress=progress,
-                               eval_every=every, checkpoint_every=every, patience=cfg.patience,
-                               final_lr_ratio=cfg.phase0_final_lr_ratio)
+                               eval_every=every, checkpoint_every=every, patience=cfg.patience)
     pyro.util.set_rng_state(rng)
     return gs.eval()
 
