@@ -1,8 +1,8 @@
 """Phase 0: training the goal sampler (:class:`models.goal_sampler.GoalSampler`), and its validation metric.
 
 :func:`train_goal_sampler` fits a seed ensemble of goal CVAEs as one batched model with the shared fit loop
-(:func:`inference.fit.fit`, phase ``"phase0"``) on the scored agents of the training windows, with a decaying learning
-rate and early stopping on the pooled ensemble's best-of-20 endpoint FDE of a fixed validation subset (:func:`validation_subset`, :func:`endpoint_fde`). It returns the trained weights only: the
+(:func:`inference.fit.fit`, phase ``"phase0"``) on the scored agents of the training windows, at a constant learning
+rate, with early stopping on the pooled ensemble's best-of-20 endpoint FDE of a fixed validation subset (:func:`validation_subset`, :func:`endpoint_fde`). It returns the trained weights only: the
 prior scale and the reducer a forecast uses are the forecast policy's (``inference.policy.choose_policy``, which
 scores the latent scales with :func:`latent_scale_scores`).
 """
@@ -117,19 +117,19 @@ def _pack_agents(hist: Tensor, valid: Tensor, goal: Tensor, per_row: int,
 
 
 def train_goal_sampler(train: SceneWindows, val: SceneWindows, cfg: GoalSamplerConfig = GoalSamplerConfig(),
-                       steps: int = 3000, batch_size: int = 512, lr: float = 1e-3, ckpt: Checkpoint | None = None,
+                       steps: int = 9000, batch_size: int = 512, lr: float = 1e-3, ckpt: Checkpoint | None = None,
                        seed: int = 0, log: Callable = print, progress: bool = True, eval_every: int = 250,
                        patience: int = 6, val_agents: int = 2000, val_candidates: int = 200,
                        checkpoint_every: int = 250, time_limit_s: float | None = None,
-                       final_lr_ratio: float = 1.0, seeds: tuple[int, ...] | None = None) -> tuple[GoalSampler, dict]:
+                       seeds: tuple[int, ...] | None = None) -> tuple[GoalSampler, dict]:
     """Phase 0: fit a seed ensemble of goal samplers as one batched model with :func:`inference.fit.fit` (PhaseSpec
     ``"phase0"``): one SVI step trains every member on its own batch.
 
     Member s is initialised from ``seeds[s]`` (:meth:`GoalSampler.from_seeds`) and reads its own batches: each step
     ``batch_size`` scored agents (packed :data:`PACK_PER_ROW` to a pseudo-window) in its own seeded order, each
     agent's offsets scaled by its own factor of the step's seeded draw when ``cfg.scale_augment`` > 0. Neighbours
-    are every agent observed at the last observed frame, as at prediction. The learning rate decays from ``lr`` to
-    ``lr * final_lr_ratio`` over the ``steps`` (``ClippedAdam``'s per-step factor). Validation is the pooled
+    are every agent observed at the last observed frame, as at prediction. The learning rate stays ``lr`` (a rate decaying over
+    fewer steps left the members under-trained: ``docs/goal_sampler.md``). Validation is the pooled
     ensemble's best-of-20 endpoint FDE in world units (what a forecast draws from) on a fixed subset of about
     ``val_agents`` scored agents of ``val`` (:func:`validation_subset`), with ``val_candidates`` candidates per
     member reduced by k-means at the trained prior's scale 1; the best step is kept, with early stopping on it.
@@ -198,8 +198,7 @@ def train_goal_sampler(train: SceneWindows, val: SceneWindows, cfg: GoalSamplerC
         return out
 
     spec = PhaseSpec("phase0", sampler.model, sampler.guide, [("goal_sampler",)], lr, batches, validate, steps,
-                     eval_every=eval_every, checkpoint_every=checkpoint_every, patience=patience,
-                     final_lr_ratio=final_lr_ratio)
+                     eval_every=eval_every, checkpoint_every=checkpoint_every, patience=patience)
     try:
         st = fit(sampler, spec, ckpt, sampler.train_only, log=log, progress=progress)
     finally:
