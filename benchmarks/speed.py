@@ -215,7 +215,9 @@ def end_to_end_markdown(e: dict) -> list[str]:
              f"rolled-out test agents), beside the floor of its matrix products at this machine's one-thread matmul "
              f"rate ({e['matmul_gflops_1thread']:.0f} GFLOP/s; counts in `benchmarks.speed.end_to_end`; the k-means "
              "reduction of the goal candidates is elementwise work, in no "
-             "floor).", "", "| stage | seconds | GFLOP | floor s | time / floor |", "|---|---|---|---|---|"]
+             "floor)." + (f" The rate was measured at a one-minute load average of {e['load_average_1min']:.1f} on "
+                          f"{e['cores']} cores: with every core busy the one thread gets less than a core, the rate reads low "
+                          "and the floors long." if "load_average_1min" in e else ""), "", "| stage | seconds | GFLOP | floor s | time / floor |", "|---|---|---|---|---|"]
     for stage, r in e["stages"].items():
         if "floor_s" in r:
             lines.append(f"| {stage} | {r['seconds']:.0f} | {r['gflop']:.0f} | {r['floor_s']:.0f} | "
@@ -744,8 +746,10 @@ def add_end_to_end(args) -> dict:
     if not path.exists():
         raise DataError(f"{path}: missing: run python -m benchmarks.speed first (the row reuses its flop counts)")
     res = json.loads(path.read_text())
+    load = os.getloadavg()[0]  # the rate is only a floor's yardstick if the cores were free when it was measured
     rate = _subprocess(["--worker", "matmul", "--budget", "smoke"], 1)["gflops"] * 1e9
     res["end_to_end"] = end_to_end(run, res, rate)
+    res["end_to_end"].update(load_average_1min=load, cores=os.cpu_count())
     res["end_to_end"]["command"] = "python -m benchmarks.speed --end-to-end " + str(run)
     path.write_text(json.dumps(res, indent=2) + "\n")
     md = markdown(res)
