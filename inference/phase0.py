@@ -84,17 +84,18 @@ def validation_subset(val: SceneWindows, val_agents: int = 2000, seed: int = 0) 
 
 @torch.no_grad()
 def latent_scale_scores(sampler: GoalSampler, val: SceneWindows, scales, seed: int = 0, val_agents: int = 2000,
-                        val_candidates: int = 200) -> dict:
+                        val_candidates: int = 200, reducer: str = "kmeans") -> dict:
     """``{scale: best-of-20 endpoint FDE}`` of ``sampler`` on phase 0's validation subset of ``val`` (world units).
 
-    Each scale is scored with ``val_candidates`` candidates reduced by k-means and a generator seeded with ``seed``,
-    on :func:`validation_subset` ``(val, val_agents, seed)``: the phase-0 validation metric at another prior scale.
-    ``sampler``'s first member is scored alone, without the other members of its seed ensemble. A CVAE's aggregate posterior is narrower than its prior, so a scale below 1 (a
-    PECNet-style truncation) usually wins.
+    Each scale is scored with the whole seed ensemble's ``val_candidates`` pooled candidates reduced by ``reducer``
+    and a generator seeded with ``seed``, on :func:`validation_subset` ``(val, val_agents, seed)``: with phase 0's
+    settings (the defaults) its validation metric at another prior scale; the forecast policy scores with the
+    forecast's own candidate count and reducer (:func:`inference.policy.choose_policy`), since the best scale moves
+    with them (``docs/history.md``, 2026-12-22). A CVAE's aggregate posterior is narrower than its prior, so a scale
+    below 1 (a PECNet-style truncation) can win.
     """
     sub = validation_subset(val, val_agents, seed)
-    head = sampler.select([0]) if sampler.num_members > 1 else sampler
-    return {s: endpoint_fde(head, sub, 20, num_candidates=val_candidates, latent_scale=s, reducer="kmeans",
+    return {s: endpoint_fde(sampler, sub, 20, num_candidates=val_candidates, latent_scale=s, reducer=reducer,
                             generator=torch.Generator().manual_seed(seed))["fde"] for s in scales}
 
 

@@ -256,7 +256,8 @@ def choose_policy(model, sampler, val: SceneWindows, grid, search: PolicySearch,
                   chunk: int = 32, device="cpu", progress: bool = False, log=print) -> tuple[ForecastPolicy, dict]:
     """The forecast policy of a trained run, chosen on validation data only.
 
-    The goal sampler's ``latent_scale`` first (best-of-20 endpoint error of a fixed validation subset,
+    The goal sampler's ``latent_scale`` first (best-of-20 endpoint error of a fixed validation subset, the whole
+    ensemble drawing ``search.num_candidates`` and reducing them as the forecast does,
     :func:`inference.phase0.latent_scale_scores`), then, with goals drawn at that scale, the goal gain c
     (:func:`inference.forecast.goal_gain_scores` on ``search.val_windows`` seeded validation windows, best-of-K ADE
     with model goals and predicted neighbours) at the initial-velocity window n that the history rule picks on those
@@ -281,7 +282,8 @@ def choose_policy(model, sampler, val: SceneWindows, grid, search: PolicySearch,
     try:
         scale = float(search.latent_scales[0])
         if len(search.latent_scales) > 1:
-            scores = latent_scale_scores(sampler, val, search.latent_scales, seed=seed)
+            scores = latent_scale_scores(sampler, val, search.latent_scales, seed=seed,
+                                         val_candidates=base.num_candidates, reducer=base.reducer)
             scale = float(min(scores, key=scores.get))
             record["latent_scale"] = {str(k): v for k, v in scores.items()}
             log("[policy] latent scale " + ", ".join(f"{k:g}: {v:.4f}" for k, v in scores.items())

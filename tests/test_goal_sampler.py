@@ -202,9 +202,13 @@ def test_phase0_trains_checkpoints_resumes_and_scores_latent_scales(tmp_path):
     assert not set(FORECAST_BUFFERS) & set(saved)
     scores = latent_scale_scores(gs, val, (0.5, 1.0), seed=0, val_agents=100, val_candidates=50)
     assert list(scores) == [0.5, 1.0] and scores[1.0] == st["best_score"]
-    ens = GoalSampler(SMALL, members=2)  # the first member scored alone: the others are not drawn
+    ens = GoalSampler(SMALL, members=2)  # the whole ensemble is scored: a second member changes the scores
     ens.load_member_states([gs.member_states()[0], GoalSampler(SMALL).state_dict()])
-    assert latent_scale_scores(ens, val, (0.5, 1.0), seed=0, val_agents=100, val_candidates=50) == scores
+    both = latent_scale_scores(ens, val, (0.5, 1.0), seed=0, val_agents=100, val_candidates=50)
+    assert both != scores and both == latent_scale_scores(ens, val, (0.5, 1.0), seed=0, val_agents=100,
+                                                          val_candidates=50)
+    med = latent_scale_scores(gs, val, (1.0,), seed=0, val_agents=100, val_candidates=50, reducer="kmedians")
+    assert med[1.0] != scores[1.0]  # the reducer is the caller's (the policy passes the forecast's)
     again = Checkpoint(tmp_path / "ckpt.pt", GoalSampler(SMALL))  # resume: the phase is already done
     gs2, st2 = train_goal_sampler(train, val, SMALL, ckpt=again, **kw)
     assert st2["best_step"] == st["best_step"]
