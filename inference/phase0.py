@@ -132,8 +132,8 @@ def train_goal_sampler(train: SceneWindows, val: SceneWindows, cfg: GoalSamplerC
     are every agent observed at the last observed frame, as at prediction. The learning rate stays ``lr`` (a rate decaying over
     fewer steps left the members under-trained: ``docs/goal_sampler.md``). Validation is the pooled
     ensemble's best-of-20 endpoint FDE in world units (what a forecast draws from) on a fixed subset of about
-    ``val_agents`` scored agents of ``val`` (:func:`validation_subset`), with ``val_candidates`` candidates per
-    member reduced by k-means at the trained prior's scale 1; the best step is kept, with early stopping on it.
+    ``val_agents`` scored agents of ``val`` (:func:`validation_subset`), with ``val_candidates`` candidates pooled over
+    the members, reduced by k-means at the trained prior's scale 1; the best step is kept, with early stopping on it.
 
     Args:
         ckpt: an :class:`inference.fit.Checkpoint` holding this ensemble (resume); None -> a temporary one.
