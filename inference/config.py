@@ -67,7 +67,7 @@ BUDGETS: dict[str, dict] = {
                                 "val_windows": 16, "num_candidates": 200}},
     "demo": {"phase0_steps": 600, "phase1_steps": 60, "phase2_steps": 60, "eval_every": 20, "checkpoint_every": 20,
              "val_windows": 24, "test_windows": 48, "test_extras": False, "goal": {"members": 1},
-             "policy_search": {"goal_gains": [1.0], "velocity_steps": [1, 2, 4], "latent_scales": [0.8, 1.0],
+             "policy_search": {"goal_gains": [1.0], "velocity_steps": [1, 2, 4], "latent_scales": [1.0],
                                "val_windows": 24, "num_candidates": 500}},
 }
 

@@ -4,11 +4,11 @@ A trained BNSP and its goal sampler hold learned parameters only. How a forecast
 
 * ``goal_gains`` ``{n: c}``: the gain c on every ``k_goal`` draw (``q(k_goal_t) = Normal(c mu, c sigma)``) to use
   with initial-velocity window n. Phase 1 learns ``q(k_goal)`` with every agent's true endpoint as its goal; with
-  K sampled goals a stronger or weaker pull can fit better, so c is chosen on validation with model goals.
+  K sampled goals a stronger or weaker pull could fit better; c = 1 unless the config asks for a validation search.
 * ``velocity_steps``: the rollout's initial velocity is the mean of the last n observed steps. ``None`` = the
   history rule: for each split, n is the window (among the keys of ``goal_gains``) that best extrapolates inside
   that split's own observed histories (:func:`history_backtest`; no future read).
-* ``latent_scale``: the goal sampler's prior scale at sampling time, chosen on validation endpoints.
+* ``latent_scale``: the goal sampler's prior scale at sampling time (1 = as trained; searchable on validation).
 * ``num_candidates``, ``reducer``, ``order_by_bearing``, ``decollide``: how K goals are drawn from the sampler
   (candidates per agent and member, reduced to K by k-means or k-medians, sorted by bearing, permuted to lower the
   conflicts of the joint samples).
@@ -90,9 +90,12 @@ class ForecastPolicy:
 class PolicySearch:
     """What :func:`choose_policy` tries on validation (one value per field: nothing to choose)."""
 
-    goal_gains: tuple[float, ...] = (1.0, 1.25, 1.5, 2.0)
+    # Not searched by default (docs/policy.md): on the six runs of the 2026-12-22 table validation chose the
+    # latent scale 1.0 everywhere, and the best gain beat c = 1 by at most 0.0012 m (hotel, univ). A user's config
+    # can still list several values to search, e.g. goal_gains [1.0, 1.25, 1.5, 2.0], latent_scales [0.6, 0.8, 1.0].
+    goal_gains: tuple[float, ...] = (1.0,)
     velocity_steps: tuple[int, ...] = (1, 2, 4)
-    latent_scales: tuple[float, ...] = (0.6, 0.8, 1.0)
+    latent_scales: tuple[float, ...] = (1.0,)
     val_windows: int = 192       # seeded validation subset of the goal-gain search (K = the test K)
     num_candidates: int = 3000   # candidates per agent, pooled over the goal sampler's members (not searched)
 
