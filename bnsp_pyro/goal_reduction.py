@@ -24,7 +24,10 @@ from bnsp_pyro.goal_features import draw, nearest_agents
 
 REDUCERS = ("kmeans", "kmedians")
 KMEANS_ITERS = 10  # Lloyd iterations after the k-means++ initialisation
-KMEDIANS_ITERS = 40  # Weiszfeld k-medians iterations after the k-means ones (the "kmedians" reducer)
+# Weiszfeld k-medians iterations after the k-means ones (the "kmedians" reducer). 20, not 40, since 2026-12-22:
+# validation endpoint FDE (3000 pooled candidates, 2000 agents) moved by 0.0002-0.0005 m on zara1, eth, univ and
+# SDD at 30% less reduction time (docs/measurements/kmedians_iterations.json)
+KMEDIANS_ITERS = 20
 DECOLLIDE_PX = 20.0  # px: two straight paths closer than this conflict (0.4 m at ETH/UCY's ~50 px/m)
 DECOLLIDE_NEIGHBOURS = 8  # agents each agent's paths are checked against (nearest at the last observed frame)
 DECOLLIDE_ITERS = 50  # most swap iterations of the decollide search

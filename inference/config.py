@@ -27,7 +27,8 @@ class TrainConfig:
                                     # many times slower with two threads on a loaded 2-core machine
     phase0_steps: int = 9000        # goal sampler (phase 0) SVI steps, every ensemble member in each; 0 = no goal
                                     # sampler (forecasts then need --goals oracle)
-    phase0_batch_size: int = 512    # scored agents per member per phase-0 SVI step
+    phase0_batch_size: int = 256    # scored agents per member per phase-0 SVI step (512 until 2026-12-22: 256 trains
+                                    # 1.4x faster, validation endpoint FDE as good, docs/goal_sampler.md)
     lr_phase0: float = 1e-3         # constant: 3000 steps at 2e-3 decaying to 1e-4 cost 0.014/0.035 m on zara2
                                     # (docs/goal_sampler.md)
     phase0_evals: int = 6           # validations of phase 0 (the best is kept; early stopping after `patience`)

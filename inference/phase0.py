@@ -118,7 +118,7 @@ def _pack_agents(hist: Tensor, valid: Tensor, goal: Tensor, per_row: int,
 
 
 def train_goal_sampler(train: SceneWindows, val: SceneWindows, cfg: GoalSamplerConfig = GoalSamplerConfig(),
-                       steps: int = 9000, batch_size: int = 512, lr: float = 1e-3, ckpt: Checkpoint | None = None,
+                       steps: int = 9000, batch_size: int = 256, lr: float = 1e-3, ckpt: Checkpoint | None = None,
                        seed: int = 0, log: Callable = print, progress: bool = True, eval_every: int = 250,
                        patience: int = 6, val_agents: int = 2000, val_candidates: int = 200,
                        checkpoint_every: int = 250, time_limit_s: float | None = None,
