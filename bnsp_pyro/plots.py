@@ -396,3 +396,51 @@ def final_position_figure(pred, gt, *, units="m", title=None) -> Figure:
         ax.legend(fontsize=8)
     fig.suptitle(title or "posterior predictive check: displacement over the forecast")
     return fig
+
+
+def counterfactual_figure(factual, counterfactual, obs, gt, *, removed: str, shift: float, units="m",
+                          removed_history=None, neighbours=None, force_per_step=None, force_units="px/s^2",
+                          title=None) -> Figure:
+    """One pedestrian forecast with and without one neighbour (or the environment), beside the force the model
+    attributed to what was removed.
+
+    Args:
+        factual, counterfactual: [K, F, 2] paired samples (same goals and random numbers). obs: [H, 2]. gt: [F, 2].
+        removed: what was removed, for the legend (e.g. ``"neighbour 17"``). shift: mean distance between the
+            paired samples. removed_history: [H, 2] the removed neighbour's observed positions, or None.
+        neighbours: [M, H, 2] the other neighbours' histories, or None.
+        force_per_step: [K, F] the removed neighbour's signed collision force on her (positive = repulsion).
+
+    Returns:
+        Figure: both forecasts on shared axes; with ``force_per_step``, its median and 90% band per step.
+    """
+    fig = plt.figure(figsize=(13 if force_per_step is not None else 7.5, 5.5), layout="constrained")
+    gs = fig.add_gridspec(1, 2 if force_per_step is not None else 1,
+                          width_ratios=[1.2, 1] if force_per_step is not None else [1])
+    ax = fig.add_subplot(gs[0])
+    _xy_axes(ax, units, None, None, False, adjustable="box")
+    plot_trajectories(ax, obs, factual, gt, neighbours, sample_label="forecast (factual)")
+    cf = np.asarray(counterfactual, float)
+    for k, path in enumerate(cf):
+        ax.plot(path[:, 0], path[:, 1], "-", color="tab:gray", alpha=0.45, lw=1,
+                label=f"forecast without {removed}" if k == 0 else None)
+    pts = [np.asarray(obs, float), np.asarray(gt, float), np.asarray(factual, float).reshape(-1, 2), cf.reshape(-1, 2)]
+    if removed_history is not None:
+        rh = np.asarray(removed_history, float)
+        ax.plot(rh[:, 0], rh[:, 1], "x-", color="tab:orange", lw=2, label=f"{removed} (observed; removed)")
+        pts.append(rh[~np.isnan(rh).any(1)])
+    _zoom(ax, np.concatenate(pts))
+    ax.set_title(f"mean shift of the paired samples: {shift:.3g} {units}", fontsize=10)
+    ax.legend(fontsize=8, loc="best")
+    if force_per_step is not None:
+        a2 = fig.add_subplot(gs[1])
+        f = np.asarray(force_per_step, float)
+        steps_x = np.arange(1, f.shape[1] + 1)
+        _band(a2, steps_x, f, FORCE_COLOURS["collision"], f"collision force of {removed} on her")
+        a2.axhline(0.0, color="0.5", lw=0.8)
+        a2.set(xlabel="future step (0.4 s each)", ylabel=f"k_col exp(-d / r_col) [{force_units}], + = repulsion",
+               title="what the model attributes to the removed neighbour")
+        a2.legend(fontsize=8)
+    if title:
+        fig.suptitle(title)
+    return fig

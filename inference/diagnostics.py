@@ -8,6 +8,8 @@ writes PNGs and ``index.md`` to ``DIR/figures/``:
   over the scene's reference image when it has one;
 * aleatoric vs epistemic: the same pedestrians forecast again with phase 1 only and with phase 1+2
   (``inference.forecast.forecast`` with ``residual`` False / True, the same seed and goals);
+* counterfactual: each chosen pedestrian forecast again without the neighbour the model attributes the largest
+  collision force to (:mod:`inference.counterfactual`: same goals, common random numbers), beside that force;
 * ArviZ: ``plot_forest`` of ``k_goal`` over the steps of the chosen pedestrians, ``plot_dist`` of ``k_env``,
   ``plot_ppc_dist`` of the per-step speed, and the ``arviz_stats.summary`` table (CSV and markdown);
 * the calibration curve of the positions and its numbers (coverage, KDE NLL) in ``index.md``.
@@ -338,6 +340,57 @@ def aleatoric_vs_epistemic_figure_for(ctx: RunDiagnostics, i: int, num_samples: 
                                          title=f"agent {ctx.label(i)}: aleatoric vs epistemic{oracle}")
 
 
+def counterfactual_for(ctx: RunDiagnostics, i: int, remove=None, num_samples: int | None = None, seed: int = 0):
+    """Agent row ``i`` forecast again without one neighbour (default: the one with the largest attributed collision
+    force on her; an agent id of her window, or ``"environment"``), same goals and random numbers
+    (:func:`inference.counterfactual.counterfactual`).
+
+    Returns:
+        :class:`inference.counterfactual.Counterfactual` (world units).
+    """
+    import torch
+
+    from bnsp_pyro.obstacles import grid_for_scenes
+    from inference.api import Forecaster
+    from inference.counterfactual import ENVIRONMENT, counterfactual
+    from inference.forecast import draw_goals, oracle_goals
+
+    if ctx.windows is None:
+        raise DataError(f"{ctx.run}: cannot re-forecast without the data ({ctx.note})")
+    fc = Forecaster.load(ctx.run)
+    K = int(num_samples or ctx.pred.num_samples)
+    w, a = (int(x) for x in ctx.rows[i])
+    win = ctx.windows.index([w])
+    goals = _goals(ctx, fc, seed)
+    goals = oracle_goals(win, K) if isinstance(goals, str) else draw_goals(win, goals, K)  # [K, 1, A, 2] px
+    slot = remove
+    if remove is not None and remove != ENVIRONMENT:
+        ids = win.agent_id[0].tolist()
+        if int(remove) not in ids:
+            raise DataError(f"agent {remove} is not in the window of {ctx.label(i)} (agents {ids})")
+        slot = ids.index(int(remove))
+    torch.manual_seed(seed)
+    return counterfactual(fc.model, win, grid_for_scenes(win.scenes, fc.cfg.model.physics), 0, a, goals,
+                          fc.policy.resolve(win), remove=slot, seed=seed)
+
+
+def counterfactual_figure_for(ctx: RunDiagnostics, i: int, remove=None, num_samples: int | None = None, seed: int = 0):
+    """:func:`bnsp_pyro.plots.counterfactual_figure` of :func:`counterfactual_for` (world units)."""
+    from bnsp_pyro.plots import counterfactual_figure
+
+    cf = counterfactual_for(ctx, i, remove, num_samples, seed)
+    what = "the environment" if cf.removed == "environment" else f"neighbour {cf.removed}"
+    oracle = " (ORACLE goals)" if ctx.pred.meta.get("goals") == "oracle" else ""
+    attr = "" if cf.attribution is None else (f"; attributed force {cf.attribution:.3g} px/s^2 (90%: "
+                                              f"{cf.attribution_band[0]:.3g} to {cf.attribution_band[1]:.3g})")
+    return counterfactual_figure(cf.factual.numpy(), cf.counterfactual.numpy(), ctx.pred.obs[i], ctx.pred.gt[i],
+                                 removed=what, shift=cf.shift, units=ctx.units,
+                                 removed_history=None if cf.removed_history is None else cf.removed_history.numpy(),
+                                 force_per_step=None if cf.attribution_per_step is None
+                                 else cf.attribution_per_step.numpy(),
+                                 title=f"agent {ctx.label(i)} without {what}{oracle}{attr}")
+
+
 # ------------------------------------------------------------------------------------ ArviZ
 def _arviz():
     with warnings.catch_warnings():
@@ -446,7 +499,7 @@ def parse_args(argv=None):
     ap.add_argument("--agent", action="append", default=[], metavar="SCENE:FRAME:ID",
                     help="pedestrian to explain (repeatable; default: the largest collision forces)")
     ap.add_argument("--num-agents", type=int, default=DEFAULT_NUM_AGENTS, help="how many to pick by default")
-    ap.add_argument("--no-reforecast", action="store_true", help="skip the aleatoric vs epistemic re-forecast")
+    ap.add_argument("--no-reforecast", action="store_true", help="skip the re-forecasts (aleatoric vs epistemic, counterfactual)")
     ap.add_argument("--num-samples", type=int, help="K of the re-forecast (default: K of predictions.npz)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", help="output folder (default DIR/figures)")
@@ -485,6 +538,12 @@ def main(argv=None) -> dict:
             else:
                 save(aleatoric_vs_epistemic_figure_for(ctx, i, args.num_samples, args.seed),
                      f"aleatoric_vs_epistemic_{tag}.png", f"aleatoric vs epistemic, agent {ctx.label(i)}")
+                try:
+                    save(counterfactual_figure_for(ctx, i, None, args.num_samples, args.seed),
+                         f"counterfactual_{tag}.png",
+                         f"counterfactual: agent {ctx.label(i)} without her most-attributed neighbour")
+                except ValueError as err:  # no neighbour in her forecast
+                    notes.append(f"counterfactual skipped for {ctx.label(i)}: {err}")
     save(forest_figure(ctx, agents), "k_goal_forest.png", "k_goal per step (ArviZ plot_forest)")
     save(k_env_figure(ctx), "k_env_dist.png", "k_env (ArviZ plot_dist)")
     save(ppc_figure(ctx), "ppc_speed.png", "posterior predictive check of the per-step speed (ArviZ plot_ppc_dist)")

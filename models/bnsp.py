@@ -384,7 +384,9 @@ class BNSP(nn.Module):
                         d_col = dist.Normal(torch.tensor(pr.k_col_mean, device=dev),
                                             torch.tensor(pr.k_col_sd, device=dev)).expand(nmask.shape)
                     with neighbour_plate:
-                        k_col = pyro.sample(S.step_site(S.K_COL, t), d_col.mask(nmask & agent_mask))
+                        # the slots' agents ride along (inference.counterfactual keys its draws by pair)
+                        k_col = pyro.sample(S.step_site(S.K_COL, t), d_col.mask(nmask & agent_mask),
+                                            infer={"neighbour_idx": idx})
                     f_col = (k_col[..., None] * cdir * nmask[..., None]).sum(-2)
                 else:
                     idx = torch.zeros((*valid.shape, 0), dtype=torch.long, device=dev)

@@ -138,7 +138,12 @@ def test_figure_functions_return_figures(tmp_path):
             plots.aleatoric_vs_epistemic_figure(a["samples"] * 0.9, a["samples"], a["history"], a["truth"]),
             plots.coverage_figure(D.GRID, [np.asarray(D.GRID) ** 1.5, D.GRID], labels=["over", "ok"]),
             plots.force_comparison_figure({"a": a["forces"], "b": {"goal": a["forces"]["F_goal"]}}),
-            plots.final_position_figure(a["samples"][None].repeat(3, 0), a["samples"][:3])]
+            plots.final_position_figure(a["samples"][None].repeat(3, 0), a["samples"][:3]),
+            plots.counterfactual_figure(a["samples"], a["samples"] + 0.5, a["history"], a["truth"], removed="neighbour 3",
+                                        shift=0.5, removed_history=a["neighbours"][0],
+                                        force_per_step=rng.normal(5, 1, (6, 12))),
+            plots.counterfactual_figure(a["samples"], a["samples"], a["history"], a["truth"], removed="the environment",
+                                        shift=0.0)]
     for k, fig in enumerate(figs):
         assert isinstance(fig, Figure)
         fig.savefig(tmp_path / f"{k}.png")  # drawing (layout, aspect) raises no error
@@ -156,6 +161,8 @@ def test_cli_writes_figures_and_index(tiny_run, capsys):
     assert sum(p.startswith("explain_") for p in pngs) == 2
     assert sum(p.startswith("aleatoric_vs_epistemic_") for p in pngs) == 2
     index = (out / "index.md").read_text()
+    cf = sum(p.startswith("counterfactual_") for p in pngs)  # or a note says why not (no neighbour)
+    assert cf >= 1 and cf + index.count("counterfactual skipped") == 2
     assert "## Calibration" in index and "KDE NLL" in index and "k_goal" in index
     for p in pngs:
         assert f"({p})" in index and (out / p).stat().st_size > 5000
@@ -174,7 +181,7 @@ def test_cli_explains_a_named_agent(tiny_run, tmp_path):
     res = D.main(["--run", str(tiny_run), "--agent", label, "--no-reforecast", "--out", str(tmp_path)])
     assert res["agents"] == [label]
     assert (tmp_path / f"explain_{label.replace(':', '_')}.png").is_file()
-    assert not list(tmp_path.glob("aleatoric_vs_epistemic_*"))
+    assert not list(tmp_path.glob("aleatoric_vs_epistemic_*")) and not list(tmp_path.glob("counterfactual_*"))
 
 
 def test_unknown_agent_exits_2_with_one_line(tiny_run, capsys):
@@ -200,3 +207,21 @@ def test_bad_run_dir_subprocess_exits_2_with_one_line(tmp_path):
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and "nope" in lines[0], proc.stderr
+
+
+def test_counterfactual_for_a_named_neighbour_and_the_environment(tiny_run):
+    """The default removal is the most-attributed neighbour; naming her id gives the same counterfactual, the
+    environment removal keeps the same factual samples, and an id outside her window is one clear error."""
+    import torch
+
+    ctx = D.load_run_diagnostics(tiny_run)
+    i = D.pick_agents(ctx, 1)[0]
+    cf = D.counterfactual_for(ctx, i)
+    named = D.counterfactual_for(ctx, i, remove=cf.removed)
+    assert named.removed == cf.removed and torch.equal(named.counterfactual, cf.counterfactual)
+    env = D.counterfactual_for(ctx, i, remove="environment")
+    assert torch.equal(env.factual, cf.factual) and env.attribution is None
+    from bnsp_pyro.errors import DataError
+
+    with pytest.raises(DataError, match="is not in the window"):
+        D.counterfactual_for(ctx, i, remove=987654)
