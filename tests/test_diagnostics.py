@@ -225,3 +225,22 @@ def test_counterfactual_for_a_named_neighbour_and_the_environment(tiny_run):
 
     with pytest.raises(DataError, match="is not in the window"):
         D.counterfactual_for(ctx, i, remove=987654)
+
+
+def test_faithfulness_benchmark_writes_json_and_markdown(tiny_run, tmp_path, capsys):
+    """``python -m benchmarks.counterfactual`` on the tiny run: every scored agent is either scored or counted as
+    having fewer than two neighbours; a folder that is no run is one clear error."""
+    import json
+
+    from benchmarks.counterfactual import main as cf_main
+
+    res = cf_main(["--run", str(tiny_run), "--out", str(tmp_path)])
+    row = res["rows"][0]
+    pred = D.load_run_diagnostics(tiny_run, load_data=False).pred
+    assert row["agents"] + row["agents_without_two_neighbours"] == len(pred)
+    assert json.loads((tmp_path / "counterfactual.json").read_text())["rows"][0]["agents"] == row["agents"]
+    assert "top moves her more" in (tmp_path / "counterfactual.md").read_text()
+    assert f"wrote {tmp_path / 'counterfactual.json'}" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as err:
+        cf_main(["--run", str(tmp_path), "--out", str(tmp_path / "x")])
+    assert err.value.code != 0 and "not a run directory" in capsys.readouterr().err
