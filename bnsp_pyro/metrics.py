@@ -220,7 +220,8 @@ def gaussian_threshold(level, K: int | None) -> np.ndarray:
     return (K + 1) / K * (K - 1) * ((1 - q) ** (-2.0 / (K - 2)) - 1)
 
 
-def central_region_coverage(samples, truth, levels=GRID, method: str = "gaussian", per_step: bool = False):
+def central_region_coverage(samples, truth, levels=GRID, method: str = "gaussian", per_step: bool = False,
+                            per_agent: bool = False):
     """Empirical coverage of central predictive regions of the positions.
 
     Args:
@@ -229,9 +230,10 @@ def central_region_coverage(samples, truth, levels=GRID, method: str = "gaussian
         method: ``"gaussian"`` (Hotelling region of a Gaussian fit, K >= 3) or ``"rank"`` (distribution-free
             rank of the truth among the pooled K + 1 points); see the module docstring.
         per_step: return [L, F] (per future step) instead of [L] (pooled over agents and steps).
+        per_agent: return [L, N] (per agent, pooled over her steps; for paired comparisons).
 
     Returns:
-        float array [L] or [L, F]: the fraction of (agent, step) truths inside the region of each mass.
+        float array [L], [L, F] or [L, N]: the fraction of (agent, step) truths inside the region of each mass.
     """
     s = np.asarray(samples, float).transpose(0, 2, 1, 3)  # [N, F, K, 2]
     y = np.asarray(truth, float)  # [N, F, 2]
@@ -249,6 +251,8 @@ def central_region_coverage(samples, truth, levels=GRID, method: str = "gaussian
         inside = np.clip(lv[:, None, None] * (K + 1) - below[None], 0, 1)  # [L, N, F]
     else:
         raise ValueError(f"unknown coverage method {method!r} (gaussian or rank)")
+    if per_agent:
+        return inside.mean(2)
     return inside.mean(1) if per_step else inside.mean((1, 2))
 
 
@@ -259,7 +263,7 @@ def kde_nll(samples, truth, log_pdf_floor: float = LOG_PDF_FLOOR) -> dict:
         samples: [N, K, F, 2]; truth: [N, F, 2], one unit (densities are per unit^2).
 
     Returns:
-        ``{"nll": float (mean over agents and steps), "per_step": [F]}``, nats.
+        ``{"nll": float (mean over agents and steps), "per_step": [F], "per_agent": [N]}``, nats.
     """
     s = np.asarray(samples, float).transpose(0, 2, 1, 3)  # [N, F, K, 2]
     y = np.asarray(truth, float)
@@ -274,7 +278,7 @@ def kde_nll(samples, truth, log_pdf_floor: float = LOG_PDF_FLOOR) -> dict:
     m = logk.max(-1, keepdims=True)
     logpdf = (m[..., 0] + np.log(np.exp(logk - m).sum(-1))) - np.log(K)  # [N, F]
     nll = -np.maximum(logpdf, log_pdf_floor)
-    return {"nll": float(nll.mean()), "per_step": nll.mean(0)}
+    return {"nll": float(nll.mean()), "per_step": nll.mean(0), "per_agent": nll.mean(1)}
 
 
 def calibration(samples, truth, levels=GRID) -> dict:
@@ -285,7 +289,7 @@ def calibration(samples, truth, levels=GRID) -> dict:
         out["rank"] = central_region_coverage(samples, truth, levels, "rank").tolist()
         out["gaussian"] = central_region_coverage(samples, truth, levels, "gaussian").tolist()
         out["gaussian_per_step"] = central_region_coverage(samples, truth, levels, "gaussian", per_step=True)
-        out.update({f"kde_{k}": v for k, v in kde_nll(samples, truth).items()})
+        out.update({f"kde_{k}": v for k, v in kde_nll(samples, truth).items() if k != "per_agent"})
     return out
 
 

@@ -290,3 +290,29 @@ def test_simulation_command_end_to_end_on_a_tiny_run(real_data, tmp_path):
     md = (out / "simulation.md").read_text()
     assert "| 8 |" in md and "budget `smoke`" in md and "## Against the paper" in md
     assert math.isnan(res["table"][0]["bnsp"]["rate_per_interval"][2])  # 8-16 s lies beyond a 4-second run
+
+
+def test_part_metrics_have_known_answers(small_forecast):
+    """Each ablation's own metric on forecasts with known answers: the truth itself K times (tiny spread) covers
+    it, and its collision rate is the ground truth's; every sample on an obstacle pixel is off the map."""
+    from benchmarks.experiments.ablations import PART_METRIC, part_changes, part_metrics
+    from bnsp_pyro.metrics import collision_rate
+    from bnsp_pyro.predictions import model_to_world
+
+    win, _, _ = small_forecast
+    K = 6
+    gt = win.world[:, :, 8:]  # [W, A, F, 2]
+    noise = torch.randn(K, *gt.shape, generator=torch.Generator().manual_seed(0)) * 1e-3
+    pred = gt.expand(K, *gt.shape) + noise
+    own, units = part_metrics(win, pred)
+    assert own["cov95"] > 0.8 and units["cov95"].shape == (int(win.scored.sum()),)
+    ref = collision_rate(gt[:, :win.scored.shape[1]], win.scored, float(win.scenes[0].collision_radius))["rate"]
+    assert own["collision"] == pytest.approx(float(ref), abs=1e-9)
+    walk = np.asarray(win.scenes[0].walkable) != 0
+    r, c = np.argwhere(~walk)[0]  # an obstacle pixel of the map
+    blocked = torch.tensor([c + 0.5, r + 0.5], dtype=torch.float32).expand(K, *gt.shape[:3], 2)
+    own_b, units_b = part_metrics(win, model_to_world(win, blocked, window_dim=1))
+    assert own_b["off_map"] == pytest.approx(1.0) and own["off_map"] < 0.5
+    assert own_b["cov95"] < own["cov95"] and own_b["nll"] > own["nll"]
+    ch = part_changes({"full (all forces + aleatoric + epistemic)": units, **{n: units_b for n in PART_METRIC}})
+    assert ch["no environment term"]["off_map"]["diff"] > 0 and set(ch["no aleatoric part (coefficients at their means)"]) == {"cov95", "nll"}

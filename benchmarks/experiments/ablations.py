@@ -14,6 +14,10 @@ forecast (``models/bnsp.py`` is untouched):
   the goal;
 * no epistemic part: no residual (``residual=False``, phase-1 physics only).
 
+Each single switch is also scored on the metric its part exists for (:func:`part_metrics`, paired against the
+full model): the collision term on the joint-sample collision rate, the environment term on the fraction of
+predicted positions off the walkable map, the aleatoric and epistemic parts on cov95 and the KDE NLL.
+
 Every variant uses the identical K = 20 goals per agent (drawn once from the model's goal sampler, from the
 history alone), predicted neighbours and the same seed, so differences are the switch's alone. Metrics:
 best-of-20 ADE/FDE (our protocol), and ultra-sampling (per step, the sample nearest the truth: an ORACLE)
@@ -25,6 +29,7 @@ import argparse
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 from pyro.poutine.messenger import Messenger
 
@@ -87,22 +92,102 @@ class CoefficientSwitch(Messenger):
         self.hits[c] += 1
 
 
+# Each single switch is also scored on the metric its part exists for (issue 37), beside best-of-20 ADE.
+PART_METRIC = {"no collision term": "collision", "no environment term": "off_map",
+               "no aleatoric part (coefficients at their means)": "calibration",
+               "no epistemic part (no residual)": "calibration"}
+
+
+def _off_map(windows, pred_world: np.ndarray, rows: np.ndarray) -> np.ndarray | None:
+    """Per scored agent: the fraction of her K x F predicted positions on a non-walkable pixel of her scene's map
+    (or outside its image); None when a scene has no map."""
+    out = np.zeros(len(rows))
+    for si, info in enumerate(windows.scenes):
+        here = windows.scene_idx.numpy()[rows[:, 0]] == si
+        if not here.any():
+            continue
+        if info.walkable is None:
+            return None
+        walk = np.asarray(info.walkable) != 0
+        px = np.asarray(info.transform.to_model(pred_world[here]))  # [n, K, F, 2] model frame (x, y)
+        c, r = np.floor(px[..., 0]).astype(np.int64), np.floor(px[..., 1]).astype(np.int64)
+        inside = (r >= 0) & (r < walk.shape[0]) & (c >= 0) & (c < walk.shape[1])
+        on = np.zeros(c.shape, bool)
+        on[inside] = walk[r[inside], c[inside]]
+        out[here] = (~on).mean((1, 2))
+    return out
+
+
+def part_metrics(windows, pred: torch.Tensor) -> tuple[dict, dict]:
+    """Each part's own metric of one forecast of ``windows`` (its scored agents), and the per-unit values that pair
+    two forecasts of the same agents.
+
+    * ``collision``: the joint-sample collision rate (sample k of every scored agent of a window together; discs
+      of the scene's collision radius), per window averaged over the K samples;
+    * ``off_map``: the fraction of predicted positions on non-walkable pixels of the scene's map, per agent (None
+      without maps);
+    * ``cov95``: the fraction of true positions inside the 95% Gaussian central predictive region, per agent;
+    * ``nll``: the KDE negative log-likelihood of the truth (nats), per agent.
+
+    Args:
+        pred: float [K, W, A, F, 2] world units (:func:`inference.forecast.forecast`).
+
+    Returns:
+        (scalars, per-unit arrays: ``collision`` [W] (NaN below two agents), the others [N]).
+    """
+    from bnsp_pyro.metrics import central_region_coverage, collision_rate, kde_nll
+
+    sc = windows.scored
+    radius = float(windows.scenes[0].collision_radius)
+    per_window = collision_rate(pred[:, :, :sc.shape[1]], sc, radius)["per_window"].mean(0).numpy()  # [W]
+    arr = from_windows(windows, pred, layout="KWA")
+    samples, gt = arr["pred"].numpy(), arr["gt"].numpy()  # [N, K, F, 2], [N, F, 2]
+    rows = sc.nonzero().numpy()  # [N, 2] (window, slot), the order of from_windows
+    cov = central_region_coverage(samples, gt, (0.95,), "gaussian", per_agent=True)[0]  # [N]
+    nll = kde_nll(samples, gt)["per_agent"]
+    off = _off_map(windows, samples, rows)
+    units = {"collision": per_window, "cov95": cov, "nll": nll}
+    scal = {"collision": float(np.nanmean(per_window)) if np.isfinite(per_window).any() else float("nan"),
+            "cov95": float(cov.mean()), "nll": float(nll.mean()), "off_map": None}
+    if off is not None:
+        units["off_map"], scal["off_map"] = off, float(off.mean())
+    return scal, units
+
+
+def paired_units(a: np.ndarray, b: np.ndarray) -> dict:
+    """:func:`common.paired` of per-unit values, over the units where both are finite (windows with two agents)."""
+    keep = np.isfinite(a) & np.isfinite(b)
+    return {**common.paired(a[keep], b[keep]), "units": int(keep.sum())}
+
+
+def part_changes(parts: dict) -> dict:
+    """``switch`` -> the change of its part's own metric(s) when switched off (paired, from the full model)."""
+    out = {}
+    for name, metric in PART_METRIC.items():
+        if name not in parts or FULL not in parts:
+            continue
+        keys = ("cov95", "nll") if metric == "calibration" else (metric,)
+        out[name] = {k: paired_units(parts[FULL][k], parts[name][k]) for k in keys if k in parts[name]}
+    return out
+
+
 def parse_args(argv=None):
     ap = argparse.ArgumentParser(prog="python -m benchmarks.experiments.ablations", description=__doc__.split("\n")[0])
     common.parse_common(ap)
     return ap.parse_args(argv)
 
 
-def run_variants(model, cfg, windows, goal_fn, seed: int, progress: bool, variants=VARIANTS) -> tuple[dict, dict]:
+def run_variants(model, cfg, windows, goal_fn, seed: int, progress: bool, variants=VARIANTS) -> tuple[dict, dict, dict]:
     """Forecast every variant with the identical goals and seed.
 
     Returns:
-        (name -> scores, name -> per-agent ADE arrays ``{"best", "ultra"}`` for paired comparisons).
+        (name -> scores, name -> per-agent ADE arrays ``{"best", "ultra"}`` for paired comparisons,
+        name -> the per-unit values of :func:`part_metrics`).
     """
     grid = grid_for_scenes(windows.scenes, cfg.model.physics)
     torch.manual_seed(seed)
     goals = draw_goals(windows, goal_fn, cfg.test_samples, chunk=cfg.eval_chunk)
-    out, per_agent = {}, {}
+    out, per_agent, parts = {}, {}, {}
     for i, (name, (zero, mean, residual)) in enumerate(variants.items()):
         t0 = time.time()
         torch.manual_seed(seed)
@@ -112,12 +197,13 @@ def run_variants(model, cfg, windows, goal_fn, seed: int, progress: bool, varian
                             chunk=cfg.eval_chunk, progress=progress, desc=name[:24])
         arr = from_windows(windows, pred, layout="KWA")
         per_agent[name] = common.per_agent_ade(arr["pred"].numpy(), arr["gt"].numpy())
-        out[name] = {**common.score_arrays(arr["pred"].numpy(), arr["gt"].numpy()),
+        own, parts[name] = part_metrics(windows, pred)
+        out[name] = {**common.score_arrays(arr["pred"].numpy(), arr["gt"].numpy()), **own,
                      "switch": {"zero": sorted(zero), "mean": sorted(mean), "residual": residual},
                      "sites_switched": switch.hits, "seconds": time.time() - t0}
         print(f"[{i + 1}/{len(variants)}] {name}: {common.pair(out[name])} (ultra-sampling ORACLE "
               f"{common.pair(out[name]['ultra_oracle'])}), {out[name]['seconds']:.0f} s", flush=True)
-    return out, per_agent
+    return out, per_agent, parts
 
 
 FULL = "full (all forces + aleatoric + epistemic)"
@@ -169,6 +255,37 @@ def claims(rows: dict, changes: dict) -> list[str]:
     return out
 
 
+PART_TEXT = {"collision": ("joint-sample collision rate", "lower", True), "off_map": ("off-map fraction", "lower", True),
+             "cov95": ("cov95", "closer to 0.95", None), "nll": ("KDE NLL", "lower", True)}
+
+
+def part_claims(rows: dict, changes: dict) -> list[str]:
+    """One line per single switch on its part's own metric: does switching the part off make it worse?"""
+    out = []
+    for name, per in changes.items():
+        for key, c in per.items():
+            label, better, _ = PART_TEXT[key]
+            a, b = rows[FULL][key], rows[name][key]
+            if key == "cov95":  # the part earns its place if it brings cov95 closer to 0.95
+                gap_on, gap_off = abs(a - 0.95), abs(b - 0.95)
+                beyond = abs(c["diff"]) > common.NOISE_SE * c["se"]
+                verdict = ("the part helps" if gap_off > gap_on else "the part hurts") if beyond else "no measurable change"
+            else:
+                verdict = {"better": "the part hurts", "worse": "the part helps",
+                           "no measurable change": "no measurable change"}[common.verdict(c)]
+            out.append(f"Own metric, {name}: {label} {a:.4g} -> {b:.4g} ({c['diff']:+.4g} +- {c['se']:.2g} paired SE over "
+                       f"{c['units']} {'windows' if key == 'collision' else 'agents'}; {better} is better): {verdict}.")
+    return out
+
+
+def _pct(x) -> str:
+    return "n/a" if x is None or not np.isfinite(x) else f"{100 * x:.2f}%"
+
+
+def _num(x, digits: int) -> str:
+    return "n/a" if x is None or not np.isfinite(x) else f"{x:.{digits}f}"
+
+
 def markdown(res: dict) -> str:
     rows = res["rows"]
     lines = ["# Ablations (paper Table 9, SDD)", "", *common.provenance_lines(res),
@@ -177,17 +294,19 @@ def markdown(res: dict) -> str:
              "- identical K = 20 goals per agent for every row (the model's goal sampler, history only), predicted "
              "neighbours; ultra-sampling = per-step nearest sample, an ORACLE (the paper's Table 9 uses it for its "
              "uncertainty columns)", "",
-             "| variant | F_col | F_env | aleatoric | epistemic | best-of-20 ADE/FDE | ultra-sampling ORACLE | paper BNSP-SFM |",
-             "|---|---|---|---|---|---|---|---|"]
+             "| variant | F_col | F_env | aleatoric | epistemic | best-of-20 ADE/FDE | ultra-sampling ORACLE | collision | off-map | cov95 | KDE NLL | paper BNSP-SFM |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, r in rows.items():
         sw = r["switch"]
         mark = lambda on: "yes" if on else "no"  # noqa: E731
         paper = PAPER.get(name)
         lines.append(f"| {name} | {mark(S.K_COL not in sw['zero'])} | {mark(S.K_ENV not in sw['zero'])} | "
                      f"{mark(not sw['mean'])} | {mark(sw['residual'])} | **{common.pair(r)}** | "
-                     f"{common.pair(r['ultra_oracle'])} | {'n/a' if paper is None else f'{paper[0]}/{paper[1]}'} |")
+                     f"{common.pair(r['ultra_oracle'])} | {_pct(r.get('collision'))} | {_pct(r.get('off_map'))} | "
+                     f"{_num(r.get('cov95'), 3)} | {_num(r.get('nll'), 3)} | "
+                     f"{'n/a' if paper is None else f'{paper[0]}/{paper[1]}'} |")
     lines += ["", f"A change counts (better/worse) only beyond {common.NOISE_SE:g} standard errors of the paired per-agent "
-              "difference (same agents, same goals).", "", "## Against the paper", ""] + [f"- {c}" for c in res["claims"]]
+              "difference (same agents, same goals).", "", "## Against the paper, and each part on its own metric", ""] + [f"- {c}" for c in res["claims"]]
     return "\n".join(lines) + "\n"
 
 
@@ -202,12 +321,12 @@ def main(argv=None) -> dict:
     cfg, model, goal_fn = common.load_trained(run)
     windows = common.load_experiment_split(spec, "test")
     print(f"ablations on {windows.summary()}", flush=True)
-    rows, per_agent = run_variants(model, cfg, windows, goal_fn, args.seed, not args.no_progress)
+    rows, per_agent, parts = run_variants(model, cfg, windows, goal_fn, args.seed, not args.no_progress)
     changes = paired_changes(per_agent)
     res = {**common.provenance("ablations", args.budget, argv, t0), "model_run": common.repo_relative(run), "runs_wall_s": wall,
            "test_windows": len(windows), "agents": windows.num_scored, "rows": rows, "paired_changes": changes,
-           "paper": PAPER}
-    res["claims"] = claims(rows, changes)
+           "paper": PAPER, "part_metrics": part_changes(parts)}
+    res["claims"] = claims(rows, changes) + part_claims(rows, res["part_metrics"])
     fig, (ax1, ax2) = common.figure(2, width=6.0)
     names = list(rows)
     common.grouped_bars(ax1, [n.split(" (")[0] for n in names], {"best-of-20 ADE": [rows[n]["ade"] for n in names],
