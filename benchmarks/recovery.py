@@ -1,19 +1,22 @@
 """Parameter recovery: fit phase 1 on a crowd simulated with known coefficient distributions.
 
 ``python -m benchmarks.recovery [--steps N] [--out DIR]`` (``make bench-recovery``) simulates
-:data:`bnsp_pyro.data.synthetic.RECOVERY` (the model's own goal form, truths away from the priors:
-``k_goal ~ N(0.85, 0.15)`` against the prior ``N(1.12, 0.13)``, ``k_env = 110`` against ``N(65, 10)``),
-trains phase 1 (Algorithm 1's alternation, :func:`inference.fit.fit`; the last parameters are kept, no
+:data:`bnsp_pyro.data.synthetic.RECOVERY` (the model's own goal form; ``k_goal ~ N(0.85, 0.15)`` against the
+prior ``N(1.12, 0.13)`` and ``k_env = 110`` against ``N(65, 10)``, while ``k_col ~ N(50, 10)`` sits at its prior:
+with ``k_col ~ N(25, 5)`` the fit recovers ``k_col`` but neither ``k_goal`` nor ``k_env``, ``docs/history.md``,
+2026-12-22, third session), trains phase 1 (Algorithm 1's alternation, :func:`inference.fit.fit`; the last parameters are kept, no
 model selection: recovery asks where training converges) with the simulator's destinations and arrival
 steps as goals, and checks the issue's criteria:
 
 * the central 90% interval of the learned ``q(k_env)`` holds the true ``k_env``;
+* the central 90% of the guide's ``k_goal`` and ``k_col`` draws (one per agent-step / neighbour pair-step) hold
+  the simulated means;
 * the mean of the guide's ``k_goal`` means, over scored agents and all 12 future steps, is within 15% of
   the simulated mean (the mean over steps 1-9, each followed by at least 4 observed positions, is
   reported beside it: the last steps' coefficients are seen by few positions, where the prior weighs most).
 
 Writes ``recovery.json`` and ``recovery.png`` (``q(k_env)`` against prior and truth; learned ``k_goal``
-against the truth, per step) to ``--out`` (default ``benchmarks/results/recovery``).
+against the truth, per step; learned ``k_col`` against the truth) to ``--out`` (default ``benchmarks/results/recovery``).
 """
 from __future__ import annotations
 
@@ -129,15 +132,28 @@ def summarise(model: BNSP, win, rec, grid, k_env_true: float, num_windows: int =
     scored = k_goal_means(tr, F)[sub.scored]  # [n, F]
     col = [tr.nodes[S.step_site(S.K_COL, t)] for t in range(1, F + 1)]
     col_means = torch.cat([n["fn"].base_dist.loc[n["fn"]._mask] for n in col]) if col else torch.zeros(0)
+    col_sds = torch.cat([n["fn"].base_dist.scale[n["fn"]._mask] for n in col]) if col else torch.zeros(0)
+    goal_nodes = [tr.nodes[S.step_site(S.K_GOAL, t)]["fn"].base_dist for t in range(1, F + 1)]
+    goal_sds = torch.stack([d.scale[..., 0] for d in goal_nodes], -1)[sub.scored]  # [n, F]
+    g = torch.Generator().manual_seed(seed)
+
+    def interval90(loc, scale):  # central 90% of the guide's draws pooled over agent-steps (one draw each)
+        draws = loc + scale * torch.randn(loc.shape, generator=g)
+        return [float(x) for x in torch.quantile(draws.flatten(), torch.tensor([0.05, 0.95]))]
     true_kg = float(rec.k_goal.mean())
     learned_informed = float(scored[:, :INFORMED_STEPS].mean())
     learned_all = float(scored.mean())
     k_env = float(k_env_true)
     lo, hi = mu - Z90 * sd, mu + Z90 * sd
+    true_kc = float(rec.k_col.mean()) if rec.k_col.size else math.nan
+    kg90 = interval90(scored, goal_sds)
+    kc90 = interval90(col_means, col_sds) if col_means.numel() else [math.nan, math.nan]
+    kc = float(col_means.mean()) if col_means.numel() else math.nan
     return {
         "truth": {"k_goal_mean": true_kg, "k_goal_sd": float(rec.k_goal.std()), "k_env": k_env,
-                  "k_col_mean": float(rec.k_col.mean()) if rec.k_col.size else math.nan},
+                  "k_col_mean": true_kc, "k_col_sd": float(rec.k_col.std()) if rec.k_col.size else math.nan},
         "prior": {"k_goal": [model.cfg.priors.k_goal_mean, model.cfg.priors.k_goal_sd],
+                  "k_col": [model.cfg.priors.k_col_mean, model.cfg.priors.k_col_sd],
                   "k_env": [model.cfg.priors.k_env_mean, model.cfg.priors.k_env_sd]},
         "q_k_env": {"mean": mu, "sd": sd, "interval90": [lo, hi]},
         "k_env_in_interval90": bool(lo <= k_env <= hi),
@@ -146,8 +162,14 @@ def summarise(model: BNSP, win, rec, grid, k_env_true: float, num_windows: int =
         "k_goal_learned_mean_per_step": scored.mean(0).tolist(),
         "k_goal_relative_error": abs(learned_all - true_kg) / true_kg,
         "k_goal_within_15pct": bool(abs(learned_all - true_kg) <= 0.15 * true_kg),
-        "k_col_learned_mean": float(col_means.mean()) if col_means.numel() else math.nan,
+        "k_goal_interval90": kg90,
+        "k_goal_in_interval90": bool(kg90[0] <= true_kg <= kg90[1]),
+        "k_col_learned_mean": kc,
+        "k_col_interval90": kc90,
+        "k_col_in_interval90": bool(kc90[0] <= true_kc <= kc90[1]),
+        "k_col_relative_error": abs(kc - true_kc) / true_kc if true_kc else math.nan,
         "_k_goal_locs": scored.flatten().numpy(),
+        "_k_col_locs": col_means.numpy(),
     }
 
 
@@ -157,7 +179,7 @@ def figure(res: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(1, 4, figsize=(20, 4.2), constrained_layout=True)
+    fig, ax = plt.subplots(1, 5, figsize=(25, 4.2), constrained_layout=True)
     q, pr, tru = res["q_k_env"], res["prior"], res["truth"]
     lo_x = min(pr["k_env"][0] - 4 * pr["k_env"][1], q["mean"] - 5 * q["sd"], tru["k_env"] - 10)
     hi_x = max(pr["k_env"][0] + 4 * pr["k_env"][1], q["mean"] + 5 * q["sd"], tru["k_env"] + 10)
@@ -205,6 +227,22 @@ def figure(res: dict, path: Path) -> None:
         h1, l1 = ax[3].get_legend_handles_labels()
         h2, l2 = tw.get_legend_handles_labels()
         ax[3].legend(h1 + h2, l1 + l2, fontsize=7, loc="upper left", ncol=2)
+    kc = res.get("_k_col_locs")
+    if kc is not None and len(kc):
+        pk = res["prior"]["k_col"]
+        lo_c = min(pk[0] - 4 * pk[1], tru["k_col_mean"] - 4 * tru["k_col_sd"], float(np.quantile(kc, 0.005)))
+        hi_c = max(pk[0] + 4 * pk[1], tru["k_col_mean"] + 4 * tru["k_col_sd"], float(np.quantile(kc, 0.995)))
+        xc = np.linspace(lo_c, hi_c, 400)
+        ax[4].hist(kc, bins=60, range=(lo_c, hi_c), density=True, color="C1", alpha=0.5,
+                   label="guide means (pair-steps)")
+        ax[4].plot(xc, gauss(xc, tru["k_col_mean"], tru["k_col_sd"]), color="k",
+                   label=f"simulated N({tru['k_col_mean']:.0f}, {tru['k_col_sd']:.0f})")
+        ax[4].plot(xc, gauss(xc, *pk), color="grey", ls="--", label=f"prior N({pk[0]:.0f}, {pk[1]:.0f})")
+        ax[4].axvspan(*res["k_col_interval90"], color="C1", alpha=0.12, label="guide draws, central 90%")
+        ax[4].set(xlabel="k_col (px/s$^2$)", ylabel="density", title="Collision coefficient: learned vs simulated")
+        ax[4].legend(fontsize=8)
+    else:
+        ax[4].set_axis_off()
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -242,6 +280,9 @@ def main(argv=None) -> dict:
     print(f"k_goal: learned mean (all steps) {res['k_goal_learned_mean_all_steps']:.3f}, steps 1-{INFORMED_STEPS} "
           f"{res['k_goal_learned_mean_steps_1_to_9']:.3f}, simulated {res['truth']['k_goal_mean']:.3f} "
           f"({100 * res['k_goal_relative_error']:.1f}% off)")
+    print(f"k_col: learned mean {res['k_col_learned_mean']:.2f}, 90% of the guide's draws "
+          f"[{res['k_col_interval90'][0]:.2f}, {res['k_col_interval90'][1]:.2f}], simulated mean "
+          f"{res['truth']['k_col_mean']:.2f}: {'inside' if res['k_col_in_interval90'] else 'OUTSIDE'}")
     print(f"wrote {out / 'recovery.json'}, {out / 'recovery.png'}")
     return public
 

@@ -33,3 +33,6 @@ def test_recovery_criteria_of_the_issue(recovery):
     """The issue's criteria: 90% interval of q(k_env) holds the truth; mean learned k_goal within 15%."""
     assert recovery["k_env_in_interval90"], recovery["q_k_env"]
     assert recovery["k_goal_within_15pct"], (recovery["k_goal_learned_mean_all_steps"], recovery["truth"])
+    # the central 90% of the guide's draws hold the simulated means of k_goal and k_col
+    assert recovery["k_goal_in_interval90"], (recovery["k_goal_interval90"], recovery["truth"])
+    assert recovery["k_col_in_interval90"], (recovery["k_col_interval90"], recovery["truth"])
