@@ -264,7 +264,14 @@ def faithfulness(model: BNSP, windows: SceneWindows, grid, goals: Tensor, chosen
     g = torch.Generator().manual_seed(int(seed) + 1)
     tops, rands, skipped = [], [], 0
     r_col = model.cfg.physics.r_col
-    for w in progress_bar(range(len(windows)), progress, desc="faithfulness", leave=False):
+    import time
+
+    t0, W = time.time(), len(windows)
+    bar = progress_bar(range(W), progress, desc="faithfulness", leave=False)
+    every = max(1, W // 10)  # a line per tenth of the split where no bar is drawn (logs)
+    for w in bar:
+        if progress and bar.disable and w and w % every == 0:
+            log(f"faithfulness: {w}/{W} windows, {len(tops)} agents scored ({time.time() - t0:.0f} s)")
         win = _window(windows, w)
         A = win.num_agents
         noise = draw_noise(K, A, model.cfg.cvae.z_dim, seed + w)
