@@ -398,9 +398,9 @@ def _gain_line(rows: dict) -> list[str]:
               if r.get("goal_gain") is not None]
     if not chosen:
         return []
-    return ["- forecast policy (`policy.json`, chosen on validation): initial velocity n from the test split's own "
-            "observed histories (the history rule; no future read) and the goal gain c chosen on validation at that "
-            "n (c = 1, n = 1 = the model as trained): " + ", ".join(f"{s} c = {c:g}, n = {n}" for s, c, n in chosen)]
+    return ["- forecast policy (`policy.json`): initial velocity n from the test split's own observed histories (the "
+            "history rule; no future read) and the goal gain c (1 unless the run's config searched it on validation; "
+            "c = 1, n = 1 = the model as trained): " + ", ".join(f"{s} c = {c:g}, n = {n}" for s, c, n in chosen)]
 
 
 def markdown(res: dict) -> str:
@@ -468,7 +468,7 @@ def markdown(res: dict) -> str:
         gain, vn = src.get("goal_gain"), src.get("velocity_steps") or 1
         chosen = "" if gain is None else f" (goal gain c = {gain:g}" + (f", initial velocity n = {vn}" if vn != 1 else "")
         if r.get("history_backtest"):
-            chosen += ", n from the NSP test histories' backtest, c from validation at that n"
+            chosen += ", n from the NSP test histories' backtest, c the run's"
         lines += ["", "SDD (b): the same SDD model" + (chosen + " included)" if chosen else "")
                   + " on the NSP test set (2123 samples) with the **precomputed Y-net goals** "
                   "and **no neighbour data** (the NSP files carry no frame or track ids):", "",
