@@ -422,7 +422,7 @@ def counterfactual_figure(factual, counterfactual, obs, gt, *, removed: str, shi
     plot_trajectories(ax, obs, factual, gt, neighbours, sample_label="forecast (factual)")
     cf = np.asarray(counterfactual, float)
     for k, path in enumerate(cf):
-        ax.plot(path[:, 0], path[:, 1], "-", color="tab:gray", alpha=0.45, lw=1,
+        ax.plot(path[:, 0], path[:, 1], "--", color="tab:purple", alpha=0.6, lw=1,
                 label=f"forecast without {removed}" if k == 0 else None)
     pts = [np.asarray(obs, float), np.asarray(gt, float), np.asarray(factual, float).reshape(-1, 2), cf.reshape(-1, 2)]
     if removed_history is not None:
