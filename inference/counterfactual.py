@@ -271,7 +271,7 @@ def faithfulness(model: BNSP, windows: SceneWindows, grid, goals: Tensor, chosen
     every = max(1, W // 10)  # a line per tenth of the split where no bar is drawn (logs)
     for w in bar:
         if progress and bar.disable and w and w % every == 0:
-            log(f"faithfulness: {w}/{W} windows, {len(tops)} agents scored ({time.time() - t0:.0f} s)")
+            log(f"faithfulness: {w}/{W} windows, {sum(len(x) for x in tops)} agents scored ({time.time() - t0:.0f} s)")
         win = _window(windows, w)
         A = win.num_agents
         noise = draw_noise(K, A, model.cfg.cvae.z_dim, seed + w)
@@ -279,25 +279,29 @@ def faithfulness(model: BNSP, windows: SceneWindows, grid, goals: Tensor, chosen
         px, rec = rollout_copies(model, win, grid, gw, [None], noise, chosen)
         strength = neighbour_forces(rec, win.pos[0, :, H_OBS - 1], px, r_col).abs().mean((0, 1))  # [A (i), A (j)]
         strength.fill_diagonal_(0.0)
-        agents, removed = [], []
-        for i in win.scored[0].nonzero().flatten().tolist():
-            nbrs = (strength[i] > 0).nonzero().flatten()
-            if nbrs.numel() < 2:
-                skipped += 1
-                continue
-            top = int(nbrs[strength[i, nbrs].argmax()])
-            others = nbrs[nbrs != top]
-            rand = int(others[torch.randint(others.numel(), (1,), generator=g)])
-            agents.append(i)
-            removed += [top, rand]
-        if not agents:
+        near = strength > 0  # [A (i), A (j)]: j exerted a collision force on i in the forecast
+        able = win.scored[0] & (near.sum(1) >= 2)
+        skipped += int((win.scored[0] & ~able).sum())
+        agents = able.nonzero().flatten()  # [n]
+        if not agents.numel():
             continue
-        pc, _ = rollout_copies(model, win, grid, gw, removed, noise, chosen)  # [K, 2n, A, F, 2]
-        world = model_to_world(_copies(win, [None] * (len(removed) + 1)), torch.cat([px, pc], 1), window_dim=1)
-        for n, i in enumerate(agents):
-            tops.append(float(path_shift(world[:, 0, i], world[:, 1 + 2 * n, i])))
-            rands.append(float(path_shift(world[:, 0, i], world[:, 2 + 2 * n, i])))
-    top, rand = torch.tensor(tops), torch.tensor(rands)
+        top = strength[agents].argmax(1)  # [n] the most-blamed neighbour
+        others = near[agents].clone()
+        others[torch.arange(agents.numel()), top] = False
+        # a uniform random other neighbour: the largest of seeded uniform scores over the allowed ones
+        score = torch.rand(others.shape, generator=g).masked_fill(~others, -1.0)
+        rand = score.argmax(1)  # [n]
+        removed = torch.stack([top, rand], 1).flatten().tolist()  # copies 2m and 2m + 1 of pc: agent m without top, without rand
+        pc, _ = rollout_copies(model, win, grid, gw, removed, noise, chosen)  # [K, 2n, A, F, 2] px
+        both = torch.cat([px, pc], 1)[:, :, agents]  # [K, 1 + 2n, n, F, 2]: each copy, every scored agent
+        n_ix = torch.arange(agents.numel())
+        fact, cf_top, cf_rand = both[:, 0], both[:, 1 + 2 * n_ix, n_ix], both[:, 2 + 2 * n_ix, n_ix]  # [K, n, F, 2]
+        to_world = win.scenes[int(win.scene_idx[0])].transform.to_world
+        fact, cf_top, cf_rand = (torch.as_tensor(to_world(x.double().numpy())) for x in (fact, cf_top, cf_rand))
+        tops.append(path_shift(fact, cf_top))  # [n]
+        rands.append(path_shift(fact, cf_rand))
+    top = torch.cat(tops).float() if tops else torch.zeros(0)
+    rand = torch.cat(rands).float() if rands else torch.zeros(0)
     n = int(top.numel())
     out = {"agents": n, "agents_without_two_neighbours": skipped, "K": int(K), "seed": int(seed)}
     if n == 0:
