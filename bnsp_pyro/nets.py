@@ -33,11 +33,13 @@ from torch import Tensor, nn
 
 from bnsp_pyro.physics import gather_neighbours
 
-# Reference-code priors (DESIGN section 4): k_goal = 1/tau in 1/s, k_col in px/s^2.
+# Priors (DESIGN section 4): k_goal = 1/tau in 1/s (reference code); k_col in m/s^2 at contact, derived for the
+# metre physics (r_col 0.5 m, approaching pairs) from validation rollouts, docs/departures.md (the reference
+# code's N(50, 10) px/s^2 belonged to its 100 px potential).
 K_GOAL_PRIOR_MEAN = 1.1216
 K_GOAL_PRIOR_SD = 0.1255
-K_COL_PRIOR_MEAN = 50.0
-K_COL_PRIOR_SD = 10.0
+K_COL_PRIOR_MEAN = 1.0
+K_COL_PRIOR_SD = 0.5
 
 
 def mlp(dims: tuple[int, ...]) -> nn.Sequential:
@@ -173,7 +175,7 @@ class GoalNetConfig:
         goal_input_dim: goal input (p_T - p) = 2.
         goal_hidden: goal encoder hidden layers (paper: [64, 256], then 16).
         dec_hidden: decoder hidden layers (paper: [512, 256, 512], then 2).
-        length_scale: px dividing position differences (ours; ~ r_col).
+        length_scale: px dividing position differences (ours; ~ 2 m in ETH/UCY pixels).
         speed_scale: px/s dividing velocities (ours; ~ a walking speed in px/s).
         prior_mean: k_goal prior mean, 1/s (reference code).
         prior_sd: k_goal prior sd, 1/s (reference code).
@@ -207,7 +209,7 @@ class CollisionNetConfig:
         neighbour_hidden: neighbour encoder hidden layers (paper: [64, 256], then 16).
         dec_hidden: decoder hidden layers (paper: [512, 256, 512], then 2).
         length_scale: px; speed_scale: px/s (ours).
-        prior_mean, prior_sd: k_col prior, px/s^2 (reference code: N(50, 10)).
+        prior_mean, prior_sd: k_col prior, m/s^2 (:data:`K_COL_PRIOR_MEAN`, :data:`K_COL_PRIOR_SD`).
         log_ratio_min, log_ratio_max: clamp of log(sigma / prior_sd).
     """
 
@@ -224,8 +226,7 @@ class CollisionNetConfig:
     prior_sd: float = K_COL_PRIOR_SD
     log_ratio_min: float = -6.0
     log_ratio_max: float = 2.0
-    # Where the guide's mean starts (px/s^2); None = the prior mean. The prior stays N(50, 10): this only
-    # moves the initialisation (on ETH/UCY a constant k_col of even 5 px/s^2 worsens a goal-only rollout).
+    # Where the guide's mean starts (m/s^2); None = the prior mean (the default: a repulsion to start from).
     init_mean: float | None = None
 
 

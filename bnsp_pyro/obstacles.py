@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from bnsp_pyro.physics import PhysicsConfig, environment_direction, in_obstacle_box
+from bnsp_pyro.physics import DEFAULT_PX_PER_M, PhysicsConfig, environment_direction, in_obstacle_box
 
 OBSTACLE_SPACING_PX = 8     # px, block side for subsampling obstacle pixels (ours; the reference uses every pixel)
 GRID_CELL_PX = 10.0         # px, side of a lookup cell (ours; K grows like (cell + 2 reach)^2 / spacing^2)
@@ -82,6 +82,8 @@ class ObstacleGrid:
         dims: int64 [S, 2] (Gy, Gx) cells actually used by each scene (the rest is padding).
         cell: cell side, px.
         exact: True if no cell list was truncated to ``K`` (lookup is then exact).
+        px_per_m: float32 [S] model units per metre of each scene (the collision physics' scale), or
+            None = ``physics.DEFAULT_PX_PER_M`` everywhere.
     """
 
     points: Tensor
@@ -90,6 +92,13 @@ class ObstacleGrid:
     dims: Tensor
     cell: float
     exact: bool = True
+    px_per_m: Tensor | None = None
+
+    def scale(self, scene_idx: Tensor) -> Tensor:
+        """float [W] px per metre of each window's scene."""
+        if self.px_per_m is None:
+            return torch.full(scene_idx.shape, DEFAULT_PX_PER_M, dtype=self.points.dtype, device=scene_idx.device)
+        return self.px_per_m.to(scene_idx.device)[scene_idx]
 
     @property
     def K(self) -> int:
@@ -103,7 +112,8 @@ class ObstacleGrid:
     def to(self, device) -> "ObstacleGrid":
         device = torch.device(device)
         return replace(self, points=self.points.to(device), mask=self.mask.to(device),
-                       origin=self.origin.to(device), dims=self.dims.to(device))
+                       origin=self.origin.to(device), dims=self.dims.to(device),
+                       px_per_m=None if self.px_per_m is None else self.px_per_m.to(device))
 
 
 def _scene_cells(pts: np.ndarray, cell: float, reach: float):
@@ -178,8 +188,11 @@ def build_obstacle_grid(points_per_scene: list, cfg: PhysicsConfig | None = None
 
 
 def grid_for_scenes(scenes, cfg: PhysicsConfig | None = None, **kwargs) -> ObstacleGrid:
-    """:func:`build_obstacle_grid` of ``SceneInfo.obstacles`` of each scene (index = ``scene_idx``)."""
-    return build_obstacle_grid([s.obstacles for s in scenes], cfg, **kwargs)
+    """:func:`build_obstacle_grid` of ``SceneInfo.obstacles`` of each scene (index = ``scene_idx``), with
+    each scene's ``px_per_m`` (``physics.DEFAULT_PX_PER_M`` where it states none)."""
+    grid = build_obstacle_grid([s.obstacles for s in scenes], cfg, **kwargs)
+    ppm = [DEFAULT_PX_PER_M if getattr(s, "px_per_m", None) is None else float(s.px_per_m) for s in scenes]
+    return replace(grid, px_per_m=torch.tensor(ppm, dtype=torch.float32))
 
 
 def _cell_ids(grid: ObstacleGrid, scene_idx: Tensor, pos: Tensor) -> Tensor:

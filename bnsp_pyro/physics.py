@@ -3,11 +3,19 @@
 All functions run in *model units* (pixels, seconds) and are vectorised over arbitrary leading batch
 dims ``...`` (samples ``S``, windows ``W``), agents ``A``, neighbours ``N`` and obstacle points ``K``.
 The coefficients ``k_goal``, ``k_col``, ``k_env`` are *arguments*: priors and networks live elsewhere.
+
+The collision physics is stated in metres (ours, docs/departures.md "Collision physics in metres"): the
+potential's radius ``r_col_m`` and the neighbour range ``neighbour_radius_m`` are converted per window
+through its scene's pixels per metre (``px_per_m``, from the homography or the SDD scale), and ``k_col``
+is in m/s^2, so that a pedestrian on eth (~22 px/m) and one on zara (~43 px/m) feel the same force at
+the same distance in metres. The callers pass the radii in px (:func:`radius_px`) and multiply
+``k_col`` by ``px_per_m``.
 Each ``*_direction`` function returns the force per unit coefficient, so that
 
 * eq. (f_att):     ``F_goal = k_goal * [(p_T - p) / ((T - t) dt) - v]``            -> :func:`goal_direction`
-* eq. (repulsion): ``F_col = sum_j k_col_ij * (-grad_r r_col exp(-|r_ij| / r_col))``
-                   ``      = sum_j k_col_ij * exp(-|r_ij| / r_col) r_ij / |r_ij|``,
+* eq. (repulsion): ``F_col = s sum_j k_col_ij * (-grad_r r_col exp(-|r_ij| / r_col))``
+                   ``      = s sum_j k_col_ij * exp(-|r_ij| / r_col) r_ij / |r_ij|``,
+                   ``s`` = px per metre (``k_col`` in m/s^2), ``r_col`` = ``r_col_m`` s px,
                    ``r_ij = p_i - p_j``, ``j in Omega_i(t)``                          -> :func:`collision_directions`
 * eq. (f_env):     ``F_env = k_env * sum_obj (p - p_obj) / |p - p_obj|^2``            -> :func:`environment_direction`
 * eq. (bnsde), semi-implicit Euler as in the reference code:
@@ -54,15 +62,23 @@ import torch
 from torch import Tensor
 
 
+R_COL_M = 0.5               # m, potential radius (derivation: docs/departures.md)
+NEIGHBOUR_RADIUS_M = 2.0    # m, neighbour range (derivation: docs/departures.md)
+DEFAULT_PX_PER_M = 40.0     # px per metre where a scene states none (the synthetic crowd's and users' default)
+
+
 @dataclass(frozen=True)
 class PhysicsConfig:
     """Hyperparameters of the force model (model units: px, s).
 
     Attributes:
         dt: time step, s (paper Sec. 4.1: 0.4 s).
-        r_col: radius of the repulsive potential ``r_col exp(-|r| / r_col)``, px (reference code
-            ``sigma = r_pixel = 100``).
-        neighbour_radius: neighbours are closer than this, px (reference ``r_pixel = 100``).
+        r_col_m: radius of the repulsive potential ``r_col exp(-|r| / r_col)``, metres (ours; the
+            reference code's ``sigma = r_pixel = 100`` px is 2.2-4.5 m; docs/departures.md).
+        neighbour_radius_m: neighbours are closer than this, metres (ours; reference ``r_pixel = 100`` px).
+        approaching_only: a neighbour must also be closing in (``(v_i - v_j) . (p_j - p_i) > 0``): the
+            repulsion acts on pairs that are getting closer, not on someone walking away ahead (ours;
+            docs/departures.md). False = the reference rule (range and field of view only).
         fov_deg: full field of view centred on the velocity, degrees (reference ``cos(pi/3)`` = 120 deg).
         max_neighbours: neighbour slots per agent (reference ``max_peds = 25``).
         env_reach: side of the obstacle box ahead of the agent, px (reference ``k_scope = 50``).
@@ -72,8 +88,9 @@ class PhysicsConfig:
     """
 
     dt: float = 0.4
-    r_col: float = 100.0
-    neighbour_radius: float = 100.0
+    r_col_m: float = R_COL_M
+    neighbour_radius_m: float = NEIGHBOUR_RADIUS_M
+    approaching_only: bool = True
     fov_deg: float = 120.0
     max_neighbours: int = 25
     env_reach: float = 50.0
@@ -93,18 +110,25 @@ def _safe_norm(x: Tensor, eps: float) -> Tensor:
     return x.square().sum(-1).clamp_min(eps * eps).sqrt()
 
 
+def radius_px(radius_m: float, px_per_m) -> Tensor | float:
+    """A radius in metres as px of each window: ``radius_m * px_per_m`` (``px_per_m`` a number or a tensor)."""
+    return radius_m * px_per_m
+
+
 def num_neighbour_slots(num_agents: int, cfg: PhysicsConfig) -> int:
     """``N = min(cfg.max_neighbours, max(A - 1, 1))``."""
     return min(cfg.max_neighbours, max(num_agents - 1, 1))
 
 
 def neighbours(pos: Tensor, vel: Tensor, valid: Tensor, cfg: PhysicsConfig,
-               others: Tensor | None = None) -> tuple[Tensor, Tensor]:
+               others: Tensor | None = None, px_per_m=DEFAULT_PX_PER_M,
+               others_vel: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """Neighbourhood ``Omega_i(t)`` of every agent, nearest first.
 
     ``j`` is a neighbour of ``i`` if ``valid[i]``, ``valid[j]``, ``j != i``,
-    ``|p_j - p_i| < cfg.neighbour_radius`` and ``p_j`` lies strictly inside the field of view
-    (``cfg.fov_deg``, centred on ``v_i``); if ``|v_i| < cfg.eps`` every direction counts.
+    ``|p_j - p_i| < cfg.neighbour_radius_m * px_per_m`` and ``p_j`` lies strictly inside the field of view
+    (``cfg.fov_deg``, centred on ``v_i``); if ``|v_i| < cfg.eps`` every direction counts. With
+    ``cfg.approaching_only`` the pair must also be closing in: ``(v_i - v_j) . (p_j - p_i) > 0``.
 
     Args:
         pos: float [..., A, 2] positions, px.
@@ -113,6 +137,8 @@ def neighbours(pos: Tensor, vel: Tensor, valid: Tensor, cfg: PhysicsConfig,
         cfg: physics hyperparameters.
         others: optional float [..., A, 2] positions at which the *other* agents are seen (default
             ``pos``); the ground-truth-neighbours oracle passes their true positions here.
+        px_per_m: pixels per metre, a number or a tensor broadcastable to [..., A, A] (e.g. [W, 1, 1]).
+        others_vel: optional [..., A, 2] velocities of the other agents where ``others`` is given (default ``vel``).
 
     Returns:
         ``(idx, mask)``: long [..., A, N] neighbour indices into the agent dim and bool [..., A, N]
@@ -130,7 +156,11 @@ def neighbours(pos: Tensor, vel: Tensor, valid: Tensor, cfg: PhysicsConfig,
         standing = vel.square().sum(-1) < cfg.eps * cfg.eps  # [..., A]
         in_fov = (cos > math.cos(math.radians(cfg.fov_deg) / 2)) | standing.unsqueeze(-1)
         eye = torch.eye(A, dtype=torch.bool, device=pos.device)
-        cand = valid.unsqueeze(-1) & valid.unsqueeze(-2) & ~eye & (dist < cfg.neighbour_radius) & in_fov
+        cand = valid.unsqueeze(-1) & valid.unsqueeze(-2) & ~eye & (dist < radius_px(cfg.neighbour_radius_m, px_per_m)) & in_fov
+        if cfg.approaching_only:
+            ov = vel if others_vel is None else others_vel
+            closing = ((vel.unsqueeze(-2) - ov.unsqueeze(-3)) * d).sum(-1) > 0  # [..., A(i), A(j)]
+            cand = cand & closing
         key = torch.where(cand, dist, torch.full_like(dist, math.inf))
         top, idx = torch.topk(key, n, dim=-1, largest=False, sorted=True)  # [..., A, N]
         mask = torch.isfinite(top)
@@ -177,7 +207,7 @@ def goal_direction(pos: Tensor, vel: Tensor, goal: Tensor, steps_left, dt: float
     return (goal - pos) / (steps * dt) - vel
 
 
-def collision_directions(pos: Tensor, idx: Tensor, mask: Tensor, r_col: float,
+def collision_directions(pos: Tensor, idx: Tensor, mask: Tensor, r_col,
                          eps: float = PhysicsConfig.eps, others: Tensor | None = None) -> Tensor:
     """Repulsion of each neighbour per unit ``k_col`` (eq. repulsion).
 
@@ -185,14 +215,15 @@ def collision_directions(pos: Tensor, idx: Tensor, mask: Tensor, r_col: float,
         pos: float [..., A, 2] positions, px.
         idx: long [..., A, N] neighbour indices (from :func:`neighbours`).
         mask: bool [..., A, N] slot in use.
-        r_col: potential radius, px.
+        r_col: potential radius, px: a number or a tensor broadcastable to [..., A, N, 1] (e.g. [W, 1, 1, 1],
+            :func:`radius_px` of ``cfg.r_col_m``).
         eps: norm clamp, px.
         others: optional [..., A, 2] positions of the other agents (default ``pos``; see :func:`neighbours`).
 
     Returns:
         float [..., A, N, 2] ``-grad_r [r_col exp(-|r| / r_col)] = exp(-|r| / r_col) r / |r|`` with
         ``r = p_i - p_j`` (unitless direction times a decay), zero where ``~mask``.
-        ``F_col = (k_col[..., None] * out).sum(-2)`` in px/s^2 with ``k_col`` in px/s^2.
+        ``F_col = px_per_m * (k_col[..., None] * out).sum(-2)`` in px/s^2 with ``k_col`` in m/s^2.
     """
     r = pos.unsqueeze(-2) - gather_neighbours(pos if others is None else others, idx)  # [..., A, N, 2]
     dist = _safe_norm(r, eps).unsqueeze(-1)  # [..., A, N, 1]
@@ -272,16 +303,17 @@ def clamp_force(force: Tensor, max_force: float) -> Tensor:
 
 
 def total_force(k_goal: Tensor, goal_dir: Tensor, k_col: Tensor, col_dirs: Tensor, k_env,
-                env_dir: Tensor) -> Tensor:
-    """``F = k_goal * goal_dir + sum_j k_col_j * col_dir_j + k_env * env_dir`` (eq. forces).
+                env_dir: Tensor, px_per_m=DEFAULT_PX_PER_M) -> Tensor:
+    """``F = k_goal * goal_dir + px_per_m sum_j k_col_j * col_dir_j + k_env * env_dir`` (eq. forces).
 
     Args:
         k_goal: [..., A] 1/s.
         goal_dir: [..., A, 2] px/s (:func:`goal_direction`).
-        k_col: [..., A, N] px/s^2 (any value where the neighbour slot is masked: its direction is 0).
+        k_col: [..., A, N] m/s^2 (any value where the neighbour slot is masked: its direction is 0).
         col_dirs: [..., A, N, 2] (:func:`collision_directions`).
         k_env: number or tensor broadcastable to [..., A], px^2/s^2.
         env_dir: [..., A, 2] 1/px (:func:`environment_direction`).
+        px_per_m: pixels per metre, a number or a tensor broadcastable to [..., A, 1].
 
     Returns:
         float [..., A, 2] total force (acceleration), px/s^2.
@@ -289,7 +321,7 @@ def total_force(k_goal: Tensor, goal_dir: Tensor, k_col: Tensor, col_dirs: Tenso
     k_env = torch.as_tensor(k_env, dtype=goal_dir.dtype, device=goal_dir.device)
     if k_env.dim() > 0:
         k_env = k_env.unsqueeze(-1)
-    return k_goal.unsqueeze(-1) * goal_dir + (k_col.unsqueeze(-1) * col_dirs).sum(-2) + k_env * env_dir
+    return k_goal.unsqueeze(-1) * goal_dir + px_per_m * (k_col.unsqueeze(-1) * col_dirs).sum(-2) + k_env * env_dir
 
 
 def step(pos: Tensor, vel: Tensor, force: Tensor, dt: float,

@@ -131,13 +131,15 @@ def rollout_copies(model: BNSP, win: SceneWindows, grid, goals: Tensor, removed:
     return px, rec
 
 
-def neighbour_forces(rec: dict, hist_last: Tensor, px: Tensor, r_col: float, copy: int = 0) -> Tensor:
+def neighbour_forces(rec: dict, hist_last: Tensor, px: Tensor, r_col_m: float, px_per_m: float,
+                     copy: int = 0) -> Tensor:
     """Signed collision force each agent exerts on each other in copy ``copy`` of a rollout, per sample and step:
-    ``k_col_ij exp(-|r_ij| / r_col)`` px/s^2 (positive = repulsion; 0 where j is not i's neighbour).
+    ``s k_col_ij exp(-|r_ij| / (r_col_m s))`` px/s^2, ``s`` = px per metre (positive = repulsion; 0 where j is
+    not i's neighbour).
 
     Args:
         rec: the record of :func:`rollout_copies`. hist_last: [A, 2] px, the last observed positions.
-        px: [K, C, A, F, 2] px, its positions. r_col: the potential's radius, px.
+        px: [K, C, A, F, 2] px, its positions. r_col_m: the potential's radius, m. px_per_m: the scene's scale.
 
     Returns:
         [K, F, A (i), A (j)].
@@ -151,9 +153,14 @@ def neighbour_forces(rec: dict, hist_last: Tensor, px: Tensor, r_col: float, cop
         p = before[:, t]  # [K, A, 2]
         pj = torch.gather(p[:, None].expand(K, A, A, 2), 2, idx[..., None].expand(*idx.shape, 2))  # [K, A, N, 2]
         d = (p[:, :, None] - pj).norm(dim=-1)
-        f = torch.where(m, k_col * torch.exp(-d / r_col), torch.zeros_like(k_col))
+        f = torch.where(m, px_per_m * k_col * torch.exp(-d / (r_col_m * px_per_m)), torch.zeros_like(k_col))
         out[:, t].scatter_add_(-1, idx, f)
     return out
+
+
+def window_px_per_m(grid, win) -> float:
+    """px per metre of a one-window scene."""
+    return float(grid.scale(win.scene_idx)[0])
 
 
 def path_shift(a: Tensor, b: Tensor) -> Tensor:
@@ -209,7 +216,7 @@ def counterfactual(model: BNSP, windows: SceneWindows, grid, w: int, agent: int,
     noise = draw_noise(K, A, model.cfg.cvae.z_dim, seed)
     hist_last = win.pos[0, :, H_OBS - 1]
     px, rec = rollout_copies(model, win, grid, goals, [None], noise, chosen)
-    forces = neighbour_forces(rec, hist_last, px, model.cfg.physics.r_col)[:, :, agent]  # [K, F, A]
+    forces = neighbour_forces(rec, hist_last, px, model.cfg.physics.r_col_m, window_px_per_m(grid, win))[:, :, agent]
     if remove is None:
         strength = forces.abs().mean((0, 1))
         strength[agent] = -1.0
@@ -263,7 +270,7 @@ def faithfulness(model: BNSP, windows: SceneWindows, grid, goals: Tensor, chosen
     K = goals.shape[0]
     g = torch.Generator().manual_seed(int(seed) + 1)
     tops, rands, skipped = [], [], 0
-    r_col = model.cfg.physics.r_col
+    r_col_m = model.cfg.physics.r_col_m
     import time
 
     t0, W = time.time(), len(windows)
@@ -277,7 +284,8 @@ def faithfulness(model: BNSP, windows: SceneWindows, grid, goals: Tensor, chosen
         noise = draw_noise(K, A, model.cfg.cvae.z_dim, seed + w)
         gw = goals[:, w:w + 1, :A]
         px, rec = rollout_copies(model, win, grid, gw, [None], noise, chosen)
-        strength = neighbour_forces(rec, win.pos[0, :, H_OBS - 1], px, r_col).abs().mean((0, 1))  # [A (i), A (j)]
+        strength = neighbour_forces(rec, win.pos[0, :, H_OBS - 1], px, r_col_m,
+                                    window_px_per_m(grid, win)).abs().mean((0, 1))  # [A (i), A (j)]
         strength.fill_diagonal_(0.0)
         near = strength > 0  # [A (i), A (j)]: j exerted a collision force on i in the forecast
         able = win.scored[0] & (near.sum(1) >= 2)

@@ -45,12 +45,13 @@ from pathlib import Path
 
 import numpy as np
 
+from bnsp_pyro import physics
 from bnsp_pyro.errors import DataError, cli_errors
 
 from bnsp_pyro.metrics import (GRID, LEVELS, LOG_PDF_FLOOR, calibration, central_region_coverage,  # noqa: F401
                                gaussian_threshold, kde_nll)
 
-NEIGHBOUR_VIEW = 2.0                            # show neighbours within this many r_col of the agent
+NEIGHBOUR_VIEW = 1.5                            # show neighbours within this many neighbour ranges of the agent
 DEFAULT_NUM_AGENTS = 3
 
 
@@ -220,7 +221,8 @@ def agent_view(ctx: RunDiagnostics, i: int) -> dict:
     nb = win.pos[w, others, :8].numpy().astype(float)  # [M, H, 2] px
     nb[~win.mask[w, others, :8].numpy()] = np.nan
     here = win.pos[w, a, 7].numpy()
-    near = np.linalg.norm(win.pos[w, others, 7].numpy() - here, axis=-1) <= NEIGHBOUR_VIEW * _r_col(ctx)
+    ppm = info.px_per_m if info.px_per_m is not None else physics.DEFAULT_PX_PER_M
+    near = np.linalg.norm(win.pos[w, others, 7].numpy() - here, axis=-1) <= NEIGHBOUR_VIEW * _range_m(ctx) * ppm
     view.update(history=to_px(hist), samples=to_px(samples), truth=to_px(truth),
                 neighbours=nb[near] if near.any() else None, units="px (model frame)",
                 image=info.image, image_frame=info.image is not None,
@@ -228,12 +230,13 @@ def agent_view(ctx: RunDiagnostics, i: int) -> dict:
     return view
 
 
-def _r_col(ctx) -> float:
+def _range_m(ctx) -> float:
+    """The run's neighbour range, m (the physics default where its config does not say)."""
     try:
         cfg = json.loads((ctx.run / "config.json").read_text())
-        return float(cfg["model"]["physics"]["r_col"])
+        return float(cfg["model"]["physics"]["neighbour_radius_m"])
     except (OSError, KeyError, TypeError, ValueError):
-        return 100.0
+        return physics.PhysicsConfig().neighbour_radius_m
 
 
 def explain_agent(ctx: RunDiagnostics, i: int):

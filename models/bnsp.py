@@ -5,9 +5,10 @@ observed position and velocity (semi-implicit Euler, ``dt`` = 0.4 s, model units
 
     k_env              ~ Normal(65, 10)                        global, shared by all agents and steps
     k_goal_t[w, i]     ~ Normal(1.1216, 0.1255)                eq. f_att (k_goal = 1/tau)
-    k_col_t[w, i, j]   ~ Normal(50, 10),  j in Omega_i(t)      eq. repulsion, masked by the neighbourhood
+    k_col_t[w, i, j]   ~ Normal(mu_c, sd_c),  j in Omega_i(t)  eq. repulsion, masked by the neighbourhood; m/s^2
     F   = k_goal ((p_T - p)/((T - t) dt) - v)
-        + sum_j k_col exp(-|r_ij|/r_col) r_ij/|r_ij|
+        + s_w sum_j k_col exp(-|r_ij|/r_col) r_ij/|r_ij|       s_w = px per metre of the window's scene,
+                                                                r_col = r_col_m s_w (physics in metres)
         + k_env sum_obj (p - p_obj)/|p - p_obj|^2             eq. f_env, obstacles ahead within reach
     v  <- v + F dt ;  p_bar <- p + v dt
     z_residual_t       ~ Normal(0, s^2 I_16)                   only with ``residual=True``; s = 1 when
@@ -21,7 +22,7 @@ site               distribution                batch shape  event   plates
 =================  ==========================  ===========  ======  ==============================
 ``k_env``          Normal(65, 10)              ()           ()      none
 ``k_goal_{t}``     Normal(1.1216, 0.1255)      [W, A, 1]    ()      windows, agents
-``k_col_{t}``      Normal(50, 10)              [W, A, N]    ()      windows, agents, neighbours
+``k_col_{t}``      Normal(1, 0.5) m/s^2        [W, A, N]    ()      windows, agents, neighbours
 ``z_residual_{t}`` Normal(0, s^2)              [W, A, 1]    [16]    windows, agents (residual=True)
 ``pos_{t}``        Normal(p_t, sigma_obs_t)    [W, A, 1]    [2]     windows, agents
 ``loc_{t}``        Delta(p_t) (deterministic)  [W, A, 1]    [2]     windows, agents
@@ -54,8 +55,8 @@ from torch import nn
 
 from bnsp_pyro import physics
 from bnsp_pyro.data.batch import DT, F_FUT, H_OBS, SceneWindows
-from bnsp_pyro.nets import (CollisionNetwork, CollisionNetConfig, CVAEConfig, GoalNetConfig, GoalNetwork, ResidualCVAE,
-                            RowPacking)
+from bnsp_pyro.nets import (K_COL_PRIOR_MEAN, K_COL_PRIOR_SD, K_GOAL_PRIOR_MEAN, K_GOAL_PRIOR_SD, CollisionNetwork,
+                            CollisionNetConfig, CVAEConfig, GoalNetConfig, GoalNetwork, ResidualCVAE, RowPacking)
 from bnsp_pyro.obstacles import ObstacleGrid, environment_direction_at
 from models import sites as S
 
@@ -66,10 +67,10 @@ class PriorConfig:
 
     k_env_mean: float = 65.0      # px^3 / s^2 (force = k_env / distance)
     k_env_sd: float = 10.0
-    k_goal_mean: float = 1.1216   # 1/s, k_goal = 1/tau
-    k_goal_sd: float = 0.1255
-    k_col_mean: float = 50.0      # px / s^2 at contact (force = k_col exp(-d / r_col))
-    k_col_sd: float = 10.0
+    k_goal_mean: float = K_GOAL_PRIOR_MEAN   # 1/s, k_goal = 1/tau
+    k_goal_sd: float = K_GOAL_PRIOR_SD
+    k_col_mean: float = K_COL_PRIOR_MEAN     # m/s^2 at contact (force = k_col exp(-d / r_col), metre physics)
+    k_col_sd: float = K_COL_PRIOR_SD
 
 
 @dataclass(frozen=True)
@@ -79,8 +80,8 @@ class BNSPConfig:
     physics: physics.PhysicsConfig = field(default_factory=physics.PhysicsConfig)
     priors: PriorConfig = field(default_factory=PriorConfig)
     goal_net: GoalNetConfig = field(default_factory=GoalNetConfig)
-    # The collision guide starts at no repulsion (init_mean 0; prior unchanged), see CollisionNetConfig.
-    col_net: CollisionNetConfig = field(default_factory=lambda: CollisionNetConfig(init_mean=0.0))
+    # The collision guide starts at its prior (a repulsion to learn from; the px physics started it at 0).
+    col_net: CollisionNetConfig = field(default_factory=CollisionNetConfig)
     cvae: CVAEConfig = field(default_factory=CVAEConfig)
     future_steps: int = F_FUT
     history_steps: int = H_OBS
@@ -351,6 +352,8 @@ class BNSP(nn.Module):
                                                      torch.tensor(pr.k_env_sd, device=dev)))
 
         N = physics.num_neighbour_slots(A, pc)
+        ppm = batch.grid.scale(batch.scene_idx)  # [W] px per metre: the collision physics is in metres
+        ppm_pairs, r_col = ppm[:, None, None], physics.radius_px(pc.r_col_m, ppm)[:, None, None, None]
         traj = []
         neighbour_plate = pyro.plate(S.NEIGHBOURS_PLATE, N, dim=S.NEIGHBOURS_DIM)
         with pyro.plate(S.WINDOWS_PLATE, batch.num_windows or W, subsample=torch.arange(W, device=dev),
@@ -372,9 +375,10 @@ class BNSP(nn.Module):
                 f_goal = k_goal * gdir
                 if cfg.use_collision:
                     others = batch.others_at(t, p, v, pc.dt)  # None unless the ground-truth-neighbours oracle
-                    o_p = None if others is None else others[0]
-                    idx, nmask = physics.neighbours(p, v, valid, pc, others=o_p)  # [..., W, A, N]
-                    cdir = physics.collision_directions(p, idx, nmask, pc.r_col, others=o_p)  # [..., W, A, N, 2]
+                    o_p, o_v = (None, None) if others is None else others
+                    idx, nmask = physics.neighbours(p, v, valid, pc, others=o_p, px_per_m=ppm_pairs,
+                                                    others_vel=o_v)  # [..., W, A, N]
+                    cdir = physics.collision_directions(p, idx, nmask, r_col, others=o_p)  # [..., W, A, N, 2]
                     if is_guide:
                         hc = self.col_net.advance(v_rows, hc)
                         f_i = rows.unpack(self.col_net.state_out(hc[0]))  # [..., W, A, 16], 0 on padding
@@ -387,7 +391,7 @@ class BNSP(nn.Module):
                         # the slots' agents ride along (inference.counterfactual keys its draws by pair)
                         k_col = pyro.sample(S.step_site(S.K_COL, t), d_col.mask(nmask & agent_mask),
                                             infer={"neighbour_idx": idx})
-                    f_col = (k_col[..., None] * cdir * nmask[..., None]).sum(-2)
+                    f_col = ppm_pairs * (k_col[..., None] * cdir * nmask[..., None]).sum(-2)  # k_col in m/s^2
                 else:
                     idx = torch.zeros((*valid.shape, 0), dtype=torch.long, device=dev)
                     nmask = torch.zeros(idx.shape, dtype=torch.bool, device=dev)

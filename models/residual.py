@@ -66,6 +66,7 @@ def teacher_forced(bnsp: BNSP, win: SceneWindows, grid: ObstacleGrid) -> Residua
     hg = bnsp.goal_net.init_hidden((W, A), pos.device)
     hc = bnsp.col_net.init_hidden((W, A), pos.device)
     p_bars, recents = [], []
+    ppm = grid.scale(win.scene_idx)[:, None, None]  # [W, 1, 1] px per metre (collision physics in metres)
     for c in range(1, T - 1):
         p, v = pos[:, :, c], (pos[:, :, c] - pos[:, :, c - 1]) / pc.dt
         valid = valid_all[:, :, c] & valid_all[:, :, c - 1]
@@ -79,10 +80,10 @@ def teacher_forced(bnsp: BNSP, win: SceneWindows, grid: ObstacleGrid) -> Residua
         steps_left = (goal_steps - (t - 1)).clamp(min=1.0)
         force = mg[..., None] * physics.goal_direction(p, v, goal, steps_left, pc.dt)
         if cfg.use_collision:
-            idx, nmask = physics.neighbours(p, v, valid_all[:, :, c], pc)
+            idx, nmask = physics.neighbours(p, v, valid_all[:, :, c], pc, px_per_m=ppm)
             mc, _, hc = bnsp.col_net(p, v, idx, nmask, hc)
-            force = force + (mc[..., None] * physics.collision_directions(p, idx, nmask, pc.r_col)
-                             * nmask[..., None]).sum(-2)
+            cdir = physics.collision_directions(p, idx, nmask, physics.radius_px(pc.r_col_m, ppm[..., None]))
+            force = force + ppm * (mc[..., None] * cdir * nmask[..., None]).sum(-2)
         if cfg.use_environment:
             force = force + bnsp.mu_env * environment_direction_at(grid, win.scene_idx, p, v, pc,
                                                                        valid_all[:, :, c])

@@ -261,17 +261,23 @@ def test_ground_truth_neighbours_read_the_others_future_only(windows):
         pyro.set_rng_seed(5)
         return sample_posterior_predictive(m, rb, residual=True, replay_model=True)  # [K, W, A, F, 2]
 
+    # agent a of window 0: the one closest to another at the last observed frame (so it has neighbours)
+    last, rolled = win.pos[0, :, 7], win.rolled[0]
+    d = (last[:, None] - last[None]).norm(dim=-1) + torch.where(rolled[:, None] & rolled[None], 0.0, 1e9)
+    d.fill_diagonal_(1e9)
+    a = int(d.min(1).values.argmin())
     others = win.pos.clone()
-    others[0, 1:, 8:] += 25.0  # every other agent of window 0, future only
+    rest = [b for b in range(win.num_agents) if b != a]
+    others[0, rest, 8:] += 10.0  # every other agent of window 0, future only
     w_others = dataclasses.replace(win, pos=others)
     own = win.pos.clone()
-    own[0, 0, 8:] += 25.0  # agent 0's own future only
+    own[0, a, 8:] += 10.0  # agent a's own future only
     w_own = dataclasses.replace(win, pos=own)
     base, base_gt = run(win, False), run(win, True)
     torch.testing.assert_close(run(w_others, False), base)
     torch.testing.assert_close(run(w_own, False), base)
-    assert not torch.allclose(run(w_others, True)[:, 0, 0], base_gt[:, 0, 0])
-    torch.testing.assert_close(run(w_own, True)[:, 0, 0], base_gt[:, 0, 0])
+    assert not torch.allclose(run(w_others, True)[:, 0, a], base_gt[:, 0, a])
+    torch.testing.assert_close(run(w_own, True)[:, 0, a], base_gt[:, 0, a])
     assert not torch.allclose(base_gt[:, 0], base[:, 0])
 
 
@@ -291,14 +297,15 @@ def test_recorded_force_draws_are_coefficient_times_direction(windows):
     pc = m.cfg.physics
     p, v = rb.hist[..., -1, :], (rb.hist[..., -1, :] - rb.hist[..., -2, :]) / pc.dt
     gdir = physics.goal_direction(p, v, goal, steps, pc.dt)  # [W, A, 2]
-    idx, nmask = physics.neighbours(p, v, rb.valid, pc)
-    cdir = physics.collision_directions(p, idx, nmask, pc.r_col)
+    ppm = grid.scale(win.scene_idx)[:, None, None]  # [W, 1, 1] px per metre
+    idx, nmask = physics.neighbours(p, v, rb.valid, pc, px_per_m=ppm)
+    cdir = physics.collision_directions(p, idx, nmask, physics.radius_px(pc.r_col_m, ppm[..., None]))
     pts, pm = lookup(grid, win.scene_idx, p)
     edir = physics.environment_direction(p, v, pts, pm, pc)
     kg, kc, ke = rec["k_goal"][0], rec["k_col"][0], rec["k_env"][0]  # [K, W, A], [K, W, A, N], [K, 1, 1, 1]
     real = rb.valid
     torch.testing.assert_close(rec["F_goal"][0][:, real], (kg[..., None] * gdir)[:, real])
-    torch.testing.assert_close(rec["F_col"][0][:, real], (kc[..., None] * cdir * nmask[..., None]).sum(-2)[:, real])
+    torch.testing.assert_close(rec["F_col"][0][:, real], (ppm * (kc[..., None] * cdir * nmask[..., None]).sum(-2))[:, real])
     ke = ke if ke.dim() == 0 else ke.reshape(-1, 1, 1, 1)  # one global draw (shared here) or one per sample
     torch.testing.assert_close(rec["F_env"][0][:, real], (ke * edir).expand(K, *edir.shape)[:, real])
     assert (rec["F_col"][0][:, real].norm(dim=-1) > 0).any()  # the case has active neighbours

@@ -9,10 +9,11 @@ import torch
 from hypothesis import given, settings, strategies as st
 
 from bnsp_pyro.obstacles import build_obstacle_grid, lookup, obstacle_points
-from bnsp_pyro.physics import (PhysicsConfig, collision_directions, environment_direction, gather_neighbours,
+from bnsp_pyro.physics import (DEFAULT_PX_PER_M, PhysicsConfig, collision_directions, environment_direction, gather_neighbours,
                                goal_direction, neighbours, step, total_force)
 
 CFG = PhysicsConfig()
+R_COL_PX = CFG.r_col_m * DEFAULT_PX_PER_M  # the default scale, px
 SUM = PhysicsConfig(env_reduce="sum")
 FAST = settings(max_examples=25, deadline=None)
 
@@ -26,7 +27,7 @@ def forces(pos, vel, goal, k_goal, k_col, k_env, obs, obs_mask, valid, cfg=CFG):
     idx, mask = neighbours(pos, vel, valid, cfg)
     kc = k_col.expand(idx.shape)
     f = total_force(k_goal, goal_direction(pos, vel, goal, 3, cfg.dt), kc,
-                    collision_directions(pos, idx, mask, cfg.r_col), k_env,
+                    collision_directions(pos, idx, mask, R_COL_PX), k_env,
                     environment_direction(pos, vel, obs, obs_mask, cfg))
     return f, idx, mask
 
@@ -37,19 +38,19 @@ def test_pair_forces_equal_and_opposite_with_closed_form():
     vel = torch.tensor([[3.0, 4.0], [-3.0, -4.0]])  # facing each other
     idx, mask = neighbours(pos, vel, torch.ones(2, dtype=torch.bool), CFG)
     assert idx.tolist() == [[1], [0]] and mask.all()
-    d = collision_directions(pos, idx, mask, CFG.r_col)[:, 0]  # [2, 2]
+    d = collision_directions(pos, idx, mask, R_COL_PX)[:, 0]  # [2, 2]
     torch.testing.assert_close(d[0], -d[1])
-    expect = math.exp(-50.0 / CFG.r_col) * torch.tensor([-0.6, -0.8])  # r = p_0 - p_1, unit * decay
+    expect = math.exp(-50.0 / R_COL_PX) * torch.tensor([-0.6, -0.8])  # r = p_0 - p_1, unit * decay
     torch.testing.assert_close(d[0], expect)
 
 
 def test_collision_is_negative_gradient_of_potential():
     pos = torch.tensor([[1.0, 2.0], [20.0, -7.0]], requires_grad=True)
     r = pos[0] - pos[1]
-    energy = CFG.r_col * torch.exp(-r.norm() / CFG.r_col)
+    energy = R_COL_PX * torch.exp(-r.norm() / R_COL_PX)
     (grad,) = torch.autograd.grad(energy, pos)
     idx = torch.tensor([[1], [0]])
-    d = collision_directions(pos.detach(), idx, torch.ones(2, 1, dtype=torch.bool), CFG.r_col)
+    d = collision_directions(pos.detach(), idx, torch.ones(2, 1, dtype=torch.bool), R_COL_PX)
     torch.testing.assert_close(d[0, 0], -grad[0])
 
 
@@ -136,7 +137,7 @@ def test_gradients_finite_with_masked_self_slots():
     vel = torch.tensor([[1.0, 0.0], [1.0, 0.0]])
     idx, mask = neighbours(pos, vel, torch.ones(2, dtype=torch.bool), CFG)
     assert not mask.any()
-    out = collision_directions(pos, idx, mask, CFG.r_col).sum()
+    out = collision_directions(pos, idx, mask, R_COL_PX).sum()
     (g,) = torch.autograd.grad(out, pos)
     assert torch.isfinite(g).all() and g.abs().max() == 0
 
@@ -147,9 +148,9 @@ def test_agents_standing_on_one_spot_push_nowhere_and_have_finite_gradients():
     vel = torch.zeros(3, 2)
     idx, mask = neighbours(pos, vel, torch.ones(3, dtype=torch.bool), CFG)
     assert idx[0, 0] == 1 and mask[0, 0]  # standing: every direction counts, nearest first
-    d = collision_directions(pos, idx, mask, CFG.r_col)
+    d = collision_directions(pos, idx, mask, R_COL_PX)
     assert d[0, 0].abs().max() == 0 and d[1, 0].abs().max() == 0  # no direction, no force
-    torch.testing.assert_close(d[0, 1], math.exp(-30.0 / CFG.r_col) * torch.tensor([-1.0, 0.0]))  # others as before
+    torch.testing.assert_close(d[0, 1], math.exp(-30.0 / R_COL_PX) * torch.tensor([-1.0, 0.0]))  # others as before
     (g,) = torch.autograd.grad((d * torch.randn_like(d)).sum(), pos)
     assert torch.isfinite(g).all() and g.abs().max() < 1.0  # was 1 / eps = 1e6 per unit force
 
@@ -305,7 +306,7 @@ def test_no_stray_cpu_tensors_on_another_device():
     pos = torch.empty(3, 4, 6, 2, device=d)
     vel = torch.empty_like(pos)
     idx, mask = neighbours(pos, vel, torch.ones(3, 4, 6, dtype=torch.bool, device=d), CFG)
-    c = collision_directions(pos, idx, mask, CFG.r_col)
+    c = collision_directions(pos, idx, mask, R_COL_PX)
     g = goal_direction(pos, vel, pos, torch.ones(3, 4, 6, device=d), CFG.dt)
     grid = build_obstacle_grid([np.random.default_rng(0).uniform(0, 100, (50, 2))]).to(d)
     pts, m = lookup(grid, torch.zeros(4, dtype=torch.long, device=d), pos)

@@ -56,6 +56,7 @@ from bnsp_pyro.errors import DataError, cli_errors
 from bnsp_pyro.io import progress_bar
 from bnsp_pyro.obstacles import build_obstacle_grid, lookup
 from benchmarks.experiments import common
+from models.bnsp import PriorConfig
 
 # Paper Sec. 4.3: HNP 50..200, 30-second simulations, intervals 0-8, 4-12, 8-16 s, disc 7.5 px.
 PAPER_HNP = (50, 100, 150, 200)
@@ -86,7 +87,7 @@ class SimConfig:
     candidates: int = 100000        # entrance-goal pairs drawn before filtering
     residual: bool = True           # the epistemic residual (CVAE) on; False = phase-1 physics only
     k_col_source: str = "guide"     # "guide": k_col ~ the trained Collision Network (the model); "prior": k_col ~
-                                    # the prior N(50, 10) px/s^2 (a diagnostic curve, labelled as such)
+                                    # the prior (a diagnostic curve, labelled as such)
     seed: int = 0
 
 
@@ -103,6 +104,7 @@ class SceneMap:
     image: str | None
     radius: float                # collision disc radius, px
     speeds: np.ndarray           # float [n] observed pedestrian speeds of the scene, px/s
+    px_per_m: float = physics.DEFAULT_PX_PER_M  # the scene's scale (the collision physics is in metres)
 
 
 def _disc(r: float) -> torch.Tensor:
@@ -156,7 +158,7 @@ def scene_map(scene: str, clearance: float) -> SceneMap:
     walk = torch.as_tensor(np.asarray(info.walkable) != 0)
     return SceneMap(name=scene, walkable=walk, clear=clear_of_obstacles(walk, clearance),
                     near_walkable=_dilate(walk, COLLISION_RADIUS_PX), obstacles=info.obstacles, image=info.image,
-                    radius=COLLISION_RADIUS_PX, speeds=observed_speeds(scene))
+                    radius=COLLISION_RADIUS_PX, speeds=observed_speeds(scene), px_per_m=info.px_per_m)
 
 
 def _at(mask: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
@@ -223,7 +225,7 @@ class Simulator:
         self.pc = model.cfg.physics if model is not None else physics.PhysicsConfig()
         self.grid = build_obstacle_grid([m.obstacles], self.pc)
         self.hist_len = model.cfg.residual_history + 1 if model is not None else H_OBS
-        self.k_col_used = []  # per step: mean k_col location over the neighbour pairs in use (px/s^2)
+        self.k_col_used = []  # per step: mean k_col location over the neighbour pairs in use (m/s^2)
 
     def _draw_agents(self, n: int):
         k = torch.randint(self.pairs[0].shape[0], (n,), generator=self.gen)
@@ -305,10 +307,11 @@ class Simulator:
 
     def _bnsp_step(self, crowd: Crowd, k_env, hg, hc):
         bn, pc, p, v, valid = self.model, self.pc, crowd.p, crowd.v, crowd.alive
-        idx, nmask = physics.neighbours(p, v, valid, pc)  # [A, N]
+        ppm = self.m.px_per_m
+        idx, nmask = physics.neighbours(p, v, valid, pc, px_per_m=ppm)  # [A, N]
         steps_left = ((crowd.goal - p).norm(dim=-1) / (crowd.speed * DT).clamp(min=pc.eps)).clamp(min=1.0)
         gdir = physics.goal_direction(p, v, crowd.goal, steps_left, DT)
-        cdir = physics.collision_directions(p, idx, nmask, pc.r_col)  # [A, N, 2]
+        cdir = physics.collision_directions(p, idx, nmask, physics.radius_px(pc.r_col_m, ppm))  # [A, N, 2]
         pts, pmask = lookup(self.grid, torch.zeros(1, dtype=torch.long), p[None])  # [1, A, K, 2]
         edir = physics.environment_direction(p, v, pts[0], pmask[0], pc)
         mg, sg, hg = bn.goal_net(p, v, crowd.goal, hg)
@@ -320,7 +323,7 @@ class Simulator:
         k_col = torch.normal(mc, sc)
         if bool(nmask.any()):
             self.k_col_used.append(float(mc[nmask].mean()))
-        force = k_goal[:, None] * gdir + (k_col[..., None] * cdir * nmask[..., None]).sum(-2) + k_env * edir
+        force = k_goal[:, None] * gdir + ppm * (k_col[..., None] * cdir * nmask[..., None]).sum(-2) + k_env * edir
         force = physics.clamp_force(force, pc.max_force)
         p_next, v_next, p_bar = physics.step(p, v, force, DT)
         if self.cfg.residual:
@@ -434,7 +437,7 @@ def markdown(res: dict) -> str:
                      f"{b['max_present']} | {b['non_finite'] + q['non_finite']} | "
                      f"{b['agents_off_walkable_2_steps']}/{c['agents_off_walkable_2_steps']}/{q['agents_off_walkable_2_steps']} |")
     lines += ["", "BNSP = the trained model as it is (k_col from its Collision Network). The *prior k_col* curve replaces "
-              "only the Collision Network's k_col with draws from the prior N(50, 10) px/s^2 (everything else trained): "
+              "only the Collision Network's k_col with draws from the prior (everything else trained): "
               "a diagnostic of what the repulsion term does when it is switched on, not a trained model."]
     lines += ["", "Paper (Sec. 4.3 on Fig. collision_coupa0, HNP 200): highest interval rate 0.5% (BNSP-SFM), 0.8% "
               "(NSP-SFM); on average Y-net, S-CSR and NSP-SFM are 1400%, 300% and 66.67% worse than BNSP-SFM.", "",
@@ -460,8 +463,8 @@ def claims(table: list[dict]) -> list[str]:
     q = top.get("bnsp_prior_k_col")
     extra = []
     if kc is not None and q is not None:
-        extra.append(f"Why: the trained Collision Network's mean k_col over the neighbour pairs is {kc:.1f} px/s^2 "
-                     f"(prior mean 50), i.e. it learned almost no repulsion at this budget; with k_col drawn from the "
+        extra.append(f"Why: the trained Collision Network's mean k_col over the neighbour pairs is {kc:.2f} m/s^2 "
+                     f"(prior mean {PriorConfig().k_col_mean:g}), i.e. it learned almost no repulsion at this budget; with k_col drawn from the "
                      f"prior instead (diagnostic) the rate at HNP {top['hnp']} is {100 * q['mean_rate']:.2f}% "
                      f"({q['mean_collisions']:.1f} collisions) against {100 * b['mean_rate']:.2f}% for the trained model.")
     return extra + [

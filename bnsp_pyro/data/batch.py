@@ -35,6 +35,8 @@ class SceneInfo:
         walkable: uint8 [rows, cols] walkable mask in the model frame (1 = walkable), or None.
         image: path of a reference image in the model frame, or None.
         collision_radius: disc radius for the collision rate, world units (0.2 m / 7.5 px).
+        px_per_m: model units (px) per metre, where the collision physics' radii (stated in metres) are
+            converted (:mod:`bnsp_pyro.physics`); None = ``physics.DEFAULT_PX_PER_M``.
     """
 
     name: str
@@ -44,6 +46,7 @@ class SceneInfo:
     walkable: np.ndarray | None = None
     image: str | None = None
     collision_radius: float = 0.2
+    px_per_m: float | None = None
 
 
 @dataclass(frozen=True, eq=False)

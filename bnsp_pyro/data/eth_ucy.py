@@ -68,8 +68,9 @@ def scene_info(stem: str) -> SceneInfo:
     walkable = read_walkable(root / "semantic_maps" / "ynet_oracle" / f"{key}_oracle.png")
     img = REFERENCE_IMAGES.get(key)
     image = str(root / "reference_images" / img) if img and (root / "reference_images" / img).exists() else None
+    centre = (walkable.shape[1] / 2, walkable.shape[0] / 2)  # (x, y) px: the physics' scale is taken here
     return SceneInfo(name=stem, transform=H, unit="m", obstacles=obstacle_points(walkable), walkable=walkable,
-                     image=image, collision_radius=COLLISION_RADIUS_M)
+                     image=image, collision_radius=COLLISION_RADIUS_M, px_per_m=H.px_per_world_unit(centre))
 
 
 def load_experiment(experiment: str, split: str) -> SceneWindows:

@@ -157,7 +157,9 @@ def walkable_from_mask(mask: np.ndarray, classes=WALKABLE_CLASSES) -> np.ndarray
 
 
 def scene_info(name: str, maps: bool = True) -> SceneInfo:
-    """SceneInfo of one SDD video (``coupa_0``): ``Scale(1.0)``, px, 7.5 px collision radius.
+    """SceneInfo of one SDD video (``coupa_0``): ``Scale(1.0)``, px, 7.5 px collision radius, and
+    ``px_per_m`` = 1 / the video's metres/pixel scale in ``estimated_scales.yaml`` (for hyang_1 the yaml's
+    own video1 value, not the one TrajNet's metre files used).
 
     Args:
         name: scene (video) name as in the data files.
@@ -176,8 +178,17 @@ def _scene_info(root: str, name: str, maps: bool) -> SceneInfo:  # cached per da
 
         walkable = walkable_from_mask(read_semantic_mask(name))
         obstacles = np.asarray(obstacle_points(walkable), dtype=np.float32).reshape(-1, 2)
+    scales = _scales(root)
+    if name not in scales:
+        raise DataError(f"{Path(root) / 'estimated_scales.yaml'}: no scale for SDD video {name!r}")
     return SceneInfo(name=name, transform=Scale(1.0), unit="px", obstacles=obstacles, walkable=walkable,
-                     image=str(image) if image else None, collision_radius=COLLISION_RADIUS_PX)
+                     image=str(image) if image else None, collision_radius=COLLISION_RADIUS_PX,
+                     px_per_m=1.0 / scales[name])
+
+
+@lru_cache(maxsize=None)
+def _scales(root: str) -> dict[str, float]:  # cached per data root
+    return read_scales(Path(root) / "estimated_scales.yaml")
 
 
 # ---- NSP pickles ------------------------------------------------------------------------------------

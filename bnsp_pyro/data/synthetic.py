@@ -7,11 +7,11 @@ preferred speed ``u ~ U(speed_min, speed_max)`` m/s, and leave on arrival (or wh
 plaza). Every ``dt`` = 0.4 s, for every agent ``i`` alive (model units, :mod:`bnsp_pyro.physics`):
 
     k_goal_i,t   ~ N(TRUE_K_GOAL_MEAN, TRUE_K_GOAL_SD)        per agent and step, 1/s
-    k_col_ij,t   ~ N(TRUE_K_COL_MEAN, TRUE_K_COL_SD)          per neighbour pair (same Omega_i rule), px/s^2
+    k_col_ij,t   ~ N(TRUE_K_COL_MEAN, TRUE_K_COL_SD)          per neighbour pair (same Omega_i rule), m/s^2
     k_env        = TRUE_K_ENV                                fixed, px^2/s^2
     F_goal = k_goal (u_px * (d - p)/|d - p| - v)    (goal_form "speed": goal_direction, T - t = |d - p| / (u_px dt))
     F_goal = k_goal ((d - p)/((T_i - t) dt) - v)     (goal_form "countdown": T_i = spawn + |d - s| / (u_px dt))
-    F_col  = sum_j k_col_ij exp(-|r_ij| / r_col) r_ij / |r_ij|                       (eq. repulsion)
+    F_col  = s sum_j k_col_ij exp(-|r_ij| / r_col) r_ij / |r_ij|, s = px_per_m, r_col = r_col_m s  (eq. repulsion)
     F_env  = k_env (p - c) / |p - c|^2, c = centroid of obstacle points in the box ahead (eq. f_env)
     v' = v + (F + xi) dt ;  p' = p + v' dt + eps,  xi ~ N(0, accel_noise_sd^2 I), eps ~ N(0, noise_sd_px^2 I)
 
@@ -38,13 +38,13 @@ from bnsp_pyro.data.transforms import Scale
 from bnsp_pyro.data.windows import make_windows
 from bnsp_pyro.obstacles import build_obstacle_grid, lookup, obstacle_points
 from bnsp_pyro.physics import (PhysicsConfig, collision_directions, environment_direction, goal_direction,
-                               neighbours, step, total_force)
+                               neighbours, radius_px, step, total_force)
 
-# Truth of the generator (ours; k_col and k_env equal the reference-code prior means, DESIGN section 4).
+# Truth of the generator (ours; k_col and k_env equal the prior means, DESIGN section 4; k_col in m/s^2).
 TRUE_K_GOAL_MEAN = 1.0      # 1/s (tau = 1 s; prior mean 1.1216)
 TRUE_K_GOAL_SD = 0.15       # 1/s
-TRUE_K_COL_MEAN = 50.0      # px/s^2
-TRUE_K_COL_SD = 10.0        # px/s^2
+TRUE_K_COL_MEAN = 1.0       # m/s^2 (the prior's mean; the recovery crowd's is off it)
+TRUE_K_COL_SD = 0.5         # m/s^2
 TRUE_K_ENV = 65.0           # px^2/s^2
 TRUE_NOISE_SD_PX = 1.0      # px, isotropic position noise per step
 FRAME_STEP = 10             # frame ids per 0.4 s step (ETH/UCY convention)
@@ -63,12 +63,12 @@ class SyntheticConfig:
         split_duration_s: (train, val, test) durations used by :func:`synthetic_split`, s.
         spawn_rate: mean number of agents entering per second.
         plaza_m: side of the square plaza, m.
-        px_per_m: model units per metre (so r_col = 100 px = 2.5 m, the obstacle box 50 px = 1.25 m).
+        px_per_m: model units per metre (r_col = 0.5 m = 20 px, the obstacle box 50 px = 1.25 m).
         rects: rectangular obstacles ``(x0, y0, x1, y1)``, m.
         circles: round obstacles ``(cx, cy, radius)``, m.
         speed_min, speed_max: preferred speed range, m/s.
         k_goal_mean, k_goal_sd: truth of k_goal, 1/s.
-        k_col_mean, k_col_sd: truth of k_col, px/s^2.
+        k_col_mean, k_col_sd: truth of k_col, m/s^2.
         k_env: truth of k_env, px^2/s^2.
         noise_sd_px: position noise sd per step, px.
         accel_noise_sd: acceleration noise sd per step and axis, px/s^2 (0 = none).
@@ -111,19 +111,20 @@ class SyntheticConfig:
 
 
 # The crowd for parameter recovery (benchmarks/recovery.py, tests/test_recovery.py): the model's goal form,
-# truths away from the priors (k_goal prior N(1.1216, 0.1255), k_env prior N(65, 10)), no position noise.
+# truths away from the priors (k_goal prior N(1.1216, 0.1255), k_col prior N(1, 0.5), k_env prior N(65, 10)), no position noise.
 # Nine pillars instead of the default obstacles, so that ~10% of agent-steps feel the environment force.
 PILLARS = ((6.0, 6.0, 0.6), (10.0, 10.0, 0.8), (14.0, 14.0, 0.6), (6.0, 14.0, 0.6), (14.0, 6.0, 0.6),
            (10.0, 4.5, 0.5), (10.0, 15.5, 0.5), (4.5, 10.0, 0.5), (15.5, 10.0, 0.5))
-RECOVERY = SyntheticConfig(goal_form="countdown", k_goal_mean=0.85, k_goal_sd=0.15, k_env=110.0, noise_sd_px=0.0,
-                           accel_noise_sd=4.0, rects=(), circles=PILLARS)
+RECOVERY = SyntheticConfig(goal_form="countdown", k_goal_mean=0.85, k_goal_sd=0.15, k_col_mean=2.0, k_col_sd=0.4,
+                           k_env=110.0, noise_sd_px=0.0, accel_noise_sd=4.0, rects=(), circles=PILLARS)
 
 
 TRUE_PARAMETERS = {
     "k_goal": {"dist": "Normal", "mean": TRUE_K_GOAL_MEAN, "sd": TRUE_K_GOAL_SD, "unit": "1/s",
                "per": "agent and step", "form": "k_goal * (u * unit(dest - p) - v)"},
-    "k_col": {"dist": "Normal", "mean": TRUE_K_COL_MEAN, "sd": TRUE_K_COL_SD, "unit": "px/s^2",
-              "per": "neighbour pair and step", "form": "k_col * exp(-|r|/r_col) r/|r|, r_col = 100 px"},
+    "k_col": {"dist": "Normal", "mean": TRUE_K_COL_MEAN, "sd": TRUE_K_COL_SD, "unit": "m/s^2",
+              "per": "approaching neighbour pair and step",
+              "form": "px_per_m * k_col * exp(-|r|/r_col) r/|r|, r_col = 0.5 m"},
     "k_env": {"dist": "fixed", "value": TRUE_K_ENV, "unit": "px^2/s^2",
               "form": "k_env * (p - c)/|p - c|^2, c = centroid of obstacle points in the 50 px box ahead"},
     "noise_sd": {"value": TRUE_NOISE_SD_PX, "unit": "px", "per": "agent, step and axis"},
@@ -253,7 +254,7 @@ def _simulate(cfg: SyntheticConfig) -> SimulationRecord:
             ident[slots] = torch.arange(next_id, next_id + slots.numel())
             next_id += slots.numel()
         # forces on every pool slot (dead slots are masked out of neighbours and discarded)
-        idx, nmask = neighbours(pos, vel, alive, pc)  # [P, N]
+        idx, nmask = neighbours(pos, vel, alive, pc, px_per_m=ppm)  # [P, N]
         k_col = cfg.k_col_mean + cfg.k_col_sd * torch.randn(idx.shape, generator=gen)  # [P, N]
         k_goal = cfg.k_goal_mean + cfg.k_goal_sd * torch.randn(P, generator=gen)  # [P]
         if cfg.goal_form == "speed":
@@ -261,10 +262,10 @@ def _simulate(cfg: SyntheticConfig) -> SimulationRecord:
         else:
             steps_left = (arrive - t).clamp_min(1.0)
         g_dir = goal_direction(pos, vel, dest, steps_left, pc.dt)
-        c_dir = collision_directions(pos, idx, nmask, pc.r_col, pc.eps)
+        c_dir = collision_directions(pos, idx, nmask, radius_px(pc.r_col_m, ppm), pc.eps)
         o_pts, o_mask = lookup(grid, scene0, pos[None])  # [1, P, K, 2]
         e_dir = environment_direction(pos, vel, o_pts[0], o_mask[0], pc)
-        force = total_force(k_goal, g_dir, k_col, c_dir, cfg.k_env, e_dir)
+        force = total_force(k_goal, g_dir, k_col, c_dir, cfg.k_env, e_dir, px_per_m=ppm)
         if cfg.accel_noise_sd > 0:
             force = force + cfg.accel_noise_sd * torch.randn(P, 2, generator=gen)
         noise = cfg.noise_sd_px * torch.randn(P, 2, generator=gen)
@@ -293,7 +294,8 @@ def scene_info(cfg: SyntheticConfig, split: str = "train", walkable: np.ndarray 
     """The :class:`SceneInfo` of a synthetic split (model frame = plaza pixels)."""
     walk = plaza_mask(cfg) if walkable is None else walkable
     return SceneInfo(name=f"synthetic_{split}", transform=Scale(cfg.px_per_m), unit="m",
-                     obstacles=obstacle_points(walk), walkable=walk, collision_radius=COLLISION_RADIUS_M)
+                     obstacles=obstacle_points(walk), walkable=walk, collision_radius=COLLISION_RADIUS_M,
+                     px_per_m=cfg.px_per_m)
 
 
 def simulate(cfg: SyntheticConfig = SyntheticConfig(), split: str = "train") -> tuple[Tracks, SceneInfo]:

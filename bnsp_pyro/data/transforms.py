@@ -74,6 +74,18 @@ class Homography:
     def to_json(self) -> dict:
         return {"kind": "homography", "H": [list(r) for r in self.H], "swap_xy": self.swap_xy}
 
+    def px_per_world_unit(self, px_point) -> float:
+        """Local scale at a pixel: ``sqrt |det J|`` of world -> pixel there (px per metre for ETH/UCY).
+
+        A perspective homography has no single scale (eth: 17-28 px/m across its image); the physics
+        takes the scale at one point per scene, the image centre (see :func:`bnsp_pyro.data.eth_ucy.scene_info`).
+        """
+        w = self.to_world(np.asarray(px_point, dtype=np.float64))
+        h = 1e-3
+        jx = (self.to_model(w + np.array([h, 0.0])) - self.to_model(w)) / h
+        jy = (self.to_model(w + np.array([0.0, h])) - self.to_model(w)) / h
+        return float(np.sqrt(abs(jx[0] * jy[1] - jx[1] * jy[0])))
+
 
 @dataclass(frozen=True)
 class Scale:

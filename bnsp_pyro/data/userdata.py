@@ -5,10 +5,14 @@ as the gcd of frame differences unless declared). Optional sidecars next to a fi
 
 * ``<stem>_H.txt`` or ``H.txt``: a 3x3 pixel -> world homography (world -> model uses its inverse);
 * ``<stem>_map.png`` or ``map.png``: a walkable map in that pixel frame (non-zero = walkable);
-* ``scene.json``: ``{"frame_step": 10, "unit": "m", "px_per_unit": 40, "swap_xy": false}``.
+* ``scene.json``: ``{"frame_step": 10, "unit": "m", "px_per_unit": 40, "swap_xy": false}``, and for
+  pixel data (``"unit": "px"``) ``"px_per_m"``: the camera's pixels per metre.
 
 Without a homography the model frame is ``px_per_unit * world`` (default 40 px per metre, close to the
 ETH/UCY cameras, so the paper's pixel hyperparameters keep their meaning; 1 for pixel data).
+The collision physics is stated in metres and needs the frame's pixels per metre: ``px_per_unit`` for
+metre data, the homography's local scale (at the map's centre, else at the world origin) with one, and
+``px_per_m`` from ``scene.json`` for pixel data (40 if it is not given: say it if your camera differs).
 A single file is split by time: the first 70% of its frames train, the next 10% validate, the last
 20% test. A window never spans a gap in the file's frames (a frame id missing between two present
 ones, at the file's frame step): the steps inside a window are 0.4 s each, so windows across a gap
@@ -40,7 +44,7 @@ def _options(folder: Path) -> dict:
         opts = json.loads(f.read_text())
     except json.JSONDecodeError as err:
         raise DataError(f"{f}: not valid JSON ({err.msg} at line {err.lineno})") from None
-    known = {"frame_step", "unit", "px_per_unit", "swap_xy"}
+    known = {"frame_step", "unit", "px_per_unit", "px_per_m", "swap_xy"}
     extra = set(opts) - known
     if extra:
         raise DataError(f"{f}: unknown keys {sorted(extra)} (known: {sorted(known)})")
@@ -71,8 +75,22 @@ def user_scene_info(path: Path, opts: dict) -> SceneInfo:
 
         obstacles = obstacle_points(walkable)
     radius = 0.2 if unit == "m" else 7.5
+    where = path.parent / "scene.json"
+    if unit == "m":
+        if "px_per_m" in opts:
+            raise DataError(f"{where}: px_per_m is for pixel data; metre data take it from px_per_unit or the homography")
+        if isinstance(transform, Homography):
+            at = ((walkable.shape[1] / 2, walkable.shape[0] / 2) if walkable is not None
+                  else transform.to_model(np.zeros(2)))
+            ppm = transform.px_per_world_unit(at)
+        else:
+            ppm = transform.scale
+    else:
+        ppm = opts.get("px_per_m", DEFAULT_PX_PER_M)
+        if not isinstance(ppm, (int, float)) or not np.isfinite(ppm) or ppm <= 0:
+            raise DataError(f"{where}: px_per_m must be a positive number, got {ppm!r}")
     return SceneInfo(name=path.stem, transform=transform, unit=unit, obstacles=obstacles, walkable=walkable,
-                     image=None, collision_radius=radius)
+                     image=None, collision_radius=radius, px_per_m=float(ppm))
 
 
 def _time_slice(tracks: Tracks, split: str) -> Tracks:
