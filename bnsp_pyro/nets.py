@@ -344,7 +344,7 @@ class CollisionNetwork(_RecurrentHead):
                 (default ``(pos, vel)``; the ground-truth-neighbours oracle passes their true states).
 
         Returns:
-            ``(mu [..., A, N], sigma [..., A, N] > 0, hidden)``: Normal over ``k_col`` (px/s^2) per pair;
+            ``(mu [..., A, N], sigma [..., A, N] > 0, hidden)``: Normal over ``k_col`` (m/s^2) per pair;
             masked slots return the prior ``(prior_mean, prior_sd)``.
         """
         hidden = self.advance(vel, hidden)

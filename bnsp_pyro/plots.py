@@ -21,6 +21,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.figure import Figure
 
+from bnsp_pyro.nets import K_COL_PRIOR_MEAN, K_COL_PRIOR_SD, K_GOAL_PRIOR_MEAN, K_GOAL_PRIOR_SD
+
 HISTORY_COLOUR = "tab:red"
 NEIGHBOUR_COLOUR = "tab:blue"
 SAMPLE_COLOUR = "tab:green"
@@ -33,8 +35,8 @@ ARROW_FRACTION = 3.0      # the longest mean-force arrow is this many median ste
 DT = 0.4                  # s per step (DESIGN section 3)
 
 # priors of the coefficients (DESIGN section 4, prior (code)): drawn as grey bands for reference
-PRIOR_K_GOAL = (1.1216, 0.1255)   # 1/s
-PRIOR_K_COL = (50.0, 10.0)        # px/s^2
+PRIOR_K_GOAL = (K_GOAL_PRIOR_MEAN, K_GOAL_PRIOR_SD)   # 1/s
+PRIOR_K_COL = (K_COL_PRIOR_MEAN, K_COL_PRIOR_SD)      # m/s^2 (the collision physics is in metres)
 PRIOR_K_ENV = (65.0, 10.0)        # px/s^2
 
 
@@ -190,7 +192,7 @@ def explanation_figure(history, samples, forces: Mapping[str, np.ndarray], *, tr
         _prior_band(a, PRIOR_K_COL, "k_col")
         _plot_k_col(a, steps_x, np.asarray(k_col, float), neighbour_id, max_neighbour_lines)
     a.set(title="collision coefficient k_col per neighbour", xlabel="future step (0.4 s each)",
-          ylabel="k_col [px/s^2]")
+          ylabel="k_col [m/s^2]")
     a.legend(fontsize=7, loc="upper right")
 
     a = fig.add_subplot(gs[2, 2])

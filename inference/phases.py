@@ -1,8 +1,8 @@
 """The phases of ``python -m inference.svi``, one function each (paper Algorithm 1; DESIGN section 5).
 
 * :func:`phase0`: the goal sampler (a seed ensemble of ``cfg.goal.members`` endpoint CVAEs).
-* :func:`phase1`: aleatoric, SVI with ``Trace_ELBO`` on the free-running force rollout, alternating the Goal Network
-  with the Collision Network + ``mu_env, sigma_env``; model selection on validation ADE given the true endpoints.
+* :func:`phase1`: aleatoric, SVI with ``Trace_ELBO`` on the free-running force rollout: the Goal Network, then the
+  Collision Network + ``mu_env, sigma_env`` on sampled goals (Algorithm 1's order), or the two alternating.
 * :func:`phase2`: epistemic, SVI with ``Trace_ELBO`` on the residual CVAE, every phase-1 parameter frozen.
 * :func:`policy`: the forecast policy, chosen on validation (:mod:`inference.policy`).
 * :func:`test`: the one pass over the test split.
@@ -30,7 +30,8 @@ from inference import distributed
 from inference.config import TrainConfig, to_dict
 from inference.fit import Checkpoint, PhaseSpec, fit
 from inference.forecast import draw_goals, forecast, score, seeded_windows, straight_line_to_goal, straight_lines_to_goals
-from inference.goals import GOAL_SAMPLER_FILE, goals_key, model_goals, save_test_goals, sampler_fingerprint
+from inference.goals import (GOAL_SAMPLER_FILE, goals_key, model_goals, sample_goals, save_test_goals,
+                             sampler_fingerprint)
 from inference.policy import ForecastPolicy, choose_policy, load_policy, load_selection, save_policy, POLICY_FILE
 from models.bnsp import BNSP, rollout_batch
 from models.goal_sampler import GoalSampler
@@ -117,25 +118,77 @@ def phase1_lr_overrides(model: BNSP, cfg: TrainConfig) -> dict:
     return over
 
 
-def phase1(cfg: TrainConfig, model: BNSP, ckpt: Checkpoint, data: Data, device, progress=True, log=print) -> dict:
-    """Aleatoric phase. Phase 1 learns trajectories *given* the endpoint, so its model selection scores exactly
-    that: validation ADE with the true endpoints as goals (validation data only)."""
+PHASE1_SCHEDULES = ("alternate", "algorithm1")
+GROUPS_PHASE1 = [("goal",), ("collision_env",)]
+COLLISION_PHASE = "phase1_collision"
 
+
+def phase1(cfg: TrainConfig, model: BNSP, ckpt: Checkpoint, data: Data, device, progress=True, log=print,
+           sampler: GoalSampler | None = None) -> dict:
+    """Aleatoric phase: SVI on the force rollout (``cfg.phase1_schedule``).
+
+    ``"alternate"``: the Goal Network alternates with the Collision Network + ``q(k_env)`` every step, both on the
+    true endpoints, and model selection is validation ADE given them. ``"algorithm1"`` (paper Algorithm 1's order):
+    the Goal Network alone on the true endpoints (selected the same way), then, with it frozen, the Collision
+    Network + ``q(k_env)`` for ``cfg.collision_steps`` steps (default ``phase1_steps``) that roll out to one draw of the goal sampler per agent
+    (the true endpoint already encodes the path that went around the others, so with it no repulsion is needed),
+    selected on validation best-of-K ADE with the sampler's goals, drawn once. Returns the last stage's state.
+    """
+    if cfg.phase1_schedule not in PHASE1_SCHEDULES:
+        raise DataError(f"phase1_schedule must be one of {PHASE1_SCHEDULES}, got {cfg.phase1_schedule!r}")
+    sequential = cfg.phase1_schedule == "algorithm1"
+    if sequential and sampler is None:
+        log("phase 1: phase1_schedule 'algorithm1' needs a goal sampler (phase0_steps > 0): alternating instead")
+        sequential = False
+    over = phase1_lr_overrides(model, cfg)
+    build = lambda w: rollout_batch(w, data.grids["train"], num_windows=len(data.train))  # noqa: E731
+    batches = _batcher(data.train, cfg, device, build)
+    spec = PhaseSpec("phase1", model.model, model.guide, GROUPS_PHASE1[:1] if sequential else GROUPS_PHASE1,
+                     cfg.lr_phase1, batches, _validation(cfg, model, data, device, "oracle"), cfg.phase1_steps,
+                     alternate_every=cfg.alternate_every, lr_overrides=over, eval_every=cfg.eval_every,
+                     checkpoint_every=cfg.checkpoint_every, patience=cfg.patience)
+    what = "the Goal Network alone" if sequential else "the Goal Network alternating with the Collision Network"
+    log(f"phase 1: {cfg.phase1_steps} SVI steps, {what}, batch {cfg.batch_size} windows; model selection on "
+        f"validation ADE given the true endpoints ({ORACLE}, validation split only)")
+    st = fit(model, spec, ckpt, model.train_only, log=log, progress=progress)
+    if not sequential:
+        return st
+    val_goals = draw_goals(data.val_sub, model_goals(sampler, ForecastPolicy(), seed=cfg.seed + 17),
+                           cfg.val_samples, chunk=cfg.eval_chunk)
+    steps = cfg.phase1_steps if cfg.collision_steps is None else cfg.collision_steps
+    spec = PhaseSpec(COLLISION_PHASE, model.model, model.guide, GROUPS_PHASE1[1:], cfg.lr_phase1,
+                     _on_sampled_goals(batches, sampler, cfg), _validation(cfg, model, data, device, val_goals),
+                     steps, lr_overrides=over, eval_every=cfg.eval_every,
+                     checkpoint_every=cfg.checkpoint_every, patience=cfg.patience)
+    log(f"phase 1 (collisions): {steps} SVI steps of the Collision Network and q(k_env), the Goal "
+        f"Network frozen, each agent rolled out to one goal-sampler draw; model selection on validation "
+        f"best-of-{cfg.val_samples} ADE with the sampler's goals (validation split only)")
+    return fit(model, spec, ckpt, model.train_only, log=log, progress=progress)
+
+
+def _validation(cfg: TrainConfig, model: BNSP, data: Data, device, goals):
     def validate():
         pred = forecast(model, data.val_sub, data.grids["val"], cfg.val_samples, residual=False,
-                        chunk=cfg.eval_chunk, device=device, goals="oracle")
+                        chunk=cfg.eval_chunk, device=device, goals=goals)
         m = score(data.val_sub, pred)
         return {"score": m["ade"], "val_ade": m["ade"], "val_fde": m["fde"]}
 
-    over = phase1_lr_overrides(model, cfg)
-    build = lambda w: rollout_batch(w, data.grids["train"], num_windows=len(data.train))  # noqa: E731
-    spec = PhaseSpec("phase1", model.model, model.guide, [("goal",), ("collision_env",)], cfg.lr_phase1,
-                     _batcher(data.train, cfg, device, build), validate, cfg.phase1_steps,
-                     alternate_every=cfg.alternate_every, lr_overrides=over, eval_every=cfg.eval_every,
-                     checkpoint_every=cfg.checkpoint_every, patience=cfg.patience)
-    log(f"phase 1: {cfg.phase1_steps} SVI steps, batch {cfg.batch_size} windows; model selection on validation "
-        f"ADE given the true endpoints ({ORACLE}, validation split only)")
-    return fit(model, spec, ckpt, model.train_only, log=log, progress=progress)
+    return validate
+
+
+def _on_sampled_goals(batches, sampler: GoalSampler, cfg: TrainConfig):
+    """``batches`` with each agent's goal replaced by one raw draw of the goal sampler from its observed history,
+    seeded by the step (a resumed run replays it)."""
+    raw = ForecastPolicy(num_candidates=1, decollide=False)
+
+    def out(step: int):
+        b = batches(step)
+        gen = torch.Generator().manual_seed(cfg.seed * 7919 + step)
+        with torch.no_grad():
+            g = sample_goals(sampler, b.hist.to(sampler.device), b.valid.to(sampler.device), 1, raw, generator=gen)
+        return b.with_goal(g[0].to(b.hist.device))
+
+    return out
 
 
 def residuals(model: BNSP, w: SceneWindows, grid, chunk: int, device) -> ResidualBatch:

@@ -67,7 +67,7 @@ def resolve(args) -> TrainConfig:
     if cfg.device == "cuda" and not torch.cuda.is_available():
         raise DataError("--device cuda: no CUDA device is available on this machine")
     for k in ("batch_size", "test_samples", "val_samples", "eval_every", "checkpoint_every", "goal.members",
-              "test_windows"):
+              "test_windows", "collision_steps"):
         v = getattr(cfg.goal, "members") if k == "goal.members" else getattr(cfg, k)
         if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
             raise DataError(f"config: {k} must be an integer >= 1, got {v!r}")
@@ -130,7 +130,7 @@ def train(cfg: TrainConfig, out: Path, resume: bool, progress: bool = True, log=
     t["phase0"] = time.time() - t_start - sum(t.values())
     model = BNSP(cfg.model).to(device)
     ckpt = Checkpoint(out / "checkpoint.pt", model, extra={"config": to_dict(cfg)})
-    st1 = phases.phase1(cfg, model, ckpt, data, device, progress, log)
+    st1 = phases.phase1(cfg, model, ckpt, data, device, progress, log, sampler=sampler)
     t["phase1"] = time.time() - t_start - sum(t.values())
     st2, r_train = phases.phase2(cfg, model, ckpt, data, device, progress, log)
     t["phase2"] = time.time() - t_start - sum(t.values())
@@ -185,10 +185,10 @@ def report(cfg: TrainConfig, out: Path, result: dict, data, model: BNSP, sampler
     if truth:
         from bnsp_pyro.data.synthetic import TRUE_K_COL_MEAN, TRUE_K_ENV, TRUE_K_GOAL_MEAN
     log(f"  learned coefficients (posterior means on the test histories){', beside the simulated truth' if truth else ''}:")
-    for name, val, true in (("k_goal", k_goal, TRUE_K_GOAL_MEAN if truth else None),
-                            ("k_col", k_col, TRUE_K_COL_MEAN if truth else None),
-                            ("k_env", float(model.mu_env.detach()), TRUE_K_ENV if truth else None)):
-        log(f"    {name:7s} {val:9.3f}" + (f"   simulated {true:g}" if true is not None else ""))
+    for name, val, true, unit in (("k_goal", k_goal, TRUE_K_GOAL_MEAN if truth else None, "1/s"),
+                                  ("k_col", k_col, TRUE_K_COL_MEAN if truth else None, "m/s^2"),
+                                  ("k_env", float(model.mu_env.detach()), TRUE_K_ENV if truth else None, "px^3/s^2")):
+        log(f"    {name:7s} {val:9.3f} {unit:8s}" + (f"   simulated {true:g}" if true is not None else ""))
     files = ["config.json", "checkpoint.pt", POLICY_FILE, "metrics.json", "predictions.npz"]
     files += ["predictions_phase1.npz"] if "phase1" in rows else []
     files += [] if sampler is None else [GOAL_SAMPLER_FILE]

@@ -212,3 +212,19 @@ def test_velocity_backtest_benchmark_writes_the_rules_choice_and_the_labelled_fu
         assert exc.value.code == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and says in err[0], err
+
+
+def test_physics_scan_rows_and_what_a_true_endpoint_does(tmp_path):
+    """The scan writes every row; to the true endpoints the force-free physics ends where the agent ended, and a
+    repulsion then only moves the endpoint away from it."""
+    from benchmarks import physics_scan
+
+    out = tmp_path / "scan.json"
+    res = physics_scan.main(["--data", "synthetic", "--windows", "6", "--out", str(out)])
+    assert json.loads(out.read_text())["rows"] == res["rows"]
+    per_goal = 1 + (len(physics_scan.K_COL) - 1) * len(physics_scan.R_COL_M) * 2
+    assert len(res["rows"]) == 2 * per_goal and 0.0 <= res["ground_truth_collision"] <= 1.0
+    row = {(r["goal"], r["r_col_m"], r["approaching_only"], r["k_col"]): r for r in res["rows"]}
+    free, pushed = row[("true", 0.3, True, 0.0)], row[("true", 2.5, False, 8.0)]
+    assert free["fde"] < 0.05 < pushed["fde"]
+    assert free["fde"] < row[("cv", 0.3, True, 0.0)]["fde"]

@@ -22,7 +22,7 @@ pytestmark = pytest.mark.filterwarnings("ignore:.*requires_grad=False")
 
 @pytest.fixture(scope="module")
 def scene():
-    """A model whose collision net pushes (k_col mean ~ 50 px/s^2), and a crowded synthetic test window."""
+    """A model whose collision net pushes (k_col at its prior mean, 1 m/s^2), and a crowded synthetic test window."""
     pyro.set_rng_seed(0)
     model = BNSP().eval()
     win = synthetic_split("test")

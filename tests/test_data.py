@@ -16,6 +16,7 @@ from bnsp_pyro.data.tracks import read_tracks, tracks_from_arrays
 from bnsp_pyro.data.transforms import Homography, Scale
 from bnsp_pyro.data.windows import make_windows
 from bnsp_pyro.errors import DataError
+from bnsp_pyro.obstacles import grid_for_scenes
 
 PROTOCOL_COUNTS = {"eth": 181, "hotel": 1053, "univ": 24334, "zara1": 2253, "zara2": 5833}
 
@@ -112,6 +113,20 @@ def test_walkable_map_and_obstacles(real_data):
     assert (info.walkable[rows, cols] == 0).mean() > 0.9  # obstacle points lie on non-walkable pixels
 
 
+def test_scene_scales_for_the_metre_physics(real_data):
+    """px per metre at each ETH/UCY image centre: zara and univ have diagonal homographies, eth a perspective one."""
+    from bnsp_pyro.data.eth_ucy import scene_info
+
+    assert scene_info("crowds_zara01").px_per_m == pytest.approx(43.22, abs=0.01)
+    assert scene_info("students001").px_per_m == pytest.approx(42.64, abs=0.01)
+    assert 17.0 < scene_info("biwi_eth").px_per_m < 28.0  # 17-28 px/m across eth's image
+    win = load_split("eth_ucy:zara1", "val")
+    grid = grid_for_scenes(win.scenes)
+    ppm = grid.scale(win.scene_idx)
+    assert ppm.shape == (len(win),) and torch.equal(ppm, torch.tensor([win.scenes[int(i)].px_per_m
+                                                                        for i in win.scene_idx], dtype=torch.float32))
+
+
 # ---------------------------------------------------------------- bad input
 def _write(tmp_path, text, name="t.txt"):
     p = tmp_path / name
@@ -176,6 +191,7 @@ def test_user_csv_with_header_and_homography(tmp_path):
     p = _write(tmp_path, "\n".join(rows) + "\n", "mine.csv")
     (tmp_path / "mine_H.txt").write_text("0.05 0 0\n0 0.05 0\n0 0 1\n")
     tr = load_split(str(p), "train")
+    assert tr.scenes[0].px_per_m == pytest.approx(20.0)  # 1 / 0.05 m per px
     assert len(tr) == 84 - 19 and tr.num_scored == 3 * len(tr)  # 84 train frames of 120
     # model units are pixels: world / 0.05
     a = tr.world[0, 0, 3]
@@ -229,3 +245,16 @@ def test_cli_bad_input_one_line(tmp_path):
     assert out.returncode != 0
     lines = [ln for ln in out.stderr.strip().splitlines() if ln.strip()]
     assert len(lines) == 1 and "NaN or infinite" in lines[0] and str(p) in lines[0], out.stderr
+
+
+def test_user_pixel_data_scale_from_scene_json(tmp_path):
+    rows = [f"{10 * k}\t{a}\t{30 * k:.1f}\t{40.0 * a:.1f}" for k in range(40) for a in (1, 2)]
+    p = _write(tmp_path, "\n".join(rows) + "\n", "cam.txt")
+    (tmp_path / "scene.json").write_text('{"unit": "px", "px_per_m": 25}')
+    assert load_split(str(p), "train").scenes[0].px_per_m == 25.0
+    (tmp_path / "scene.json").write_text('{"unit": "px", "px_per_m": -3}')
+    with pytest.raises(DataError, match="px_per_m must be a positive number"):
+        load_split(str(p), "train")
+    (tmp_path / "scene.json").write_text('{"unit": "m", "px_per_m": 25}')
+    with pytest.raises(DataError, match="px_per_m is for pixel data"):
+        load_split(str(p), "train")

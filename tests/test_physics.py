@@ -12,7 +12,7 @@ from bnsp_pyro.obstacles import build_obstacle_grid, lookup, obstacle_points
 from bnsp_pyro.physics import (DEFAULT_PX_PER_M, PhysicsConfig, collision_directions, environment_direction, gather_neighbours,
                                goal_direction, neighbours, step, total_force)
 
-CFG = PhysicsConfig()
+CFG = PhysicsConfig(approaching_only=False)  # the reference neighbour rule (range and field of view only)
 R_COL_PX = CFG.r_col_m * DEFAULT_PX_PER_M  # the default scale, px
 SUM = PhysicsConfig(env_reduce="sum")
 FAST = settings(max_examples=25, deadline=None)
@@ -66,6 +66,41 @@ def test_no_neighbour_beyond_radius_or_outside_fov():
     assert set(idx[2][mask[2]].tolist()) == {0}  # (50, 20) is 102 px away
     # masked slots point at the agent itself
     assert (idx[0][~mask[0]] == 0).all()
+
+
+def test_approaching_rule_keeps_closing_pairs_only():
+    """Default rule: j must also be closing in on i, (v_i - v_j) . (p_j - p_i) > 0."""
+    cfg = PhysicsConfig()
+    assert cfg.approaching_only
+    pos = torch.tensor([[0.0, 0.0], [30.0, 0.0], [30.0, 10.0], [20.0, -5.0]])
+    # 0 walks +x; 1 walks away faster (opening); 2 comes towards 0 (closing); 3 stands ahead (closing, 0 walks on)
+    vel = torch.tensor([[40.0, 0.0], [60.0, 0.0], [-40.0, 0.0], [0.0, 0.0]])
+    idx, mask = neighbours(pos, vel, torch.ones(4, dtype=torch.bool), cfg)
+    assert set(idx[0][mask[0]].tolist()) == {2, 3}
+    ref, rmask = neighbours(pos, vel, torch.ones(4, dtype=torch.bool), CFG)
+    assert set(ref[0][rmask[0]].tolist()) == {1, 2, 3}
+
+
+def test_collision_physics_is_the_same_in_metres_at_any_scale():
+    """The same scene in metres, drawn at 20 and at 45 px per metre, feels the same force in m/s^2, and the
+    neighbour range is 2 m at both."""
+    cfg = PhysicsConfig()
+    pos_m = torch.tensor([[0.0, 0.0], [0.6, 0.2], [1.9, 0.0], [2.1, 0.0]])
+    vel_m = torch.tensor([[1.2, 0.0], [-1.0, 0.0], [-1.0, 0.0], [-1.0, 0.0]])
+    valid = torch.ones(4, dtype=torch.bool)
+    forces = []
+    for s in (20.0, 45.0):
+        idx, mask = neighbours(pos_m * s, vel_m * s, valid, cfg, px_per_m=s)
+        assert set(idx[0][mask[0]].tolist()) == {1, 2}  # 2.1 m is out of range
+        c = collision_directions(pos_m * s, idx, mask, cfg.r_col_m * s)
+        f = total_force(torch.zeros(4), torch.zeros(4, 2), torch.full(idx.shape, 1.5), c, 0.0, torch.zeros(4, 2),
+                        px_per_m=s)
+        forces.append(f / s)  # m/s^2
+    torch.testing.assert_close(forces[0], forces[1])
+    d = 0.6 ** 2 + 0.2 ** 2
+    expect = -1.5 * math.exp(-math.sqrt(d) / cfg.r_col_m) * torch.tensor([0.6, 0.2]) / math.sqrt(d)
+    expect += -1.5 * math.exp(-1.9 / cfg.r_col_m) * torch.tensor([1.0, 0.0])
+    torch.testing.assert_close(forces[0][0], expect)
 
 
 def test_padding_agents_have_and_are_no_neighbours():

@@ -41,6 +41,14 @@ def csv(sdd_data):
 
 
 @pytest.fixture(scope="module")
+def test_scene_scale_from_the_yaml(sdd_data):
+    scales = sdd.read_scales()
+    info = sdd.scene_info("coupa_0", maps=False)
+    assert info.px_per_m == pytest.approx(1.0 / scales["coupa_0"]) and 30.0 < info.px_per_m < 45.0
+    with pytest.raises(DataError, match="no scale for SDD video"):
+        sdd.scene_info("nowhere_9", maps=False)
+
+
 def test_windows(sdd_data):
     return sdd.load_trajnet_test(maps=False)
 

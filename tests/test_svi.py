@@ -609,3 +609,28 @@ def test_budgets_scale_every_phase_and_the_policy_search(budget):
     got = svi.resolve(args)
     assert got.phase1_steps == 7 and got.phase0_steps == cfg.phase0_steps and got.policy_search == cfg.policy_search
     assert set(BUDGETS) == {"demo", "quick", "default"}
+
+
+def test_the_collision_stage_rolls_out_to_sampled_goals_seeded_by_the_step():
+    """phase1_schedule "algorithm1": the collision stage's batches have each agent's goal replaced by one goal-sampler
+    draw (seeded by the step, so a resume replays it); nothing else in the batch changes."""
+    from bnsp_pyro.data.synthetic import synthetic_split
+    from bnsp_pyro.obstacles import grid_for_scenes
+    from inference.config import TrainConfig
+    from inference.phases import _on_sampled_goals
+    from models.bnsp import rollout_batch
+    from models.goal_sampler import GoalSampler, GoalSamplerConfig
+
+    win = synthetic_split("val")
+    win = win.index(torch.arange(4))
+    grid = grid_for_scenes(win.scenes)
+    sampler = GoalSampler(GoalSamplerConfig(hist_hidden=(16,), feat_dim=8, enc_hidden=(16,), dec_hidden=(16,),
+                                            z_dim=4)).eval()
+    batches = _on_sampled_goals(lambda step: rollout_batch(win, grid), sampler, TrainConfig())
+    true = rollout_batch(win, grid)
+    g1, again, g2 = batches(1), batches(1).goal, batches(2).goal
+    real = win.rolled
+    assert g1.goal.shape == true.goal.shape and torch.isfinite(g1.goal).all()
+    assert not torch.allclose(g1.goal[real], true.goal[real]) and torch.equal(g1.goal, again)
+    assert not torch.equal(g1.goal, g2)
+    assert torch.equal(g1.hist, true.hist) and torch.equal(g1.future, true.future)

@@ -144,7 +144,7 @@ class SimulationRecord:
         xy_px: float64 [R, 2] positions, px.
         speed_px: float64 [R] speed after the step, px/s.
         k_goal: float32 [n] every sampled k_goal (alive agents), 1/s.
-        k_col: float32 [m] every sampled k_col of an active neighbour pair, px/s^2.
+        k_col: float32 [m] every sampled k_col of an active neighbour pair, m/s^2.
         walkable: uint8 [rows, cols] mask, 1 = walkable.
         dest_px: float32 [n_agents, 2] destination of each agent id, px.
         arrive_step: float32 [n_agents] scheduled arrival step ``T_i`` (simulation steps, frame / 10).
