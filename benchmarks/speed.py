@@ -145,7 +145,7 @@ def end_to_end(run: Path, speed: dict, rate_1thread: float) -> dict:
     from bnsp_pyro.io import load_checkpoint
     from inference.config import from_dict
     from inference.forecast import seeded_windows
-    from inference.phases import test_split
+    from inference.phases import COLLISION_PHASE, test_split
 
     cfg = from_dict(json.loads((run / "config.json").read_text()), str(run / "config.json"))
     metrics = json.loads((run / "metrics.json").read_text())
@@ -158,6 +158,9 @@ def end_to_end(run: Path, speed: dict, rate_1thread: float) -> dict:
     splits = {s: load_split(cfg.data, s) for s in ("train", "val", "test")}
     steps = {p: s["step"] for p, s in load_checkpoint(run / "checkpoint.pt")["phases"].items()}
     steps["phase0"] = load_checkpoint(run / "goal_sampler.pt")["phases"]["phase0"]["step"]
+    # Phase 1's two stages (Algorithm 1's order) each roll out both networks: every step is counted at the floor of
+    # one phase-1 SVI step.
+    steps["phase1"] += steps.pop(COLLISION_PHASE, 0)
     g = goal_sampler_macs(cfg.goal)
     S = max(int(cfg.goal.members), 1)
     K = cfg.test_samples

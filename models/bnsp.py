@@ -100,6 +100,12 @@ class BNSPConfig:
     # stays a site, unused): the reference code's goal-network-only configuration, and ablations.
     use_collision: bool = True
     use_environment: bool = True
+    # Soft non-overlap factor (ours, a departure; off = the paper): in training, every step adds
+    # -overlap_weight / 2 * gap^2 per rolled-out agent and other agent of its window, gap = how far (px) they are
+    # inside 2 * overlap_radius_m of each other beyond what the true positions were (pairs the data show that close
+    # cost nothing). In px^-2, like the 1 px observation scale: 1 weighs a px of overlap as a px of misfit.
+    overlap_weight: float = 0.0
+    overlap_radius_m: float = 0.2
 
 
 @dataclass
@@ -430,7 +436,33 @@ class BNSP(nn.Module):
                     d = dist.Normal(p.unsqueeze(-2), sigma).to_event(1)
                     pyro.sample(S.step_site(S.POS, t), d.mask(obs_mask if obs_mask is not None else agent_mask),
                                 obs=obs)
+                    if cfg.overlap_weight > 0 and batch.future is not None:
+                        gap = overlap_gaps(p, valid, batch.future[..., t - 1, :], batch.future_mask[..., t - 1],
+                                           physics.radius_px(2 * cfg.overlap_radius_m, ppm)[:, None, None])
+                        pyro.factor(S.step_site(S.OVERLAP, t),
+                                    (-0.5 * cfg.overlap_weight * gap.square().sum(-1)).unsqueeze(-1))
         return torch.stack(traj, -2)  # [..., W, A, F, 2]
+
+
+def overlap_gaps(p: torch.Tensor, valid: torch.Tensor, true: torch.Tensor, true_mask: torch.Tensor,
+                 disc: torch.Tensor) -> torch.Tensor:
+    """How far each pair of a window's rolled-out agents is inside ``disc`` beyond their true distance, px.
+
+    Args:
+        p: [..., W, A, 2] rolled-out positions. valid: [..., W, A]. true: [W, A, 2] true positions at that step,
+        annotated where ``true_mask`` [W, A]. disc: px, broadcastable to [W, A, A] (twice the disc radius).
+
+    Returns:
+        [..., W, A, A] ``relu(min(disc, |true_i - true_j|) - |p_i - p_j|)`` (the true distance only where both are
+        annotated), 0 on the diagonal and for padding.
+    """
+    d = (p.unsqueeze(-2) - p.unsqueeze(-3)).square().sum(-1).clamp_min(1e-12).sqrt()  # [..., W, A, A]
+    with torch.no_grad():
+        both = true_mask.unsqueeze(-1) & true_mask.unsqueeze(-2)
+        d_true = (true.unsqueeze(-2) - true.unsqueeze(-3)).norm(dim=-1)
+        limit = torch.where(both, torch.minimum(d_true, disc.expand_as(d_true)), disc.expand_as(d_true))
+        pair = valid.unsqueeze(-1) & valid.unsqueeze(-2) & ~torch.eye(p.shape[-2], dtype=torch.bool, device=p.device)
+    return torch.where(pair, torch.relu(limit - d), torch.zeros_like(d))
 
 
 @torch.no_grad()

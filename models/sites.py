@@ -21,6 +21,7 @@ K_GOAL = "k_goal"
 K_COL = "k_col"
 Z_RESIDUAL = "z_residual"
 POS = "pos"
+OVERLAP = "overlap"  # the optional soft non-overlap factor of training (BNSPConfig.overlap_weight)
 GOAL = "goal"
 
 WINDOWS_PLATE, WINDOWS_DIM = "windows", -3

@@ -19,7 +19,7 @@ from bnsp_pyro.data.synthetic import synthetic_split
 from bnsp_pyro.obstacles import grid_for_scenes
 from inference.fit import Checkpoint, save_atomic
 from models import sites as S
-from models.bnsp import BNSP, RolloutBatch, rollout_batch, sample_posterior_predictive, true_goals
+from models.bnsp import BNSP, BNSPConfig, RolloutBatch, rollout_batch, sample_posterior_predictive, true_goals
 from models.residual import residual_guide, residual_model, teacher_forced
 
 F = 12
@@ -249,10 +249,10 @@ def test_posterior_predictive_shape_finite_and_zero_padding(windows, residual):
 def test_ground_truth_neighbours_read_the_others_future_only(windows):
     """The paper's oracle setting: agents see the others at their true future positions. The default
     (predicted neighbours) never reads the future; with ground truth, moving the *others'* futures moves
-    an agent's forecast, while its *own* true future never reaches its own forecast."""
+    an agent's forecast, while its *own* true future reaches its own forecast only through the others'."""
     win, grid, n = windows
-    m = BNSP()
-    goal, _ = true_goals(win)
+    m = BNSP(BNSPConfig(physics=physics.PhysicsConfig(approaching_only=False)))  # range + field of view: a neighbour
+    goal, _ = true_goals(win)                                                   # moved ahead stays one
     K = 2
 
     def run(w, gt):
@@ -268,7 +268,9 @@ def test_ground_truth_neighbours_read_the_others_future_only(windows):
     a = int(d.min(1).values.argmin())
     others = win.pos.clone()
     rest = [b for b in range(win.num_agents) if b != a]
-    others[0, rest, 8:] += 10.0  # every other agent of window 0, future only
+    ahead = win.pos[0, a, -1] - win.pos[0, a, 7]  # towards its goal
+    ahead = 15.0 * ahead / ahead.norm().clamp_min(1e-6)
+    others[0, rest, 8:] = win.pos[0, a, 8:] + ahead  # every other agent of window 0 15 px ahead of a, future only
     w_others = dataclasses.replace(win, pos=others)
     own = win.pos.clone()
     own[0, a, 8:] += 10.0  # agent a's own future only
@@ -277,7 +279,9 @@ def test_ground_truth_neighbours_read_the_others_future_only(windows):
     torch.testing.assert_close(run(w_others, False), base)
     torch.testing.assert_close(run(w_own, False), base)
     assert not torch.allclose(run(w_others, True)[:, 0, a], base_gt[:, 0, a])
-    torch.testing.assert_close(run(w_own, True)[:, 0, a], base_gt[:, 0, a])
+    # Its own true future reaches its forecast only through the others' predictions (an unannotated neighbour is seen
+    # where it is forecast, and that forecast saw a at its true positions): not before the third step.
+    torch.testing.assert_close(run(w_own, True)[:, 0, a, :2], base_gt[:, 0, a, :2])
     assert not torch.allclose(base_gt[:, 0], base[:, 0])
 
 
@@ -568,3 +572,30 @@ def test_model_guide_and_predictive_keep_every_tensor_on_the_device(windows):
         assert out.device.type == "meta" and out.shape == (2, *win.rolled.shape, F, 2)
     finally:
         pyro.enable_validation(True)
+
+
+def test_overlap_gaps_by_hand():
+    """gap = relu(min(disc, true distance) - rolled-out distance), only between real agents."""
+    from models.bnsp import overlap_gaps
+
+    p = torch.tensor([[[0.0, 0.0], [10.0, 0.0], [100.0, 0.0], [0.0, 5.0]]])  # [W=1, A=4, 2]
+    valid = torch.tensor([[True, True, True, False]])
+    true = torch.tensor([[[0.0, 0.0], [12.0, 0.0], [100.0, 0.0], [0.0, 0.0]]])
+    gap = overlap_gaps(p, valid, true, torch.tensor([[True, True, True, True]]), torch.tensor(16.0))
+    assert gap[0, 0, 1] == pytest.approx(2.0) and gap[0, 1, 0] == pytest.approx(2.0)  # 12 px apart in truth
+    gap = overlap_gaps(p, valid, true, torch.tensor([[True, False, True, True]]), torch.tensor(16.0))
+    assert gap[0, 0, 1] == pytest.approx(6.0)  # not annotated: the disc
+    assert gap[0, 0, 2] == 0 and gap[0, 0, 0] == 0 and (gap[0, 3] == 0).all() and (gap[0, :, 3] == 0).all()
+
+
+def test_overlap_factor_only_in_training_and_only_when_switched_on(windows):
+    win, grid, n = windows
+    rb = rollout_batch(win, grid, num_windows=n)
+    names = lambda m: set(poutine.trace(m.model).get_trace(rb).nodes)  # noqa: E731
+    assert not any(k.startswith(S.OVERLAP) for k in names(BNSP()))
+    m = BNSP(BNSPConfig(overlap_weight=1.0))
+    tr = poutine.trace(m.model).get_trace(rb)
+    f = tr.nodes[S.step_site(S.OVERLAP, 3)]
+    assert f["type"] == "sample" and float(f["fn"].log_prob(f["value"]).sum()) <= 0
+    assert not any(k.startswith(S.OVERLAP) for k in poutine.trace(m.model).get_trace(rb.without_future()).nodes)
+    assert not any(k.startswith(S.OVERLAP) for k in poutine.trace(m.guide).get_trace(rb).nodes)

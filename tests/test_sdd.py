@@ -40,7 +40,6 @@ def csv(sdd_data):
     return sdd.read_trajnet_test_csv()
 
 
-@pytest.fixture(scope="module")
 def test_scene_scale_from_the_yaml(sdd_data):
     scales = sdd.read_scales()
     info = sdd.scene_info("coupa_0", maps=False)
@@ -49,6 +48,7 @@ def test_scene_scale_from_the_yaml(sdd_data):
         sdd.scene_info("nowhere_9", maps=False)
 
 
+@pytest.fixture(scope="module")
 def test_windows(sdd_data):
     return sdd.load_trajnet_test(maps=False)
 

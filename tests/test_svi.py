@@ -474,9 +474,10 @@ def test_real_data_slice_train_predict_evaluate_and_recompute(real_data, tmp_pat
 
 def test_seed_ensemble_is_one_batched_sampler_and_leaves_phases_1_and_2_unchanged(cli_run, crowd, tmp_path):
     """``goal.members = 2``: phase 0 trains both members as one batched model in one file (every weight with a
-    leading member dim of 2), from RNG state that is put back afterwards, so phases 1-2 end with the very
-    parameters of the default run (one sampler); the test goals then come from both members. Raising the members
-    of a trained run and resuming is a one-line error, not a silent retraining."""
+    leading member dim of 2), from RNG state that is put back afterwards, so phase 1's Goal Network stage ends with
+    the very parameters of the default run (one sampler; the collision stage rolls out to the sampler's draws, so it
+    differs); the test goals then come from both members. Raising the members of a trained run and resuming is a
+    one-line error, not a silent retraining."""
     proc0, out0 = cli_run
     assert proc0.returncode == 0, proc0.stderr[-2000:]
     data, _ = crowd
@@ -492,8 +493,8 @@ def test_seed_ensemble_is_one_batched_sampler_and_leaves_phases_1_and_2_unchange
     assert g.keys() == single.keys()
     assert all(g[k].shape == (2, *single[k].shape[1:]) and single[k].shape[0] == 1 for k in g)
     assert not torch.equal(g["dec.0.weight"][0], g["dec.0.weight"][1])
-    a = torch.load(out / "checkpoint.pt", weights_only=True)["model"]
-    b = torch.load(out0 / "checkpoint.pt", weights_only=True)["model"]
+    a = torch.load(out / "checkpoint.pt", weights_only=True)["phases"]["phase1"]["best_model"]
+    b = torch.load(out0 / "checkpoint.pt", weights_only=True)["phases"]["phase1"]["best_model"]
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     assert not np.array_equal(load_predictions(out / "predictions.npz").pred, load_predictions(out0 / "predictions.npz").pred)
     from inference.policy import load_selection

@@ -462,7 +462,11 @@ def claims(table: list[dict]) -> list[str]:
     kc = b.get("mean_k_col_loc")
     q = top.get("bnsp_prior_k_col")
     extra = []
-    if kc is not None and q is not None:
+    if kc is None and q is not None:
+        extra.append(f"Why: no approaching neighbour pair came within the neighbour range in the trained model's run, so "
+                     f"its Collision Network never acted; with k_col drawn from the prior instead (diagnostic) the rate at "
+                     f"HNP {top['hnp']} is {100 * q['mean_rate']:.2f}% against {100 * b['mean_rate']:.2f}%.")
+    elif kc is not None and q is not None:
         extra.append(f"Why: the trained Collision Network's mean k_col over the neighbour pairs is {kc:.2f} m/s^2 "
                      f"(prior mean {PriorConfig().k_col_mean:g}), i.e. it learned almost no repulsion at this budget; with k_col drawn from the "
                      f"prior instead (diagnostic) the rate at HNP {top['hnp']} is {100 * q['mean_rate']:.2f}% "

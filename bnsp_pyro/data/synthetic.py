@@ -72,6 +72,7 @@ class SyntheticConfig:
         k_env: truth of k_env, px^2/s^2.
         noise_sd_px: position noise sd per step, px.
         accel_noise_sd: acceleration noise sd per step and axis, px/s^2 (0 = none).
+        spawn_velocity_sd: sd of a velocity offset per axis at entry, m/s (0 = entering at the required velocity).
         goal_form: ``"speed"`` (desired velocity ``u`` towards the destination) or ``"countdown"``
             (the model's form, towards the destination at the agent's scheduled arrival step).
         max_agents: size of the agent pool (spawns are skipped while it is full).
@@ -100,6 +101,7 @@ class SyntheticConfig:
     k_env: float = TRUE_K_ENV
     noise_sd_px: float = TRUE_NOISE_SD_PX
     accel_noise_sd: float = 0.0
+    spawn_velocity_sd: float = 0.0
     goal_form: str = "speed"
     max_agents: int = 48
     spawn_inset_m: float = 0.3
@@ -115,8 +117,8 @@ class SyntheticConfig:
 # Nine pillars instead of the default obstacles, so that ~10% of agent-steps feel the environment force.
 PILLARS = ((6.0, 6.0, 0.6), (10.0, 10.0, 0.8), (14.0, 14.0, 0.6), (6.0, 14.0, 0.6), (14.0, 6.0, 0.6),
            (10.0, 4.5, 0.5), (10.0, 15.5, 0.5), (4.5, 10.0, 0.5), (15.5, 10.0, 0.5))
-RECOVERY = SyntheticConfig(goal_form="countdown", k_goal_mean=0.85, k_goal_sd=0.15, k_col_mean=2.0, k_col_sd=0.4,
-                           k_env=110.0, noise_sd_px=0.0, accel_noise_sd=4.0, rects=(), circles=PILLARS)
+RECOVERY = SyntheticConfig(goal_form="countdown", k_goal_mean=0.85, k_goal_sd=0.15, k_env=110.0, noise_sd_px=0.0,
+                           accel_noise_sd=4.0, rects=(), circles=PILLARS)
 
 
 TRUE_PARAMETERS = {
@@ -247,6 +249,8 @@ def _simulate(cfg: SyntheticConfig) -> SimulationRecord:
             s_t, d_t = torch.as_tensor(s, dtype=torch.float32), torch.as_tensor(d, dtype=torch.float32)
             pos[slots], dest[slots], speed[slots] = s_t, d_t, u
             vel[slots] = u[:, None] * (d_t - s_t) / (d_t - s_t).norm(dim=-1, keepdim=True)
+            if cfg.spawn_velocity_sd > 0:  # enter off the required velocity: the goal force then acts from the start
+                vel[slots] += cfg.spawn_velocity_sd * ppm * torch.randn(slots.numel(), 2, generator=gen)
             arrive[slots] = t + (d_t - s_t).norm(dim=-1) / (u * pc.dt)
             dests.append(d_t.numpy().copy())
             arrivals.append(arrive[slots].numpy().copy())
