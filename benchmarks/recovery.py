@@ -2,11 +2,18 @@
 
 ``python -m benchmarks.recovery [--steps N] [--out DIR]`` (``make bench-recovery``) simulates
 :data:`bnsp_pyro.data.synthetic.RECOVERY` (the model's own goal form; ``k_goal ~ N(0.85, 0.15)`` against the
-prior ``N(1.12, 0.13)`` and ``k_env = 110`` against ``N(65, 10)``, while ``k_col ~ N(50, 10)`` sits at its prior:
-with ``k_col ~ N(25, 5)`` the fit recovers ``k_col`` but neither ``k_goal`` nor ``k_env``, ``docs/history.md``,
-2026-12-22, third session), trains phase 1 (Algorithm 1's alternation, :func:`inference.fit.fit`; the last parameters are kept, no
-model selection: recovery asks where training converges) with the simulator's destinations and arrival
-steps as goals, and checks the issue's criteria:
+prior ``N(1.12, 0.13)`` and ``k_env = 110`` against ``N(65, 10)``, while ``k_col ~ N(1, 0.5)`` m/s^2 sits at its
+prior), trains phase 1 (the alternation, :func:`inference.fit.fit`; the last parameters are kept, no model
+selection: recovery asks where training converges) with the simulator's destinations and arrival steps as goals,
+and checks the issue's criteria.
+
+**Not met since the collision physics is in metres** (``docs/history.md``, 2026-12-22 fourth session): ``k_col``
+is recovered (0.98 against 0.99), but the learned ``k_goal`` stays near its prior (1.08 against 0.85) and
+``q(k_env)`` drifts on past 110 (148 at 400 steps, 164 at 1200), with ``k_col`` at its prior or off it
+(truth 2 m/s^2: learned 1.39), and with a 0.3 m/s velocity offset at entry or a 3x acceleration noise in the
+crowd. Under the pixel physics the 100 px potential braked everyone ahead and the goal force re-accelerated
+them, which is what identified ``k_goal``; the short-range repulsion leaves few such departures from the goal
+velocity. The criteria:
 
 * the central 90% interval of the learned ``q(k_env)`` holds the true ``k_env``;
 * the central 90% of the guide's ``k_goal`` and ``k_col`` draws (one per agent-step / neighbour pair-step) hold
@@ -236,10 +243,10 @@ def figure(res: dict, path: Path) -> None:
         ax[4].hist(kc, bins=60, range=(lo_c, hi_c), density=True, color="C1", alpha=0.5,
                    label="guide means (pair-steps)")
         ax[4].plot(xc, gauss(xc, tru["k_col_mean"], tru["k_col_sd"]), color="k",
-                   label=f"simulated N({tru['k_col_mean']:.0f}, {tru['k_col_sd']:.0f})")
-        ax[4].plot(xc, gauss(xc, *pk), color="grey", ls="--", label=f"prior N({pk[0]:.0f}, {pk[1]:.0f})")
+                   label=f"simulated N({tru['k_col_mean']:.2g}, {tru['k_col_sd']:.2g})")
+        ax[4].plot(xc, gauss(xc, *pk), color="grey", ls="--", label=f"prior N({pk[0]:.2g}, {pk[1]:.2g})")
         ax[4].axvspan(*res["k_col_interval90"], color="C1", alpha=0.12, label="guide draws, central 90%")
-        ax[4].set(xlabel="k_col (px/s$^2$)", ylabel="density", title="Collision coefficient: learned vs simulated")
+        ax[4].set(xlabel="k_col (m/s$^2$)", ylabel="density", title="Collision coefficient: learned vs simulated")
         ax[4].legend(fontsize=8)
     else:
         ax[4].set_axis_off()

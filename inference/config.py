@@ -47,11 +47,12 @@ class TrainConfig:
     patience: int = 6               # evaluations without validation improvement before stopping
     val_windows: int = 64           # seeded subset of the validation split used for model selection
     val_samples: int = 5            # K for validation best-of-K ADE of phase 1's model selection
-    phase1_schedule: str = "algorithm1"  # "algorithm1" (paper Algorithm 1's order): the Goal Network on the true
-                                    # endpoints, then the Collision Network + q(k_env) with it frozen, on one goal-
-                                    # sampler draw per agent (goals that do not encode the path around the others),
-                                    # selected on validation best-of-K with the sampler's goals (docs/departures.md).
-                                    # "alternate": the two alternate every step on the true endpoints (until 2026-12-22)
+    phase1_schedule: str = "alternate"  # "alternate": the Goal Network and the Collision Network + q(k_env) alternate
+                                    # every step on the true endpoints. "algorithm1" (paper Algorithm 1's order): the
+                                    # Goal Network on the true endpoints, then the Collision Network + q(k_env) with it
+                                    # frozen, on one goal-sampler draw per agent, selected on validation best-of-K with
+                                    # the sampler's goals. On zara1 validation neither beat the other beyond noise and
+                                    # "alternate" calibrates better (docs/tried.md, 2026-12-22 fourth session)
     collision_steps: int | None = None  # SVI steps of the collision stage ("algorithm1"); None = phase1_steps
     test_samples: int = 20          # K for the final test evaluation (best-of-20)
     eval_chunk: int = 32            # windows per forward pass when evaluating

@@ -94,7 +94,7 @@ def test_speed_goal_sampler_macs_by_hand_and_the_end_to_end_row(tmp_path):
     speed = json.loads((Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "speed" / "speed.json").read_text())
     e = end_to_end(run, speed, 50e9)
     assert list(e["stages"]) == ["load", "phase0", "phase1", "phase2", "policy", "test"]
-    assert e["phase_steps"] == {"phase0": TINY["phase0_steps"], "phase1": 2 + 2, "phase2": 2}  # goal + collision stage
+    assert e["phase_steps"] == {"phase0": TINY["phase0_steps"], "phase1": 2, "phase2": 2}
     for stage in ("phase0", "phase1", "phase2", "policy", "test"):
         r = e["stages"][stage]
         assert r["floor_s"] > 0 and abs(r["ratio_to_floor"] - r["seconds"] / r["floor_s"]) < 1e-9

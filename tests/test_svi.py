@@ -474,9 +474,9 @@ def test_real_data_slice_train_predict_evaluate_and_recompute(real_data, tmp_pat
 
 def test_seed_ensemble_is_one_batched_sampler_and_leaves_phases_1_and_2_unchanged(cli_run, crowd, tmp_path):
     """``goal.members = 2``: phase 0 trains both members as one batched model in one file (every weight with a
-    leading member dim of 2), from RNG state that is put back afterwards, so phase 1's Goal Network stage ends with
-    the very parameters of the default run (one sampler; the collision stage rolls out to the sampler's draws, so it
-    differs); the test goals then come from both members. Raising the members of a trained run and resuming is a
+    leading member dim of 2), from RNG state that is put back afterwards, so phase 1 ends with the very parameters
+    of the default run (one sampler; with phase1_schedule "algorithm1" only its first stage would, the collision
+    stage rolling out to the sampler's draws); the test goals then come from both members. Raising the members of a trained run and resuming is a
     one-line error, not a silent retraining."""
     proc0, out0 = cli_run
     assert proc0.returncode == 0, proc0.stderr[-2000:]
