@@ -16,8 +16,8 @@ Choices made here (the paper does not fix them), each a config field:
   ``((p^t - p^T) / L, v^t / V)`` and its goal input ``(p^T - p^t) / L``; the collision network's LSTM
   sees ``v_i / V`` only (an agent's absolute position carries no translation-invariant information) and
   its neighbour MLP ``((p_j - p_i) / L, (v_j - v_i) / V)``.
-* Outputs are parameterised around the prior (reference priors: ``k_goal ~ N(1.1216, 0.1255)``,
-  ``k_col ~ N(50, 10)``): ``mu = prior_mean + prior_sd * out_0``, ``sigma = prior_sd * exp(out_1)`` with
+* Outputs are parameterised around the prior (priors: ``k_goal ~ N(1.1216, 0.1255)``,
+  ``k_col ~ N(1, 0.5)`` m/s^2): ``mu = prior_mean + prior_sd * out_0``, ``sigma = prior_sd * exp(out_1)`` with
   ``out_1`` clamped to ``[log_ratio_min, log_ratio_max]``. The last layer starts at zero, so an untrained
   network returns the prior.
 * The reference code's MLPs use BatchNorm (``model_repulsion.py::MLP_BN``); we use plain ReLU MLPs,

@@ -90,7 +90,7 @@ class BNSPConfig:
     # Observation scale of pos_t, px. The paper's L_Bayes uses -1/2 |p_bar - p|^2 in pixels, i.e. a fixed
     # sigma of 1 px, under which the data dominate the per-pair, per-step coefficient priors. Learning
     # it (learn_sigma_obs=True, one scale per future step) finds the real misfit (~10 px on ETH/UCY),
-    # at which the N(50, 10) prior on every pair and step outweighs the data and pulls k_col back to
+    # at which the (then pixel) N(50, 10) prior on every pair and step outweighs the data and pulls k_col back to
     # the prior even where repulsion makes forecasts worse; so the default follows the paper.
     sigma_obs_init: float = 1.0
     learn_sigma_obs: bool = False
