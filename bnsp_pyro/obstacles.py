@@ -191,7 +191,7 @@ def grid_for_scenes(scenes, cfg: PhysicsConfig | None = None, **kwargs) -> Obsta
     """:func:`build_obstacle_grid` of ``SceneInfo.obstacles`` of each scene (index = ``scene_idx``), with
     each scene's ``px_per_m`` (``physics.DEFAULT_PX_PER_M`` where it states none)."""
     grid = build_obstacle_grid([s.obstacles for s in scenes], cfg, **kwargs)
-    ppm = [DEFAULT_PX_PER_M if getattr(s, "px_per_m", None) is None else float(s.px_per_m) for s in scenes]
+    ppm = [DEFAULT_PX_PER_M if s.px_per_m is None else float(s.px_per_m) for s in scenes]
     return replace(grid, px_per_m=torch.tensor(ppm, dtype=torch.float32))
 
 

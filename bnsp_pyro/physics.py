@@ -4,7 +4,7 @@ All functions run in *model units* (pixels, seconds) and are vectorised over arb
 dims ``...`` (samples ``S``, windows ``W``), agents ``A``, neighbours ``N`` and obstacle points ``K``.
 The coefficients ``k_goal``, ``k_col``, ``k_env`` are *arguments*: priors and networks live elsewhere.
 
-The collision physics is stated in metres (ours, docs/departures.md "Collision physics in metres"): the
+The collision physics is stated in metres (ours, docs/departures.md, "collision physics in metres"): the
 potential's radius ``r_col_m`` and the neighbour range ``neighbour_radius_m`` are converted per window
 through its scene's pixels per metre (``px_per_m``, from the homography or the SDD scale), and ``k_col``
 is in m/s^2, so that a pedestrian on eth (~22 px/m) and one on zara (~43 px/m) feel the same force at
@@ -156,7 +156,8 @@ def neighbours(pos: Tensor, vel: Tensor, valid: Tensor, cfg: PhysicsConfig,
         standing = vel.square().sum(-1) < cfg.eps * cfg.eps  # [..., A]
         in_fov = (cos > math.cos(math.radians(cfg.fov_deg) / 2)) | standing.unsqueeze(-1)
         eye = torch.eye(A, dtype=torch.bool, device=pos.device)
-        cand = valid.unsqueeze(-1) & valid.unsqueeze(-2) & ~eye & (dist < radius_px(cfg.neighbour_radius_m, px_per_m)) & in_fov
+        near = dist < radius_px(cfg.neighbour_radius_m, px_per_m)
+        cand = valid.unsqueeze(-1) & valid.unsqueeze(-2) & ~eye & near & in_fov
         if cfg.approaching_only:
             ov = vel if others_vel is None else others_vel
             closing = ((vel.unsqueeze(-2) - ov.unsqueeze(-3)) * d).sum(-1) > 0  # [..., A(i), A(j)]

@@ -1,8 +1,9 @@
 """The phases of ``python -m inference.svi``, one function each (paper Algorithm 1; DESIGN section 5).
 
 * :func:`phase0`: the goal sampler (a seed ensemble of ``cfg.goal.members`` endpoint CVAEs).
-* :func:`phase1`: aleatoric, SVI with ``Trace_ELBO`` on the free-running force rollout: the Goal Network, then the
-  Collision Network + ``mu_env, sigma_env`` on sampled goals (Algorithm 1's order), or the two alternating.
+* :func:`phase1`: aleatoric, SVI with ``Trace_ELBO`` on the free-running force rollout: the Goal Network alternating
+  with the Collision Network + ``mu_env, sigma_env`` (default), or the two in Algorithm 1's order, the second on
+  sampled goals.
 * :func:`phase2`: epistemic, SVI with ``Trace_ELBO`` on the residual CVAE, every phase-1 parameter frozen.
 * :func:`policy`: the forecast policy, chosen on validation (:mod:`inference.policy`).
 * :func:`test`: the one pass over the test split.
@@ -130,8 +131,9 @@ def phase1(cfg: TrainConfig, model: BNSP, ckpt: Checkpoint, data: Data, device, 
     ``"alternate"``: the Goal Network alternates with the Collision Network + ``q(k_env)`` every step, both on the
     true endpoints, and model selection is validation ADE given them. ``"algorithm1"`` (paper Algorithm 1's order):
     the Goal Network alone on the true endpoints (selected the same way), then, with it frozen, the Collision
-    Network + ``q(k_env)`` for ``cfg.collision_steps`` steps (default ``phase1_steps``) that roll out to one draw of the goal sampler per agent
-    (the true endpoint already encodes the path that went around the others, so with it no repulsion is needed),
+    Network + ``q(k_env)`` for ``cfg.collision_steps`` steps (default ``phase1_steps``) that roll out to one draw of
+    the goal sampler per agent (the true endpoint already encodes the path that went around the others, so with it
+    no repulsion is needed),
     selected on validation best-of-K ADE with the sampler's goals, drawn once. Returns the last stage's state.
     """
     if cfg.phase1_schedule not in PHASE1_SCHEDULES:

@@ -72,7 +72,6 @@ class SyntheticConfig:
         k_env: truth of k_env, px^2/s^2.
         noise_sd_px: position noise sd per step, px.
         accel_noise_sd: acceleration noise sd per step and axis, px/s^2 (0 = none).
-        spawn_velocity_sd: sd of a velocity offset per axis at entry, m/s (0 = entering at the required velocity).
         goal_form: ``"speed"`` (desired velocity ``u`` towards the destination) or ``"countdown"``
             (the model's form, towards the destination at the agent's scheduled arrival step).
         max_agents: size of the agent pool (spawns are skipped while it is full).
@@ -101,7 +100,6 @@ class SyntheticConfig:
     k_env: float = TRUE_K_ENV
     noise_sd_px: float = TRUE_NOISE_SD_PX
     accel_noise_sd: float = 0.0
-    spawn_velocity_sd: float = 0.0
     goal_form: str = "speed"
     max_agents: int = 48
     spawn_inset_m: float = 0.3
@@ -249,8 +247,6 @@ def _simulate(cfg: SyntheticConfig) -> SimulationRecord:
             s_t, d_t = torch.as_tensor(s, dtype=torch.float32), torch.as_tensor(d, dtype=torch.float32)
             pos[slots], dest[slots], speed[slots] = s_t, d_t, u
             vel[slots] = u[:, None] * (d_t - s_t) / (d_t - s_t).norm(dim=-1, keepdim=True)
-            if cfg.spawn_velocity_sd > 0:  # enter off the required velocity: the goal force then acts from the start
-                vel[slots] += cfg.spawn_velocity_sd * ppm * torch.randn(slots.numel(), 2, generator=gen)
             arrive[slots] = t + (d_t - s_t).norm(dim=-1) / (u * pc.dt)
             dests.append(d_t.numpy().copy())
             arrivals.append(arrive[slots].numpy().copy())
