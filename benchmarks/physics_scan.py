@@ -12,7 +12,9 @@ prior mean 65, ``k_col`` a constant in m/s^2 on every neighbour pair), the radii
 * ``cv``: the constant-velocity point 12 steps ahead, a goal that does not know who is in the way (what a sampled
   goal is like at forecast time).
 
-Rows: ``r_col_m`` x neighbour rule (``approaching_only`` or the reference range + field of view) x ``k_col``.
+Rows: ``r_col_m`` x neighbour rule (``approaching_only`` or the reference range + field of view) x ``anticipation_s``
+(the potential at the current distance or at the predicted closest approach within 1 s) x ``contact_radius_m``
+(whether neighbours closer than 0.5 m count in any direction) x ``k_col``.
 Each row has the scored agents' ADE/FDE (world units) and the joint collision rate at 0.2 m (sample = the one
 deterministic rollout of everyone together), beside the ground truth's rate on the same windows. Writes JSON
 (default ``benchmarks/results/physics_scan/<experiment>.json``) and prints a table.
@@ -36,8 +38,10 @@ from bnsp_pyro.metrics import collision_rate
 from bnsp_pyro.obstacles import environment_direction_at, grid_for_scenes
 from models.bnsp import PriorConfig, fill_history, true_goals
 
-R_COL_M = (0.3, 0.5, 1.0, 2.5)
-K_COL = (0.0, 0.5, 1.0, 2.0, 4.0, 8.0)  # m/s^2
+R_COL_M = (0.3, 0.5)
+ANTICIPATION_S = (0.0, 1.0)   # 0 = the current distance
+CONTACT_M = (0.0, 0.5)        # 0 = no personal space (the neighbour rule alone)
+K_COL = (0.0, 0.5, 1.0, 2.0, 4.0)  # m/s^2
 
 
 def parse_args(argv=None):
@@ -58,7 +62,8 @@ def rollout(win, grid, goal, pc: physics.PhysicsConfig, k_col: float, prior: Pri
     for t in range(1, F_FUT + 1):
         gdir = physics.goal_direction(p, v, goal, F_FUT - (t - 1), DT)
         idx, m = physics.neighbours(p, v, win.rolled, pc, px_per_m=ppm[:, None, None])
-        cdir = physics.collision_directions(p, idx, m, physics.radius_px(pc.r_col_m, ppm)[:, None, None, None])
+        cdir = physics.collision_directions(p, idx, m, physics.radius_px(pc.r_col_m, ppm)[:, None, None, None], vel=v,
+                                             anticipation=pc.anticipation_s)
         fcol = ppm[:, None, None] * (k_col * cdir * m[..., None]).sum(-2)
         fenv = prior.k_env_mean * environment_direction_at(grid, win.scene_idx, p, v, pc, win.rolled)
         force = physics.clamp_force(prior.k_goal_mean * gdir + fcol + fenv, pc.max_force)
@@ -92,22 +97,22 @@ def main(argv=None) -> dict:
     gt = float(collision_rate(win.world[:, :, H_OBS:], win.scored, radius)["rate"])
     print(f"{args.data} validation: {win.summary()}; ground-truth collision rate {100 * gt:.2f}% at {radius:g}")
     rows = []
+    settings = [(r, a, tau, c) for r in R_COL_M for a in (True, False) for tau in ANTICIPATION_S for c in CONTACT_M]
     for goal_name, goal in goals.items():
-        for r in R_COL_M:
-            for approaching in (True, False):
-                pc = dataclasses.replace(physics.PhysicsConfig(), r_col_m=r, approaching_only=approaching)
-                for k in K_COL:
-                    if k == 0 and (r != R_COL_M[0] or not approaching):
-                        continue  # no force: the same rollout whatever the radius and rule
-                    world = to_world(win, rollout(win, grid, goal, pc, k, prior))
-                    err = (world - win.world[:, :, H_OBS:]).norm(dim=-1)[win.scored]  # [n, F]
-                    row = {"goal": goal_name, "r_col_m": r, "approaching_only": approaching, "k_col": k,
-                           "ade": float(err.mean()), "fde": float(err[:, -1].mean()),
-                           "collision": float(collision_rate(world, win.scored, radius)["rate"])}
-                    rows.append(row)
-                    print(f"  {goal_name:4s} r_col {r:.1f} m {'approaching' if approaching else 'range+fov  '} "
-                          f"k_col {k:3.1f}: ADE {row['ade']:.4f} FDE {row['fde']:.4f} "
-                          f"collisions {100 * row['collision']:.2f}%", flush=True)
+        for k in K_COL:
+            for r, approaching, tau, contact in (settings[:1] if k == 0 else settings):  # k 0: no force, one rollout
+                pc = dataclasses.replace(physics.PhysicsConfig(), r_col_m=r, approaching_only=approaching,
+                                         anticipation_s=tau, contact_radius_m=contact)
+                world = to_world(win, rollout(win, grid, goal, pc, k, prior))
+                err = (world - win.world[:, :, H_OBS:]).norm(dim=-1)[win.scored]  # [n, F]
+                row = {"goal": goal_name, "r_col_m": r, "approaching_only": approaching, "anticipation_s": tau,
+                       "contact_radius_m": contact, "k_col": k, "ade": float(err.mean()),
+                       "fde": float(err[:, -1].mean()),
+                       "collision": float(collision_rate(world, win.scored, radius)["rate"])}
+                rows.append(row)
+                print(f"  {goal_name:4s} r_col {r:.1f} m {'approaching' if approaching else 'range+fov  '} "
+                      f"anticipation {tau:.0f} s contact {contact:.1f} m k_col {k:3.1f}: ADE {row['ade']:.4f} "
+                      f"FDE {row['fde']:.4f} collisions {100 * row['collision']:.2f}%", flush=True)
     res = {"command": f"python -m benchmarks.physics_scan --data {args.data} --windows {args.windows} "
                       f"--seed {args.seed}",
            "data": args.data, "split": "val", "windows": len(win), "scored": win.num_scored,

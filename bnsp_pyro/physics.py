@@ -62,8 +62,10 @@ import torch
 from torch import Tensor
 
 
-R_COL_M = 0.5               # m, potential radius (derivation: docs/departures.md)
+R_COL_M = 0.3               # m, potential radius (derivation: docs/departures.md)
 NEIGHBOUR_RADIUS_M = 2.0    # m, neighbour range (derivation: docs/departures.md)
+ANTICIPATION_S = 1.0        # s, horizon of the predicted closest approach (derivation: docs/departures.md)
+CONTACT_RADIUS_M = 0.5      # m, personal space: closer neighbours count in any direction (docs/departures.md)
 DEFAULT_PX_PER_M = 40.0     # px per metre where a scene states none (the synthetic crowd's and users' default)
 
 
@@ -79,6 +81,13 @@ class PhysicsConfig:
         approaching_only: a neighbour must also be closing in (``(v_i - v_j) . (p_j - p_i) > 0``): the
             repulsion acts on pairs that are getting closer, not on someone walking away ahead (ours;
             docs/departures.md). False = the reference rule (range and field of view only).
+        anticipation_s: the potential is evaluated at the pair's predicted closest approach within this
+            horizon, s, at their current relative velocity (ours; docs/departures.md): ``r_ij + v_ij tau`` with
+            ``tau = clamp(-(r_ij . v_ij) / |v_ij|^2, 0, anticipation_s)``, ``v_ij = v_i - v_j``. 0 = the paper's
+            current distance ``r_ij``.
+        contact_radius_m: neighbours closer than this, metres, count whatever their direction and whether or
+            not they are closing in (ours; docs/departures.md): without it a push from one neighbour sends an
+            agent into someone beside or behind her, who is outside her field of view. 0 = off.
         fov_deg: full field of view centred on the velocity, degrees (reference ``cos(pi/3)`` = 120 deg).
         max_neighbours: neighbour slots per agent (reference ``max_peds = 25``).
         env_reach: side of the obstacle box ahead of the agent, px (reference ``k_scope = 50``).
@@ -91,6 +100,8 @@ class PhysicsConfig:
     r_col_m: float = R_COL_M
     neighbour_radius_m: float = NEIGHBOUR_RADIUS_M
     approaching_only: bool = True
+    anticipation_s: float = ANTICIPATION_S
+    contact_radius_m: float = CONTACT_RADIUS_M
     fov_deg: float = 120.0
     max_neighbours: int = 25
     env_reach: float = 50.0
@@ -100,6 +111,9 @@ class PhysicsConfig:
     env_min_dist: float = 5.0       # px; |p - c| is clamped here, so F_env <= k_env / 5 px
     max_force: float = 1000.0       # px/s^2; the total force's magnitude is clamped to this
 
+
+# Below this anticipated distance (px) a pair is pushed along its current displacement (its direction is undefined).
+ANTICIPATED_MIN_PX = 1e-3
 
 # Half a pixel: the reference crops a 1-px line of the map when one velocity component is 0.
 ZERO_AXIS_HALF_WIDTH_PX = 0.5
@@ -128,7 +142,8 @@ def neighbours(pos: Tensor, vel: Tensor, valid: Tensor, cfg: PhysicsConfig,
     ``j`` is a neighbour of ``i`` if ``valid[i]``, ``valid[j]``, ``j != i``,
     ``|p_j - p_i| < cfg.neighbour_radius_m * px_per_m`` and ``p_j`` lies strictly inside the field of view
     (``cfg.fov_deg``, centred on ``v_i``); if ``|v_i| < cfg.eps`` every direction counts. With
-    ``cfg.approaching_only`` the pair must also be closing in: ``(v_i - v_j) . (p_j - p_i) > 0``.
+    ``cfg.approaching_only`` the pair must also be closing in: ``(v_i - v_j) . (p_j - p_i) > 0``. Whoever is
+    closer than ``cfg.contact_radius_m * px_per_m`` is a neighbour whatever the direction and closing speed.
 
     Args:
         pos: float [..., A, 2] positions, px.
@@ -162,6 +177,9 @@ def neighbours(pos: Tensor, vel: Tensor, valid: Tensor, cfg: PhysicsConfig,
             ov = vel if others_vel is None else others_vel
             closing = ((vel.unsqueeze(-2) - ov.unsqueeze(-3)) * d).sum(-1) > 0  # [..., A(i), A(j)]
             cand = cand & closing
+        if cfg.contact_radius_m > 0:
+            touching = dist < radius_px(cfg.contact_radius_m, px_per_m)
+            cand = cand | (valid.unsqueeze(-1) & valid.unsqueeze(-2) & ~eye & touching)
         key = torch.where(cand, dist, torch.full_like(dist, math.inf))
         top, idx = torch.topk(key, n, dim=-1, largest=False, sorted=True)  # [..., A, N]
         mask = torch.isfinite(top)
@@ -209,8 +227,9 @@ def goal_direction(pos: Tensor, vel: Tensor, goal: Tensor, steps_left, dt: float
 
 
 def collision_directions(pos: Tensor, idx: Tensor, mask: Tensor, r_col,
-                         eps: float = PhysicsConfig.eps, others: Tensor | None = None) -> Tensor:
-    """Repulsion of each neighbour per unit ``k_col`` (eq. repulsion).
+                         eps: float = PhysicsConfig.eps, others: Tensor | None = None, vel: Tensor | None = None,
+                         others_vel: Tensor | None = None, anticipation: float = 0.0) -> Tensor:
+    """Repulsion of each neighbour per unit ``k_col`` (eq. repulsion), at the current or the anticipated distance.
 
     Args:
         pos: float [..., A, 2] positions, px.
@@ -220,13 +239,26 @@ def collision_directions(pos: Tensor, idx: Tensor, mask: Tensor, r_col,
             :func:`radius_px` of ``cfg.r_col_m``).
         eps: norm clamp, px.
         others: optional [..., A, 2] positions of the other agents (default ``pos``; see :func:`neighbours`).
+        vel, others_vel: [..., A, 2] velocities, px/s (``others_vel`` defaults to ``vel``); needed when
+            ``anticipation`` > 0.
+        anticipation: horizon, s (:attr:`PhysicsConfig.anticipation_s`): ``r`` is then the predicted
+            displacement at the pair's closest approach within it, ``r_ij + (v_i - v_j) tau``; 0 = ``r_ij``.
 
     Returns:
         float [..., A, N, 2] ``-grad_r [r_col exp(-|r| / r_col)] = exp(-|r| / r_col) r / |r|`` with
-        ``r = p_i - p_j`` (unitless direction times a decay), zero where ``~mask``.
+        ``r = p_i - p_j`` (or its anticipated value; unitless direction times a decay), zero where ``~mask``.
+        A pair on course for the same spot (anticipated ``|r|`` <= 1e-3 px) is pushed along ``p_i - p_j``.
         ``F_col = px_per_m * (k_col[..., None] * out).sum(-2)`` in px/s^2 with ``k_col`` in m/s^2.
     """
     r = pos.unsqueeze(-2) - gather_neighbours(pos if others is None else others, idx)  # [..., A, N, 2]
+    if anticipation > 0:
+        if vel is None:
+            raise ValueError("collision_directions: anticipation > 0 needs the velocities (vel)")
+        vr = vel.unsqueeze(-2) - gather_neighbours(vel if others_vel is None else others_vel, idx)  # v_i - v_j
+        tau = (-(r * vr).sum(-1, keepdim=True) / vr.square().sum(-1, keepdim=True).clamp_min(eps * eps))
+        ahead = r + vr * tau.clamp(0.0, anticipation)  # [..., A, N, 2] displacement at the closest approach
+        # a pair on course for the very same spot keeps the direction of its current displacement
+        r = torch.where(ahead.square().sum(-1, keepdim=True) > ANTICIPATED_MIN_PX ** 2, ahead, r)
     dist = _safe_norm(r, eps).unsqueeze(-1)  # [..., A, N, 1]
     out = torch.exp(-dist / r_col) * r / dist
     # Two agents on the same spot (|r| <= eps: a track annotated twice, standing) push in no direction: zero

@@ -8,7 +8,8 @@ from pathlib import Path
 
 from bnsp_pyro.errors import DataError
 from inference.policy import PolicySearch
-from models.bnsp import BNSPConfig
+from bnsp_pyro.physics import PhysicsConfig
+from models.bnsp import BNSPConfig, PriorConfig
 from models.goal_sampler import GoalSamplerConfig
 
 
@@ -93,6 +94,12 @@ def to_dict(cfg) -> dict:
     return dataclasses.asdict(cfg)
 
 
+# Sections that define what a trained model computes: a saved config must state every field, so that a run made
+# before a field existed fails to load instead of running under today's default (configs given by users are merged
+# onto the defaults first, and are complete).
+COMPLETE = (PhysicsConfig, PriorConfig)
+
+
 def _build(cls, d: dict, where: str):
     if not isinstance(d, dict):
         raise DataError(f"{where}: expected a JSON object for {cls.__name__}")
@@ -100,6 +107,9 @@ def _build(cls, d: dict, where: str):
     unknown = set(d) - set(names)
     if unknown:
         raise DataError(f"{where}: unknown {cls.__name__} keys {sorted(unknown)}")
+    missing = set(names) - set(d)
+    if missing and cls in COMPLETE:
+        raise DataError(f"{where}: missing {cls.__name__} keys {sorted(missing)}")
     kw = {}
     for k, v in d.items():
         default = getattr(cls(), k)  # every field has a default

@@ -20,8 +20,8 @@ How the two forecasts are made comparable:
 * **Removing the environment** sets ``k_env`` to 0 (no obstacle force), everything else unchanged.
 
 Attribution (:func:`neighbour_forces`): the collision force neighbour j exerts on agent i at step t of sample k is
-``k_col_ij exp(-|r_ij| / r_col)`` along ``r_ij / |r_ij|`` (positive = repulsion), from the factual rollout's own
-draws and states. Everything is vectorised over samples, agents, neighbours and the counterfactual copies of a
+``k_col_ij exp(-|r_ij| / r_col)`` along ``r_ij / |r_ij|`` (positive = repulsion; ``r_ij`` the anticipated
+displacement of the physics), from the factual rollout's own draws and states (its record). Everything is vectorised over samples, agents, neighbours and the counterfactual copies of a
 window (which ride the window dim); the loop is over time steps inside the rollout.
 """
 from __future__ import annotations
@@ -131,29 +131,25 @@ def rollout_copies(model: BNSP, win: SceneWindows, grid, goals: Tensor, removed:
     return px, rec
 
 
-def neighbour_forces(rec: dict, hist_last: Tensor, px: Tensor, r_col_m: float, px_per_m: float,
-                     copy: int = 0) -> Tensor:
+def neighbour_forces(rec: dict, px_per_m: float, copy: int = 0) -> Tensor:
     """Signed collision force each agent exerts on each other in copy ``copy`` of a rollout, per sample and step:
-    ``s k_col_ij exp(-|r_ij| / (r_col_m s))`` px/s^2, ``s`` = px per metre (positive = repulsion; 0 where j is
-    not i's neighbour).
+    ``s k_col_ij exp(-|r_ij| / (r_col_m s))`` px/s^2 as the rollout applied it (``|r_ij|`` anticipated, see
+    :attr:`bnsp_pyro.physics.PhysicsConfig.anticipation_s`), ``s`` = px per metre (positive = repulsion; 0 where j
+    is not i's neighbour).
 
     Args:
-        rec: the record of :func:`rollout_copies`. hist_last: [A, 2] px, the last observed positions.
-        px: [K, C, A, F, 2] px, its positions. r_col_m: the potential's radius, m. px_per_m: the scene's scale.
+        rec: the record of :func:`rollout_copies`. px_per_m: the scene's scale.
 
     Returns:
         [K, F, A (i), A (j)].
     """
-    K, _, A, F, _ = px.shape
-    before = torch.cat([hist_last.expand(K, 1, A, 2), px[:, copy, :, :-1].transpose(1, 2)], 1)  # [K, F, A, 2]
-    out = px.new_zeros(K, F, A, A)
+    F = len(rec["k_col"])
+    K, _, A, _ = rec["k_col"][0].shape
+    out = rec["k_col"][0].new_zeros(K, F, A, A)
     for t in range(F):
-        k_col = rec["k_col"][t][:, copy]  # [K, A, N]
+        k_col, decay = rec["k_col"][t][:, copy], rec["col_decay"][t][:, copy]  # [K, A, N]
         idx, m = rec["neighbour_idx"][t][:, copy], rec["neighbour_mask"][t][:, copy]
-        p = before[:, t]  # [K, A, 2]
-        pj = torch.gather(p[:, None].expand(K, A, A, 2), 2, idx[..., None].expand(*idx.shape, 2))  # [K, A, N, 2]
-        d = (p[:, :, None] - pj).norm(dim=-1)
-        f = torch.where(m, px_per_m * k_col * torch.exp(-d / (r_col_m * px_per_m)), torch.zeros_like(k_col))
+        f = torch.where(m, px_per_m * k_col * decay, torch.zeros_like(k_col))
         out[:, t].scatter_add_(-1, idx, f)
     return out
 
@@ -214,9 +210,8 @@ def counterfactual(model: BNSP, windows: SceneWindows, grid, w: int, agent: int,
     win = _window(windows, w)
     K, A = goals.shape[0], win.num_agents
     noise = draw_noise(K, A, model.cfg.cvae.z_dim, seed)
-    hist_last = win.pos[0, :, H_OBS - 1]
     px, rec = rollout_copies(model, win, grid, goals, [None], noise, chosen)
-    forces = neighbour_forces(rec, hist_last, px, model.cfg.physics.r_col_m, window_px_per_m(grid, win))[:, :, agent]
+    forces = neighbour_forces(rec, window_px_per_m(grid, win))[:, :, agent]
     if remove is None:
         strength = forces.abs().mean((0, 1))
         strength[agent] = -1.0
@@ -270,7 +265,6 @@ def faithfulness(model: BNSP, windows: SceneWindows, grid, goals: Tensor, chosen
     K = goals.shape[0]
     g = torch.Generator().manual_seed(int(seed) + 1)
     tops, rands, skipped = [], [], 0
-    r_col_m = model.cfg.physics.r_col_m
     import time
 
     t0, W = time.time(), len(windows)
@@ -284,8 +278,7 @@ def faithfulness(model: BNSP, windows: SceneWindows, grid, goals: Tensor, chosen
         noise = draw_noise(K, A, model.cfg.cvae.z_dim, seed + w)
         gw = goals[:, w:w + 1, :A]
         px, rec = rollout_copies(model, win, grid, gw, [None], noise, chosen)
-        strength = neighbour_forces(rec, win.pos[0, :, H_OBS - 1], px, r_col_m,
-                                    window_px_per_m(grid, win)).abs().mean((0, 1))  # [A (i), A (j)]
+        strength = neighbour_forces(rec, window_px_per_m(grid, win)).abs().mean((0, 1))  # [A (i), A (j)]
         strength.fill_diagonal_(0.0)
         near = strength > 0  # [A (i), A (j)]: j exerted a collision force on i in the forecast
         able = win.scored[0] & (near.sum(1) >= 2)

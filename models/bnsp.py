@@ -294,7 +294,8 @@ class BNSP(nn.Module):
         Args:
             record: if a dict, each step appends its coefficients and force vectors to lists under
                 ``k_goal`` [..., W, A], ``k_col`` [..., W, A, N], ``k_env`` [...], ``F_goal``/``F_col``/``F_env``
-                [..., W, A, 2] (px/s^2), ``neighbour_idx``/``neighbour_mask`` [..., W, A, N] (diagnostics).
+                [..., W, A, 2] (px/s^2), ``neighbour_idx``/``neighbour_mask`` [..., W, A, N] (diagnostics), ``col_decay``
+                [..., W, A, N] ``exp(-|r_ij| / r_col)`` of each slot (0 where masked; ``|r_ij|`` anticipated).
 
         Returns:
             float32 [..., W, A, F, 2] the rolled-out positions (model units).
@@ -384,7 +385,8 @@ class BNSP(nn.Module):
                     o_p, o_v = (None, None) if others is None else others
                     idx, nmask = physics.neighbours(p, v, valid, pc, others=o_p, px_per_m=ppm_pairs,
                                                     others_vel=o_v)  # [..., W, A, N]
-                    cdir = physics.collision_directions(p, idx, nmask, r_col, others=o_p)  # [..., W, A, N, 2]
+                    cdir = physics.collision_directions(p, idx, nmask, r_col, others=o_p, vel=v, others_vel=o_v,
+                                                        anticipation=pc.anticipation_s)  # [..., W, A, N, 2]
                     if is_guide:
                         hc = self.col_net.advance(v_rows, hc)
                         f_i = rows.unpack(self.col_net.state_out(hc[0]))  # [..., W, A, 16], 0 on padding
@@ -411,7 +413,8 @@ class BNSP(nn.Module):
                 if record is not None:
                     for key, val in (("k_goal", k_goal[..., 0]), ("k_col", k_col), ("k_env", k_env),
                                      ("F_goal", f_goal), ("F_col", f_col), ("F_env", f_env),
-                                     ("neighbour_idx", idx), ("neighbour_mask", nmask & agent_mask)):
+                                     ("neighbour_idx", idx), ("neighbour_mask", nmask & agent_mask),
+                                     ("col_decay", cdir.norm(dim=-1) if cfg.use_collision else k_col)):
                         record.setdefault(key, []).append(val)
                 p, v, p_bar = physics.step(p, v, force, pc.dt)
                 if residual:

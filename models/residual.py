@@ -82,7 +82,8 @@ def teacher_forced(bnsp: BNSP, win: SceneWindows, grid: ObstacleGrid) -> Residua
         if cfg.use_collision:
             idx, nmask = physics.neighbours(p, v, valid_all[:, :, c], pc, px_per_m=ppm)
             mc, _, hc = bnsp.col_net(p, v, idx, nmask, hc)
-            cdir = physics.collision_directions(p, idx, nmask, physics.radius_px(pc.r_col_m, ppm[..., None]))
+            cdir = physics.collision_directions(p, idx, nmask, physics.radius_px(pc.r_col_m, ppm[..., None]), vel=v,
+                                                anticipation=pc.anticipation_s)
             force = force + ppm * (mc[..., None] * cdir * nmask[..., None]).sum(-2)
         if cfg.use_environment:
             force = force + bnsp.mu_env * environment_direction_at(grid, win.scene_idx, p, v, pc,

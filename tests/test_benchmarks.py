@@ -222,9 +222,11 @@ def test_physics_scan_rows_and_what_a_true_endpoint_does(tmp_path):
     out = tmp_path / "scan.json"
     res = physics_scan.main(["--data", "synthetic", "--windows", "6", "--out", str(out)])
     assert json.loads(out.read_text())["rows"] == res["rows"]
-    per_goal = 1 + (len(physics_scan.K_COL) - 1) * len(physics_scan.R_COL_M) * 2
+    settings = len(physics_scan.R_COL_M) * 2 * len(physics_scan.ANTICIPATION_S) * len(physics_scan.CONTACT_M)
+    per_goal = 1 + (len(physics_scan.K_COL) - 1) * settings
     assert len(res["rows"]) == 2 * per_goal and 0.0 <= res["ground_truth_collision"] <= 1.0
-    row = {(r["goal"], r["r_col_m"], r["approaching_only"], r["k_col"]): r for r in res["rows"]}
-    free, pushed = row[("true", 0.3, True, 0.0)], row[("true", 2.5, False, 8.0)]
+    row = {(r["goal"], r["r_col_m"], r["approaching_only"], r["anticipation_s"], r["contact_radius_m"], r["k_col"]): r
+           for r in res["rows"]}
+    free, pushed = row[("true", 0.3, True, 0.0, 0.0, 0.0)], row[("true", 0.5, False, 1.0, 0.5, 4.0)]
     assert free["fde"] < 0.05 < pushed["fde"]
-    assert free["fde"] < row[("cv", 0.3, True, 0.0)]["fde"]
+    assert free["fde"] < row[("cv", 0.3, True, 0.0, 0.0, 0.0)]["fde"]

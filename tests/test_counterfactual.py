@@ -4,6 +4,8 @@ An untrained BNSP with the default networks on synthetic windows: the properties
 """
 from __future__ import annotations
 
+import dataclasses
+
 import pyro
 import pytest
 import torch
@@ -13,7 +15,8 @@ from bnsp_pyro.data.synthetic import synthetic_split
 from bnsp_pyro.obstacles import grid_for_scenes
 from inference.counterfactual import (ENVIRONMENT, counterfactual, draw_noise, faithfulness, neighbour_forces,
                                       rollout_copies, window_px_per_m)
-from models.bnsp import BNSP
+from bnsp_pyro.physics import PhysicsConfig
+from models.bnsp import BNSP, BNSPConfig
 
 K = 4
 CHOSEN = {"goal_gain": 1.0, "velocity_steps": 1}
@@ -58,7 +61,7 @@ def test_removing_an_agent_nobody_feels_changes_nobody(scene):
     g[:, 0, far] += 5000.0
     noise = draw_noise(K, one.num_agents, model.cfg.cvae.z_dim, seed=0)
     px, rec = rollout_copies(model, moved, grid, g, [None, far], noise, CHOSEN)
-    forces = neighbour_forces(rec, moved.pos[0, :, H_OBS - 1], px, model.cfg.physics.r_col_m, window_px_per_m(grid, moved))
+    forces = neighbour_forces(rec, window_px_per_m(grid, moved))
     assert (forces[..., far] == 0).all()  # nobody's neighbour
     keep = [a for a in range(one.num_agents) if a != far]
     assert torch.equal(px[:, 0, keep], px[:, 1, keep])
@@ -70,11 +73,16 @@ def test_removing_an_agent_nobody_feels_changes_nobody(scene):
 
 
 def test_pair_forces_add_up_to_the_recorded_collision_force(scene):
-    """sum_j f_ij r_ij / |r_ij| over the attributed pair forces is the rollout's own F_col, every sample and step."""
-    model, _, grid, _, one, goals = scene
+    """sum_j f_ij r_ij / |r_ij| over the attributed pair forces is the rollout's own F_col, every sample and step.
+
+    At the paper's current distance (``anticipation_s`` 0), where the direction is the positions' own; the
+    anticipated case is the same record (``col_decay``), checked against the physics in tests/test_physics.py."""
+    _, _, grid, _, one, goals = scene
+    pyro.set_rng_seed(0)
+    model = BNSP(BNSPConfig(physics=dataclasses.replace(PhysicsConfig(), anticipation_s=0.0))).eval()
     noise = draw_noise(K, one.num_agents, model.cfg.cvae.z_dim, seed=1)
     px, rec = rollout_copies(model, one, grid, goals, [None], noise, CHOSEN)
-    f = neighbour_forces(rec, one.pos[0, :, H_OBS - 1], px, model.cfg.physics.r_col_m, window_px_per_m(grid, one))  # [K, F, A, A]
+    f = neighbour_forces(rec, window_px_per_m(grid, one))  # [K, F, A, A]
     A = one.num_agents
     before = torch.cat([one.pos[0, :, H_OBS - 1].expand(K, 1, A, 2), px[:, 0, :, :-1].transpose(1, 2)], 1)
     r = before[:, :, :, None] - before[:, :, None, :]  # [K, F, A, A, 2]

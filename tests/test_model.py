@@ -303,7 +303,8 @@ def test_recorded_force_draws_are_coefficient_times_direction(windows):
     gdir = physics.goal_direction(p, v, goal, steps, pc.dt)  # [W, A, 2]
     ppm = grid.scale(win.scene_idx)[:, None, None]  # [W, 1, 1] px per metre
     idx, nmask = physics.neighbours(p, v, rb.valid, pc, px_per_m=ppm)
-    cdir = physics.collision_directions(p, idx, nmask, physics.radius_px(pc.r_col_m, ppm[..., None]))
+    cdir = physics.collision_directions(p, idx, nmask, physics.radius_px(pc.r_col_m, ppm[..., None]), vel=v,
+                                        anticipation=pc.anticipation_s)
     pts, pm = lookup(grid, win.scene_idx, p)
     edir = physics.environment_direction(p, v, pts, pm, pc)
     kg, kc, ke = rec["k_goal"][0], rec["k_col"][0], rec["k_env"][0]  # [K, W, A], [K, W, A, N], [K, 1, 1, 1]
@@ -313,6 +314,7 @@ def test_recorded_force_draws_are_coefficient_times_direction(windows):
     ke = ke if ke.dim() == 0 else ke.reshape(-1, 1, 1, 1)  # one global draw (shared here) or one per sample
     torch.testing.assert_close(rec["F_env"][0][:, real], (ke * edir).expand(K, *edir.shape)[:, real])
     assert (rec["F_col"][0][:, real].norm(dim=-1) > 0).any()  # the case has active neighbours
+    torch.testing.assert_close(rec["col_decay"][0][:, real], cdir.norm(dim=-1).expand(K, *nmask.shape)[:, real])
 
 
 def _pad_agent(rb: RolloutBatch, offset: float = 30.0) -> RolloutBatch:

@@ -12,7 +12,8 @@ from bnsp_pyro.obstacles import build_obstacle_grid, lookup, obstacle_points
 from bnsp_pyro.physics import (DEFAULT_PX_PER_M, PhysicsConfig, collision_directions, environment_direction, gather_neighbours,
                                goal_direction, neighbours, step, total_force)
 
-CFG = PhysicsConfig(approaching_only=False)  # the reference neighbour rule (range and field of view only)
+# The reference neighbour rule (range and field of view only, no personal space); the potential at the current distance
+CFG = PhysicsConfig(approaching_only=False, contact_radius_m=0.0, anticipation_s=0.0)
 R_COL_PX = CFG.r_col_m * DEFAULT_PX_PER_M  # the default scale, px
 SUM = PhysicsConfig(env_reduce="sum")
 FAST = settings(max_examples=25, deadline=None)
@@ -70,8 +71,8 @@ def test_no_neighbour_beyond_radius_or_outside_fov():
 
 def test_approaching_rule_keeps_closing_pairs_only():
     """Default rule: j must also be closing in on i, (v_i - v_j) . (p_j - p_i) > 0."""
-    cfg = PhysicsConfig()
-    assert cfg.approaching_only
+    cfg = PhysicsConfig(contact_radius_m=0.0)
+    assert PhysicsConfig().approaching_only
     pos = torch.tensor([[0.0, 0.0], [30.0, 0.0], [30.0, 10.0], [20.0, -5.0]])
     # 0 walks +x; 1 walks away faster (opening); 2 comes towards 0 (closing); 3 stands ahead (closing, 0 walks on)
     vel = torch.tensor([[40.0, 0.0], [60.0, 0.0], [-40.0, 0.0], [0.0, 0.0]])
@@ -79,6 +80,58 @@ def test_approaching_rule_keeps_closing_pairs_only():
     assert set(idx[0][mask[0]].tolist()) == {2, 3}
     ref, rmask = neighbours(pos, vel, torch.ones(4, dtype=torch.bool), CFG)
     assert set(ref[0][rmask[0]].tolist()) == {1, 2, 3}
+
+
+def test_personal_space_counts_anyone_close_in_any_direction():
+    """Within contact_radius_m (0.5 m) a neighbour counts behind, beside and walking away; beyond it the rule applies."""
+    cfg = PhysicsConfig()
+    s = DEFAULT_PX_PER_M
+    # 0 walks +x; 1 beside at 0.4 m walking alongside (not closing, outside the field of view); 2 behind at 0.45 m;
+    # 3 beside at 0.6 m walking alongside (outside personal space); 4 ahead at 1 m walking away faster
+    pos = torch.tensor([[0.0, 0.0], [0.0, 0.4], [-0.45, 0.0], [0.0, -0.6], [1.0, 0.0]]) * s
+    vel = torch.tensor([[1.0, 0.0], [1.0, 0.0], [1.0, 0.0], [1.0, 0.0], [1.5, 0.0]]) * s
+    idx, mask = neighbours(pos, vel, torch.ones(5, dtype=torch.bool), cfg, px_per_m=s)
+    assert set(idx[0][mask[0]].tolist()) == {1, 2}
+    assert idx[0, 0].item() == 1  # nearest first
+    idx0, mask0 = neighbours(pos, vel, torch.ones(5, dtype=torch.bool), PhysicsConfig(contact_radius_m=0.0), px_per_m=s)
+    assert not mask0[0].any()
+
+
+def test_anticipated_repulsion_acts_at_the_closest_approach():
+    """Two walkers on crossing courses are pushed apart along their displacement at the closest approach (within
+    anticipation_s); one walking away (closest approach now) feels the current-distance force; a pair on course for
+    the same spot is pushed along its current displacement."""
+    s, r_col = DEFAULT_PX_PER_M, 0.3 * DEFAULT_PX_PER_M
+    # 1 comes head-on 2 m ahead, offset 0.2 m to the left; relative speed 2 m/s: closest approach in 1 s, 0.2 m apart
+    pos = torch.tensor([[0.0, 0.0], [2.0, 0.2]]) * s
+    vel = torch.tensor([[1.0, 0.0], [-1.0, 0.0]]) * s
+    idx, mask = torch.tensor([[1], [0]]), torch.ones(2, 1, dtype=torch.bool)
+    d = collision_directions(pos, idx, mask, r_col, vel=vel, anticipation=1.0)[:, 0]
+    torch.testing.assert_close(d[0], math.exp(-0.2 / 0.3) * torch.tensor([0.0, -1.0]))  # sideways, to the right
+    torch.testing.assert_close(d[0], -d[1])
+    now = collision_directions(pos, idx, mask, r_col)[:, 0]
+    assert float(now[0].norm()) < 0.01 < float(d[0].norm())  # at 2 m the current-distance force is ~0
+    half = collision_directions(pos, idx, mask, r_col, vel=vel, anticipation=0.5)[:, 0]  # tau clamped at 0.5 s
+    torch.testing.assert_close(half[0], math.exp(-math.hypot(1.0, 0.2) / 0.3) * torch.tensor([-1.0, -0.2])
+                               / math.hypot(1.0, 0.2))
+    apart = torch.tensor([[1.0, 0.0], [1.5, 0.0]]) * s  # 1 ahead and faster: opening, tau = 0
+    torch.testing.assert_close(collision_directions(pos, idx, mask, r_col, vel=apart, anticipation=1.0),
+                               collision_directions(pos, idx, mask, r_col))
+    line = torch.tensor([[0.0, 0.0], [2.0, 0.0]]) * s  # exactly head-on: the closest approach is the same spot
+    d = collision_directions(line, idx, mask, r_col, vel=vel, anticipation=1.0)[:, 0]
+    torch.testing.assert_close(d, collision_directions(line, idx, mask, r_col)[:, 0])
+    with pytest.raises(ValueError, match="velocities"):
+        collision_directions(pos, idx, mask, r_col, anticipation=1.0)
+
+
+def test_anticipated_repulsion_has_finite_gradients():
+    pos = torch.tensor([[0.0, 0.0], [80.0, 8.0], [0.0, 0.0], [40.0, 40.0]], requires_grad=True)
+    vel = torch.tensor([[40.0, 0.0], [-40.0, 0.0], [0.0, 0.0], [0.0, 0.0]], requires_grad=True)
+    idx = torch.tensor([[1, 2], [0, 3], [0, 1], [1, 2]])
+    mask = torch.tensor([[True, True], [True, False], [True, True], [True, True]])
+    out = collision_directions(pos, idx, mask, 12.0, vel=vel, anticipation=1.0).sum()
+    gp, gv = torch.autograd.grad(out, (pos, vel))
+    assert torch.isfinite(gp).all() and torch.isfinite(gv).all()
 
 
 def test_collision_physics_is_the_same_in_metres_at_any_scale():
@@ -97,6 +150,9 @@ def test_collision_physics_is_the_same_in_metres_at_any_scale():
                         px_per_m=s)
         forces.append(f / s)  # m/s^2
     torch.testing.assert_close(forces[0], forces[1])
+    ahead = [collision_directions(pos_m * s, idx, mask, cfg.r_col_m * s, vel=vel_m * s,
+                                  anticipation=cfg.anticipation_s) for s in (20.0, 45.0)]
+    torch.testing.assert_close(ahead[0], ahead[1])  # the anticipated directions are unitless too
     d = 0.6 ** 2 + 0.2 ** 2
     expect = -1.5 * math.exp(-math.sqrt(d) / cfg.r_col_m) * torch.tensor([0.6, 0.2]) / math.sqrt(d)
     expect += -1.5 * math.exp(-1.9 / cfg.r_col_m) * torch.tensor([1.0, 0.0])

@@ -311,6 +311,22 @@ def test_predict_bad_run_dir_one_line(tmp_path):
     assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1 and "config.json" in proc.stderr
 
 
+def test_a_run_whose_physics_lacks_a_field_is_refused_with_one_line(cli_run, tmp_path, capsys):
+    """A run made before a physics field existed must not forecast under today's default for it."""
+    from inference.predict import main as predict_main
+
+    run = tmp_path / "old"
+    shutil.copytree(cli_run[1], run)
+    cfg = json.loads((run / "config.json").read_text())
+    del cfg["model"]["physics"]["anticipation_s"]
+    (run / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(SystemExit) as e:
+        predict_main(["--run", str(run), "--out", str(tmp_path / "p"), "--no-progress"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and len(err) == 1, err
+    assert "missing PhysicsConfig keys ['anticipation_s']" in err[0] and "retrain it" in err[0]
+
+
 def test_goal_line_baseline_uses_the_runs_goal_sampler(cli_run, crowd, tmp_path):
     from inference.baselines import main as baselines_main
 

@@ -311,7 +311,8 @@ class Simulator:
         idx, nmask = physics.neighbours(p, v, valid, pc, px_per_m=ppm)  # [A, N]
         steps_left = ((crowd.goal - p).norm(dim=-1) / (crowd.speed * DT).clamp(min=pc.eps)).clamp(min=1.0)
         gdir = physics.goal_direction(p, v, crowd.goal, steps_left, DT)
-        cdir = physics.collision_directions(p, idx, nmask, physics.radius_px(pc.r_col_m, ppm))  # [A, N, 2]
+        cdir = physics.collision_directions(p, idx, nmask, physics.radius_px(pc.r_col_m, ppm), vel=v,
+                                            anticipation=pc.anticipation_s)  # [A, N, 2]
         pts, pmask = lookup(self.grid, torch.zeros(1, dtype=torch.long), p[None])  # [1, A, K, 2]
         edir = physics.environment_direction(p, v, pts[0], pmask[0], pc)
         mg, sg, hg = bn.goal_net(p, v, crowd.goal, hg)

@@ -262,7 +262,8 @@ def _simulate(cfg: SyntheticConfig) -> SimulationRecord:
         else:
             steps_left = (arrive - t).clamp_min(1.0)
         g_dir = goal_direction(pos, vel, dest, steps_left, pc.dt)
-        c_dir = collision_directions(pos, idx, nmask, radius_px(pc.r_col_m, ppm), pc.eps)
+        c_dir = collision_directions(pos, idx, nmask, radius_px(pc.r_col_m, ppm), pc.eps, vel=vel,
+                                     anticipation=pc.anticipation_s)
         o_pts, o_mask = lookup(grid, scene0, pos[None])  # [1, P, K, 2]
         e_dir = environment_direction(pos, vel, o_pts[0], o_mask[0], pc)
         force = total_force(k_goal, g_dir, k_col, c_dir, cfg.k_env, e_dir, px_per_m=ppm)
