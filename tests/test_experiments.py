@@ -316,3 +316,35 @@ def test_part_metrics_have_known_answers(small_forecast):
     assert own_b["cov95"] < own["cov95"] and own_b["nll"] > own["nll"]
     ch = part_changes({"full (all forces + aleatoric + epistemic)": units, **{n: units_b for n in PART_METRIC}})
     assert ch["no environment term"]["off_map"]["diff"] > 0 and set(ch["no aleatoric part (coefficients at their means)"]) == {"cov95", "nll"}
+
+
+def test_ablations_of_a_finished_run_on_its_whole_test_split(tmp_path):
+    """``python -m benchmarks.experiments.ablations --run DIR``: every switch on a 2-step svi run of a simulated
+    crowd, its whole test split, written to DIR/ablations with the run's data and units."""
+    import json
+
+    from benchmarks.experiments import ablations
+    from bnsp_pyro.data import load_split
+    from conftest import write_crowd
+    from inference import svi
+
+    write_crowd(tmp_path / "crowd", {"train": (1, 24.0), "val": (2, 12.0), "test": (3, 12.0)})
+    cfg = tmp_path / "tiny.json"
+    cfg.write_text(json.dumps({"phase0_steps": 4, "phase0_batch_size": 32, "batch_size": 4, "val_windows": 4,
+                               "val_samples": 1, "test_samples": 4, "eval_every": 2, "checkpoint_every": 2,
+                               "test_extras": False, "goal": {"members": 1},
+                               "policy_search": {"goal_gains": [1.0], "velocity_steps": [1], "latent_scales": [1.0],
+                                                 "num_candidates": 40}}))
+    run = tmp_path / "run"
+    svi.main(["--data", str(tmp_path / "crowd"), "--config", str(cfg), "--phase1-steps", "2", "--phase2-steps", "2",
+              "--out", str(run), "--no-progress"])
+    res = ablations.main(["--run", str(run), "--no-progress"])
+    test = load_split(str(tmp_path / "crowd"), "test")
+    assert res["data"] == str(tmp_path / "crowd") and res["units"] == "m"
+    assert res["test_windows"] == len(test) and res["agents"] == test.num_scored  # the whole split
+    assert set(res["rows"]) == set(ablations.VARIANTS)
+    assert "no collision term -> " not in "".join(res["claims"]) and any("no collision term" in c for c in res["claims"])
+    for name in ("ablations.json", "ablations.md", "ablations.png"):
+        assert (run / "ablations" / name).stat().st_size > 0, name
+    assert "the whole test split" in (run / "ablations" / "ablations.md").read_text()
+    assert not (run / "ablations" / "README.md").exists()  # the experiments' summary is not rewritten

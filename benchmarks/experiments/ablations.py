@@ -1,6 +1,8 @@
 """Ablations (paper Sec. 4.7, Table 9): the collision and environment terms, the aleatoric and the epistemic part.
 
-``python -m benchmarks.experiments.ablations [--budget quick]`` (``make exp-ablations``).
+``python -m benchmarks.experiments.ablations [--budget quick]`` (``make exp-ablations``), or
+``python -m benchmarks.experiments.ablations --run RUN [--out DIR]``: the same switches on a finished run of
+``python -m inference.svi`` (any data), on its whole test split; written to ``RUN/ablations/`` by default.
 
 **Test-time switches on one trained model** (the budget's SDD model, shared with the other experiments),
 not retrained variants: the paper retrains each column; with our budget we switch parts off at prediction
@@ -174,7 +176,12 @@ def part_changes(parts: dict) -> dict:
 def parse_args(argv=None):
     ap = argparse.ArgumentParser(prog="python -m benchmarks.experiments.ablations", description=__doc__.split("\n")[0])
     common.parse_common(ap)
-    return ap.parse_args(argv)
+    ap.add_argument("--run", default=None, help="a finished run of python -m inference.svi to ablate on its whole test "
+                    "split, instead of training the budget's SDD model (default --out: RUN/ablations)")
+    args = ap.parse_args(argv)
+    if args.run is not None and args.out == str(common.RESULTS_DIR):
+        args.out = str(Path(args.run) / "ablations")
+    return args
 
 
 def run_variants(model, cfg, windows, goal_fn, seed: int, progress: bool, variants=VARIANTS) -> tuple[dict, dict, dict]:
@@ -231,16 +238,18 @@ def paired_changes(per_agent: dict) -> dict:
     return out
 
 
-def claims(rows: dict, changes: dict) -> list[str]:
+def claims(rows: dict, changes: dict, unit: str = "px") -> list[str]:
     """One line per paper claim of Table 9 and per single switch; a change counts beyond 2 paired SEs."""
+    fmt = ".2f" if unit == "px" else ".4f"
+
     def line(a, b, paper, key="best_of_20"):
         c = changes[f"{a} -> {b}"]
         u, bo = c["ultra_oracle"], c["best_of_20"]
         held = (u if key == "ultra_oracle" else bo)["verdict"] == "better"
-        return (f"{paper} Ours, {a} -> {b}: best-of-20 ADE {rows[a]['ade']:.2f} -> {rows[b]['ade']:.2f} px "
-                f"({common.change_text(bo, 'px')}, {bo['verdict']}); ultra-sampling ORACLE "
-                f"{rows[a]['ultra_oracle']['ade']:.2f} -> {rows[b]['ultra_oracle']['ade']:.2f} px "
-                f"({common.change_text(u, 'px')}, {u['verdict']}): " + ("holds." if held else "does NOT hold."))
+        return (f"{paper} Ours, {a} -> {b}: best-of-20 ADE {rows[a]['ade']:{fmt}} -> {rows[b]['ade']:{fmt}} {unit} "
+                f"({common.change_text(bo, unit)}, {bo['verdict']}); ultra-sampling ORACLE "
+                f"{rows[a]['ultra_oracle']['ade']:{fmt}} -> {rows[b]['ultra_oracle']['ade']:{fmt}} {unit} "
+                f"({common.change_text(u, unit)}, {u['verdict']}): " + ("holds." if held else "does NOT hold."))
 
     out = [line(*PAPER_COLUMNS[0:2], "Paper: the collision and environment terms improve on the goal force alone "
                 "(6.52 -> 6.46 px ADE, no uncertainty)."),
@@ -250,8 +259,8 @@ def claims(rows: dict, changes: dict) -> list[str]:
                 "ultra-sampling).", key="ultra_oracle")]
     for a, b in COMPARISONS[3:]:
         c = changes[f"{a} -> {b}"]["best_of_20"]
-        out.append(f"Single switch (not in the paper), {b}: best-of-20 ADE {rows[a]['ade']:.2f} -> {rows[b]['ade']:.2f} px "
-                   f"({common.change_text(c, 'px')}): switching it off makes {SWITCH_EFFECT[c['verdict']]}.")
+        out.append(f"Single switch (not in the paper), {b}: best-of-20 ADE {rows[a]['ade']:{fmt}} -> {rows[b]['ade']:{fmt}} "
+                   f"{unit} ({common.change_text(c, unit)}): switching it off makes {SWITCH_EFFECT[c['verdict']]}.")
     return out
 
 
@@ -288,9 +297,12 @@ def _num(x, digits: int) -> str:
 
 def markdown(res: dict) -> str:
     rows = res["rows"]
-    lines = ["# Ablations (paper Table 9, SDD)", "", *common.provenance_lines(res),
+    unit = res.get("units", "px")
+    which = (f"the whole test split of {res['data']}, {res['test_windows']} windows" if res.get("data") else
+             f"a seeded subset of {res['test_windows']} SDD test windows")
+    lines = [f"# Ablations (paper Table 9{', SDD' if not res.get('data') else ''})", "", *common.provenance_lines(res),
              f"- model: {res['model_run']}; test-time switches on this one trained model (not retrained); "
-             f"{res['agents']} agents of a seeded subset of {res['test_windows']} SDD test windows, pixels",
+             f"{res['agents']} agents of {which}, {'pixels' if unit == 'px' else unit}",
              "- identical K = 20 goals per agent for every row (the model's goal sampler, history only), predicted "
              "neighbours; ultra-sampling = per-step nearest sample, an ORACLE (the paper's Table 9 uses it for its "
              "uncertainty columns)", "",
@@ -315,29 +327,41 @@ def main(argv=None) -> dict:
     args = parse_args(argv)
     t0 = time.time()
     torch.set_num_threads(1)
-    cap = common.BUDGETS[args.budget]["test_windows"]
-    spec = common.exp_spec("sdd", "sdd", test_windows=cap, seed=args.seed)
-    run, _, wall = common.train_or_reuse(spec, args.budget, args.seed, Path(args.runs), progress=not args.no_progress)
-    cfg, model, goal_fn = common.load_trained(run)
-    windows = common.load_experiment_split(spec, "test")
+    extra = {}
+    if args.run is None:
+        cap = common.BUDGETS[args.budget]["test_windows"]
+        spec = common.exp_spec("sdd", "sdd", test_windows=cap, seed=args.seed)
+        run, _, wall = common.train_or_reuse(spec, args.budget, args.seed, Path(args.runs),
+                                             progress=not args.no_progress)
+        cfg, model, goal_fn = common.load_trained(run)
+        windows = common.load_experiment_split(spec, "test")
+    else:
+        from bnsp_pyro.data import load_split
+
+        run, wall = Path(args.run), None
+        cfg, model, goal_fn = common.load_trained(run)
+        windows = load_split(cfg.data, "test")
+        extra = {"data": cfg.data, "units": windows.scenes[0].unit}
+    unit = extra.get("units", "px")
     print(f"ablations on {windows.summary()}", flush=True)
     rows, per_agent, parts = run_variants(model, cfg, windows, goal_fn, args.seed, not args.no_progress)
     changes = paired_changes(per_agent)
     res = {**common.provenance("ablations", args.budget, argv, t0), "model_run": common.repo_relative(run), "runs_wall_s": wall,
-           "test_windows": len(windows), "agents": windows.num_scored, "rows": rows, "paired_changes": changes,
+           **extra, "test_windows": len(windows), "agents": windows.num_scored, "rows": rows, "paired_changes": changes,
            "paper": PAPER, "part_metrics": part_changes(parts)}
-    res["claims"] = claims(rows, changes) + part_claims(rows, res["part_metrics"])
+    res["claims"] = claims(rows, changes, unit) + part_claims(rows, res["part_metrics"])
     fig, (ax1, ax2) = common.figure(2, width=6.0)
     names = list(rows)
     common.grouped_bars(ax1, [n.split(" (")[0] for n in names], {"best-of-20 ADE": [rows[n]["ade"] for n in names],
                                                                   "best-of-20 FDE": [rows[n]["fde"] for n in names]},
-                        "px", "ablations: best-of-20")
+                        unit, "ablations: best-of-20")
     common.grouped_bars(ax2, ["goal only", "all forces", "+ aleatoric", "+ epistemic"],
                         {"ours, ultra-sampling ORACLE ADE": [rows[n]["ultra_oracle"]["ade"] for n in PAPER_COLUMNS],
                          "ours, best-of-20 ADE": [rows[n]["ade"] for n in PAPER_COLUMNS]},
-                        "ADE (px)", "paper Table 9 columns", paper={"BNSP-SFM ADE": [PAPER[n][0] for n in PAPER_COLUMNS]})
+                        f"ADE ({unit})", "paper Table 9 columns", paper={"BNSP-SFM ADE": [PAPER[n][0] for n in PAPER_COLUMNS]})
     common.write_outputs("ablations", res, markdown(res), fig, Path(args.out))
-    common.write_summary(Path(args.out))
+    if args.run is None:
+        common.write_summary(Path(args.out))
     return res
 
 
