@@ -298,6 +298,7 @@ def _num(x, digits: int) -> str:
 def markdown(res: dict) -> str:
     rows = res["rows"]
     unit = res.get("units", "px")
+    digits = 2 if unit == "px" else 3
     which = (f"the whole test split of {res['data']}, {res['test_windows']} windows" if res.get("data") else
              f"a seeded subset of {res['test_windows']} SDD test windows")
     lines = [f"# Ablations (paper Table 9{', SDD' if not res.get('data') else ''})", "", *common.provenance_lines(res),
@@ -313,8 +314,8 @@ def markdown(res: dict) -> str:
         mark = lambda on: "yes" if on else "no"  # noqa: E731
         paper = PAPER.get(name)
         lines.append(f"| {name} | {mark(S.K_COL not in sw['zero'])} | {mark(S.K_ENV not in sw['zero'])} | "
-                     f"{mark(not sw['mean'])} | {mark(sw['residual'])} | **{common.pair(r)}** | "
-                     f"{common.pair(r['ultra_oracle'])} | {_pct(r.get('collision'))} | {_pct(r.get('off_map'))} | "
+                     f"{mark(not sw['mean'])} | {mark(sw['residual'])} | **{common.pair(r, digits)}** | "
+                     f"{common.pair(r['ultra_oracle'], digits)} | {_pct(r.get('collision'))} | {_pct(r.get('off_map'))} | "
                      f"{_num(r.get('cov95'), 3)} | {_num(r.get('nll'), 3)} | "
                      f"{'n/a' if paper is None else f'{paper[0]}/{paper[1]}'} |")
     lines += ["", f"A change counts (better/worse) only beyond {common.NOISE_SE:g} standard errors of the paired per-agent "

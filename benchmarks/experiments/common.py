@@ -464,7 +464,8 @@ def verdict(change: dict, want_lower: bool = True) -> str:
 
 
 def change_text(change: dict, unit: str) -> str:
-    return f"{change['diff']:+.3f} {unit} +- {change['se']:.3f} (paired SE)"
+    d = 3 if unit == "px" else 4  # metres: a tenth of a millimetre
+    return f"{change['diff']:+.{d}f} {unit} +- {change['se']:.{d}f} (paired SE)"
 
 
 def check_same_agents(*paths: Path) -> None:
