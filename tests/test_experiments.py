@@ -264,9 +264,8 @@ def test_paired_comparisons_refuse_files_of_other_agents(tmp_path):
         common.check_same_agents(a, b, c)
 
 
-def test_simulation_command_end_to_end_on_a_tiny_run(real_data, tmp_path):
-    """``python -m benchmarks.experiments.simulation --run DIR``: a 2-step svi run on a simulated crowd drives
-    a 4-second simulation on coupa_0; the command writes its JSON, markdown, plot, GIF and summary."""
+def _tiny_run(tmp_path, test_samples: int):
+    """A 2-step ``inference.svi`` run on a simulated crowd in ``tmp_path/crowd``; returns its run directory."""
     import json
 
     from conftest import write_crowd
@@ -275,12 +274,19 @@ def test_simulation_command_end_to_end_on_a_tiny_run(real_data, tmp_path):
     write_crowd(tmp_path / "crowd", {"train": (1, 24.0), "val": (2, 12.0), "test": (3, 12.0)})
     cfg = tmp_path / "tiny.json"
     cfg.write_text(json.dumps({"phase0_steps": 4, "phase0_batch_size": 32, "batch_size": 4, "val_windows": 4,
-                               "val_samples": 1, "test_samples": 2, "eval_every": 2, "checkpoint_every": 2,
+                               "val_samples": 1, "test_samples": test_samples, "eval_every": 2, "checkpoint_every": 2,
                                "test_extras": False, "goal": {"members": 1},
                                "policy_search": {"goal_gains": [1.0], "velocity_steps": [1], "latent_scales": [1.0],
                                                  "num_candidates": 40}}))
     svi.main(["--data", str(tmp_path / "crowd"), "--config", str(cfg), "--phase1-steps", "2", "--phase2-steps", "2",
               "--out", str(tmp_path / "run"), "--no-progress"])
+    return tmp_path / "run"
+
+
+def test_simulation_command_end_to_end_on_a_tiny_run(real_data, tmp_path):
+    """``python -m benchmarks.experiments.simulation --run DIR``: a 2-step svi run on a simulated crowd drives
+    a 4-second simulation on coupa_0; the command writes its JSON, markdown, plot, GIF and summary."""
+    _tiny_run(tmp_path, test_samples=2)
     out = tmp_path / "results"
     res = sim.main(["--run", str(tmp_path / "run"), "--hnp", "4,8", "--seeds", "1", "--duration", "4",
                     "--budget", "smoke", "--out", str(out), "--no-progress"])
@@ -321,23 +327,10 @@ def test_part_metrics_have_known_answers(small_forecast):
 def test_ablations_of_a_finished_run_on_its_whole_test_split(tmp_path):
     """``python -m benchmarks.experiments.ablations --run DIR``: every switch on a 2-step svi run of a simulated
     crowd, its whole test split, written to DIR/ablations with the run's data and units."""
-    import json
-
     from benchmarks.experiments import ablations
     from bnsp_pyro.data import load_split
-    from conftest import write_crowd
-    from inference import svi
 
-    write_crowd(tmp_path / "crowd", {"train": (1, 24.0), "val": (2, 12.0), "test": (3, 12.0)})
-    cfg = tmp_path / "tiny.json"
-    cfg.write_text(json.dumps({"phase0_steps": 4, "phase0_batch_size": 32, "batch_size": 4, "val_windows": 4,
-                               "val_samples": 1, "test_samples": 4, "eval_every": 2, "checkpoint_every": 2,
-                               "test_extras": False, "goal": {"members": 1},
-                               "policy_search": {"goal_gains": [1.0], "velocity_steps": [1], "latent_scales": [1.0],
-                                                 "num_candidates": 40}}))
-    run = tmp_path / "run"
-    svi.main(["--data", str(tmp_path / "crowd"), "--config", str(cfg), "--phase1-steps", "2", "--phase2-steps", "2",
-              "--out", str(run), "--no-progress"])
+    run = _tiny_run(tmp_path, test_samples=4)  # K >= 3 for the Gaussian coverage region
     res = ablations.main(["--run", str(run), "--no-progress"])
     test = load_split(str(tmp_path / "crowd"), "test")
     assert res["data"] == str(tmp_path / "crowd") and res["units"] == "m"
