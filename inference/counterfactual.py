@@ -21,8 +21,9 @@ How the two forecasts are made comparable:
 
 Attribution (:func:`neighbour_forces`): the collision force neighbour j exerts on agent i at step t of sample k is
 ``k_col_ij exp(-|r_ij| / r_col)`` along ``r_ij / |r_ij|`` (positive = repulsion; ``r_ij`` the anticipated
-displacement of the physics), from the factual rollout's own draws and states (its record). Everything is vectorised over samples, agents, neighbours and the counterfactual copies of a
-window (which ride the window dim); the loop is over time steps inside the rollout.
+displacement of the physics), from the factual rollout's own draws and states (its record). Everything is
+vectorised over samples, agents, neighbours and the counterfactual copies of a window (which ride the window dim);
+the loop is over time steps inside the rollout.
 """
 from __future__ import annotations
 
