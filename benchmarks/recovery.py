@@ -43,6 +43,7 @@ from pyro import poutine
 from bnsp_pyro.data.batch import H_OBS
 from bnsp_pyro.data.synthetic import RECOVERY, destination_goals, simulate, simulate_record, split_config
 from bnsp_pyro.data.windows import make_windows
+from bnsp_pyro.nets import k_col_law
 from bnsp_pyro.obstacles import grid_for_scenes
 from inference.config import TrainConfig
 from inference.fit import Checkpoint, PhaseSpec, fit
@@ -138,14 +139,19 @@ def summarise(model: BNSP, win, rec, grid, k_env_true: float, num_windows: int =
     F = model.cfg.future_steps
     scored = k_goal_means(tr, F)[sub.scored]  # [n, F]
     col = [tr.nodes[S.step_site(S.K_COL, t)] for t in range(1, F + 1)]
-    col_means = torch.cat([n["fn"].base_dist.loc[n["fn"]._mask] for n in col]) if col else torch.zeros(0)
-    col_sds = torch.cat([n["fn"].base_dist.scale[n["fn"]._mask] for n in col]) if col else torch.zeros(0)
+    laws = [(n["fn"].base_dist, n["fn"]._mask) for n in col]  # the k_col law of each step and its real pairs
+    lognormal = bool(laws) and isinstance(laws[0][0], torch.distributions.LogNormal)
+    normal = [(law.base_dist if lognormal else law, m) for law, m in laws]  # log k_col's Normal if lognormal
+    col_means = torch.cat([law.mean[m] for law, m in laws]) if laws else torch.zeros(0)
+    col_locs = torch.cat([d.loc[m] for d, m in normal]) if laws else torch.zeros(0)
+    col_scales = torch.cat([d.scale[m] for d, m in normal]) if laws else torch.zeros(0)
     goal_nodes = [tr.nodes[S.step_site(S.K_GOAL, t)]["fn"].base_dist for t in range(1, F + 1)]
     goal_sds = torch.stack([d.scale[..., 0] for d in goal_nodes], -1)[sub.scored]  # [n, F]
     g = torch.Generator().manual_seed(seed)
 
-    def interval90(loc, scale):  # central 90% of the guide's draws pooled over agent-steps (one draw each)
+    def interval90(loc, scale, log=False):  # central 90% of the guide's draws pooled over agent-steps (one each)
         draws = loc + scale * torch.randn(loc.shape, generator=g)
+        draws = draws.exp() if log else draws
         return [float(x) for x in torch.quantile(draws.flatten(), torch.tensor([0.05, 0.95]))]
     true_kg = float(rec.k_goal.mean())
     learned_informed = float(scored[:, :INFORMED_STEPS].mean())
@@ -154,13 +160,14 @@ def summarise(model: BNSP, win, rec, grid, k_env_true: float, num_windows: int =
     lo, hi = mu - Z90 * sd, mu + Z90 * sd
     true_kc = float(rec.k_col.mean()) if rec.k_col.size else math.nan
     kg90 = interval90(scored, goal_sds)
-    kc90 = interval90(col_means, col_sds) if col_means.numel() else [math.nan, math.nan]
+    kc90 = interval90(col_locs, col_scales, lognormal) if col_means.numel() else [math.nan, math.nan]
     kc = float(col_means.mean()) if col_means.numel() else math.nan
     return {
         "truth": {"k_goal_mean": true_kg, "k_goal_sd": float(rec.k_goal.std()), "k_env": k_env,
                   "k_col_mean": true_kc, "k_col_sd": float(rec.k_col.std()) if rec.k_col.size else math.nan},
         "prior": {"k_goal": [model.cfg.priors.k_goal_mean, model.cfg.priors.k_goal_sd],
                   "k_col": [model.cfg.priors.k_col_mean, model.cfg.priors.k_col_sd],
+                  "k_col_family": model.cfg.priors.k_col_family,
                   "k_env": [model.cfg.priors.k_env_mean, model.cfg.priors.k_env_sd]},
         "q_k_env": {"mean": mu, "sd": sd, "interval90": [lo, hi]},
         "k_env_in_interval90": bool(lo <= k_env <= hi),
@@ -244,7 +251,11 @@ def figure(res: dict, path: Path) -> None:
                    label="guide means (pair-steps)")
         ax[4].plot(xc, gauss(xc, tru["k_col_mean"], tru["k_col_sd"]), color="k",
                    label=f"simulated N({tru['k_col_mean']:.2g}, {tru['k_col_sd']:.2g})")
-        ax[4].plot(xc, gauss(xc, *pk), color="grey", ls="--", label=f"prior N({pk[0]:.2g}, {pk[1]:.2g})")
+        fam = res["prior"].get("k_col_family", "normal")
+        loc0, scale0 = k_col_law(pk[0], pk[1], fam)
+        prior_pdf = (gauss(np.log(np.maximum(xc, 1e-12)), loc0, scale0) / np.maximum(xc, 1e-12) * (xc > 0)
+                     if fam == "lognormal" else gauss(xc, loc0, scale0))
+        ax[4].plot(xc, prior_pdf, color="grey", ls="--", label=f"prior {fam}, mean {pk[0]:.2g}, sd {pk[1]:.2g}")
         ax[4].axvspan(*res["k_col_interval90"], color="C1", alpha=0.12, label="guide draws, central 90%")
         ax[4].set(xlabel="k_col (m/s$^2$)", ylabel="density", title="Collision coefficient: learned vs simulated")
         ax[4].legend(fontsize=8)

@@ -16,18 +16,20 @@ Choices made here (the paper does not fix them), each a config field:
   ``((p^t - p^T) / L, v^t / V)`` and its goal input ``(p^T - p^t) / L``; the collision network's LSTM
   sees ``v_i / V`` only (an agent's absolute position carries no translation-invariant information) and
   its neighbour MLP ``((p_j - p_i) / L, (v_j - v_i) / V)``.
-* Outputs are parameterised around the prior (priors: ``k_goal ~ N(1.1216, 0.1255)``,
-  ``k_col ~ N(1, 0.5)`` m/s^2): ``mu = prior_mean + prior_sd * out_0``, ``sigma = prior_sd * exp(out_1)`` with
-  ``out_1`` clamped to ``[log_ratio_min, log_ratio_max]``. The last layer starts at zero, so an untrained
-  network returns the prior.
+* Outputs are parameterised around the prior (priors: ``k_goal ~ N(1.1216, 0.1255)``; ``k_col`` of mean 1 and
+  sd 0.5 m/s^2, lognormal by default, :func:`k_col_law`): ``mu = prior_mean + prior_sd * out_0``,
+  ``sigma = prior_sd * exp(out_1)`` with ``out_1`` clamped to ``[log_ratio_min, log_ratio_max]`` (for the lognormal
+  ``k_col``, of ``log k_col``). The last layer starts at zero, so an untrained network returns the prior.
 * The reference code's MLPs use BatchNorm (``model_repulsion.py::MLP_BN``); we use plain ReLU MLPs,
   since batch statistics over padded, masked agents are ill defined.
 """
 from __future__ import annotations
 
+import math
 from contextlib import contextmanager
 from dataclasses import dataclass
 
+import pyro.distributions as dist
 import torch
 from torch import Tensor, nn
 
@@ -40,6 +42,27 @@ K_GOAL_PRIOR_MEAN = 1.1216
 K_GOAL_PRIOR_SD = 0.1255
 K_COL_PRIOR_MEAN = 1.0
 K_COL_PRIOR_SD = 0.5
+# The law of every k_col_t (docs/departures.md, sixth session): "lognormal", a repulsion (k_col > 0); "normal", the
+# paper's sign-free Normal. Either is parameterised by the mean and sd above.
+K_COL_FAMILIES = ("lognormal", "normal")
+
+
+def k_col_law(mean: float, sd: float, family: str) -> tuple[float, float]:
+    """``(loc, scale)`` of the ``family`` law whose mean and sd are ``mean`` and ``sd``: for ``"lognormal"`` those of
+    ``log k_col`` (moment-matched: ``scale^2 = log(1 + sd^2 / mean^2)``, ``loc = log(mean) - scale^2 / 2``)."""
+    if family == "normal":
+        return float(mean), float(sd)
+    if family != "lognormal":
+        raise ValueError(f"k_col family must be one of {K_COL_FAMILIES}, got {family!r}")
+    if not (mean > 0 and sd > 0):
+        raise ValueError(f"a lognormal k_col needs a positive mean and sd, got {mean:g} and {sd:g}")
+    var = math.log1p((sd / mean) ** 2)
+    return math.log(mean) - var / 2, math.sqrt(var)
+
+
+def k_col_distribution(loc: Tensor, scale: Tensor, family: str) -> dist.Distribution:
+    """The law of ``k_col`` (m/s^2) from :func:`k_col_law`'s parameters: ``Normal`` or ``LogNormal(loc, scale)``."""
+    return dist.LogNormal(loc, scale) if family == "lognormal" else dist.Normal(loc, scale)
 
 
 def mlp(dims: tuple[int, ...]) -> nn.Sequential:
@@ -210,7 +233,7 @@ class CollisionNetConfig:
         dec_hidden: decoder hidden layers (paper: [512, 256, 512], then 2).
         length_scale: px; speed_scale: px/s (ours).
         prior_mean, prior_sd: k_col prior, m/s^2 (:data:`K_COL_PRIOR_MEAN`, :data:`K_COL_PRIOR_SD`).
-        log_ratio_min, log_ratio_max: clamp of log(sigma / prior_sd).
+        log_ratio_min, log_ratio_max: clamp of log(scale / prior scale) (of log k_col for the lognormal law).
     """
 
     state_dim: int = 2
@@ -226,7 +249,7 @@ class CollisionNetConfig:
     prior_sd: float = K_COL_PRIOR_SD
     log_ratio_min: float = -6.0
     log_ratio_max: float = 2.0
-    # Where the guide's mean starts (m/s^2); None = the prior mean (the default: a repulsion to start from).
+    # Where the guide's mean starts (m/s^2, at the prior's scale); None = the prior (the default: a repulsion to start from).
     init_mean: float | None = None
 
 
@@ -312,17 +335,35 @@ class GoalNetwork(_RecurrentHead):
 
 
 class CollisionNetwork(_RecurrentHead):
-    """Amortised ``q(k_col^t_ij) = Normal(mu_ij, sigma_ij)`` per neighbour pair (eq. repulsionNet).
+    """Amortised ``q(k_col^t_ij)`` per neighbour pair (eq. repulsionNet): the ``family`` law
+    (:func:`k_col_distribution`) of ``(loc_ij, scale_ij)``, centred on the prior's :func:`k_col_law` parameters
+    ``(loc0, scale0)``: ``loc = loc0 + scale0 * out_0``, ``scale = scale0 * exp(out_1)``.
 
     Args:
         cfg: dims and scales.
+        family: ``"lognormal"`` (a repulsion, the default) or ``"normal"`` (the paper's free sign).
     """
 
-    def __init__(self, cfg: CollisionNetConfig = CollisionNetConfig()):
+    def __init__(self, cfg: CollisionNetConfig = CollisionNetConfig(), family: str = "lognormal"):
         super().__init__(cfg)
+        self.family = family
+        self.prior_loc, self.prior_scale = k_col_law(cfg.prior_mean, cfg.prior_sd, family)
         if cfg.init_mean is not None:
             with torch.no_grad():
-                self.dec[-1].bias[0] = (cfg.init_mean - cfg.prior_mean) / cfg.prior_sd
+                loc = self._loc_of_mean(cfg.init_mean)
+                self.dec[-1].bias[0] = (loc - self.prior_loc) / self.prior_scale
+
+    def _loc_of_mean(self, mean: float) -> float:
+        """The ``loc`` at which the law at the prior's ``scale`` has mean ``mean`` (m/s^2)."""
+        if self.family == "normal":
+            return float(mean)
+        if not mean > 0:
+            raise ValueError(f"a lognormal k_col needs a positive init_mean, got {mean:g}")
+        return math.log(mean) - self.prior_scale ** 2 / 2
+
+    def law(self, loc: Tensor, scale: Tensor) -> dist.Distribution:
+        """The distribution of ``k_col`` (m/s^2) of :meth:`pairs`' ``(loc, scale)``."""
+        return k_col_distribution(loc, scale, self.family)
 
     def _build_second_input(self, cfg) -> None:
         self.neighbour_enc = mlp((cfg.neighbour_input_dim, *cfg.neighbour_hidden, cfg.feat_dim))
@@ -344,8 +385,8 @@ class CollisionNetwork(_RecurrentHead):
                 (default ``(pos, vel)``; the ground-truth-neighbours oracle passes their true states).
 
         Returns:
-            ``(mu [..., A, N], sigma [..., A, N] > 0, hidden)``: Normal over ``k_col`` (m/s^2) per pair;
-            masked slots return the prior ``(prior_mean, prior_sd)``.
+            ``(loc [..., A, N], scale [..., A, N] > 0, hidden)``: the parameters of :meth:`law` per pair, the law
+            of ``k_col`` (m/s^2); masked slots return the prior's ``(prior_loc, prior_scale)``.
         """
         hidden = self.advance(vel, hidden)
         mu, sigma = self.pairs(pos, vel, idx, mask, self.state_out(hidden[0]), others)
@@ -365,10 +406,10 @@ class CollisionNetwork(_RecurrentHead):
         # padded slots): boolean selection -> MLPs -> scatter back. Same numbers, far fewer FLOPs.
         out = apply_masked(lambda fi, xj: self.dec(torch.cat([fi, self.neighbour_enc(xj)], -1)), mask,
                            f_i, torch.cat([rel_p, rel_v], -1), out_dim=2)  # [..., A, N, 2]
-        mu, sigma = _prior_head(out, c.prior_mean, c.prior_sd, c.log_ratio_min, c.log_ratio_max)
-        mu = torch.where(mask, mu, torch.full_like(mu, c.prior_mean))
-        sigma = torch.where(mask, sigma, torch.full_like(sigma, c.prior_sd))
-        return mu, sigma
+        loc, scale = _prior_head(out, self.prior_loc, self.prior_scale, c.log_ratio_min, c.log_ratio_max)
+        loc = torch.where(mask, loc, torch.full_like(loc, self.prior_loc))
+        scale = torch.where(mask, scale, torch.full_like(scale, self.prior_scale))
+        return loc, scale
 
 
 @dataclass(frozen=True)

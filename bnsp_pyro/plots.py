@@ -21,7 +21,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.figure import Figure
 
-from bnsp_pyro.nets import K_COL_PRIOR_MEAN, K_COL_PRIOR_SD, K_GOAL_PRIOR_MEAN, K_GOAL_PRIOR_SD
+from bnsp_pyro.nets import K_COL_PRIOR_MEAN, K_COL_PRIOR_SD, K_GOAL_PRIOR_MEAN, K_GOAL_PRIOR_SD, k_col_law
 
 HISTORY_COLOUR = "tab:red"
 NEIGHBOUR_COLOUR = "tab:blue"
@@ -36,7 +36,7 @@ DT = 0.4                  # s per step (DESIGN section 3)
 
 # priors of the coefficients (DESIGN section 4, prior (code)): drawn as grey bands for reference
 PRIOR_K_GOAL = (K_GOAL_PRIOR_MEAN, K_GOAL_PRIOR_SD)   # 1/s
-PRIOR_K_COL = (K_COL_PRIOR_MEAN, K_COL_PRIOR_SD)      # m/s^2 (the collision physics is in metres)
+PRIOR_K_COL = (K_COL_PRIOR_MEAN, K_COL_PRIOR_SD)      # m/s^2 (the collision physics is in metres), lognormal
 PRIOR_K_ENV = (65.0, 10.0)        # px/s^2
 
 
@@ -49,10 +49,14 @@ def _band(ax, x, draws, colour, label, axis=0):
     ax.plot(x, med, color=colour, lw=2, marker="o", ms=3, label=f"{label}: median, {CENTRAL:.0%} band")
 
 
-def _prior_band(ax, mean_sd, label):
-    m, s = mean_sd
-    ax.axhspan(m - 1.645 * s, m + 1.645 * s, color="0.85", zorder=0, label=f"{label} prior 90%")
-    ax.axhline(m, color="0.6", lw=1, ls="--", zorder=0)
+def _prior_band(ax, mean_sd, label, family="normal"):
+    """The prior's central 90% and median (``family`` as :func:`bnsp_pyro.nets.k_col_law`)."""
+    loc, scale = k_col_law(*mean_sd, family)
+    lo, med, hi = loc - 1.645 * scale, loc, loc + 1.645 * scale
+    if family == "lognormal":
+        lo, med, hi = np.exp([lo, med, hi])
+    ax.axhspan(lo, hi, color="0.85", zorder=0, label=f"{label} prior 90%")
+    ax.axhline(med, color="0.6", lw=1, ls="--", zorder=0)
 
 
 def _xy_axes(ax, units, image, extent, image_frame, adjustable="box"):
@@ -189,7 +193,7 @@ def explanation_figure(history, samples, forces: Mapping[str, np.ndarray], *, tr
 
     a = fig.add_subplot(gs[1, 2])
     if k_col is not None:
-        _prior_band(a, PRIOR_K_COL, "k_col")
+        _prior_band(a, PRIOR_K_COL, "k_col", "lognormal")
         _plot_k_col(a, steps_x, np.asarray(k_col, float), neighbour_id, max_neighbour_lines)
     a.set(title="collision coefficient k_col per neighbour", xlabel="future step (0.4 s each)",
           ylabel="k_col [m/s^2]")

@@ -7,8 +7,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from bnsp_pyro.errors import DataError
-from inference.policy import PolicySearch
+from bnsp_pyro.nets import K_COL_FAMILIES
 from bnsp_pyro.physics import PhysicsConfig
+from inference.policy import PolicySearch
 from models.bnsp import BNSPConfig, PriorConfig
 from models.goal_sampler import GoalSamplerConfig
 
@@ -98,6 +99,8 @@ def to_dict(cfg) -> dict:
 # before a field existed fails to load instead of running under today's default (configs given by users are merged
 # onto the defaults first, and are complete).
 COMPLETE = (PhysicsConfig, PriorConfig)
+# Fields of those sections whose value before they existed is known: a saved config without one was made with it.
+BEFORE = {(PriorConfig, "k_col_family"): "normal"}
 
 
 def _build(cls, d: dict, where: str):
@@ -108,6 +111,9 @@ def _build(cls, d: dict, where: str):
     if unknown:
         raise DataError(f"{where}: unknown {cls.__name__} keys {sorted(unknown)}")
     missing = set(names) - set(d)
+    if cls in COMPLETE:
+        d = {**{k: BEFORE[cls, k] for k in missing if (cls, k) in BEFORE}, **d}
+        missing = set(names) - set(d)
     if missing and cls in COMPLETE:
         raise DataError(f"{where}: missing {cls.__name__} keys {sorted(missing)}")
     kw = {}
@@ -133,7 +139,11 @@ def merge(base: dict, over: dict) -> dict:
 
 
 def from_dict(d: dict, where: str = "config") -> TrainConfig:
-    return _build(TrainConfig, d, where)
+    cfg = _build(TrainConfig, d, where)
+    if cfg.model.priors.k_col_family not in K_COL_FAMILIES:
+        raise DataError(f"{where}: model.priors.k_col_family must be one of {list(K_COL_FAMILIES)}, "
+                        f"got {cfg.model.priors.k_col_family!r}")
+    return cfg
 
 
 def budget_config(name: str) -> TrainConfig:

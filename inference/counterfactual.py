@@ -43,15 +43,19 @@ ENVIRONMENT = "environment"  # the removal that sets k_env to 0
 
 
 def _normal(fn):
-    """The Normal under a site's (masked, expanded, independent) distribution."""
+    """The Normal under a site's (masked, expanded, independent, log-normal) distribution, and whether a
+    ``LogNormal`` wraps it (then the site's value is the exponential of the Normal's)."""
+    lognormal = False
     while hasattr(fn, "base_dist"):
+        lognormal = lognormal or isinstance(fn, torch.distributions.LogNormal)
         fn = fn.base_dist
-    return fn
+    return fn, lognormal
 
 
 class CommonNoise(Messenger):
-    """Take every ``k_goal_t``, ``k_col_t`` and ``z_residual_t`` of a rollout as ``loc + scale * eps`` from fixed
-    standard normals shared by every copy of a window (the window dim of the rollout).
+    """Take every ``k_goal_t``, ``k_col_t`` and ``z_residual_t`` of a rollout as ``loc + scale * eps`` (its
+    exponential for a lognormal ``k_col``) from fixed standard normals shared by every copy of a window (the
+    window dim of the rollout).
 
     Args:
         eps_goal: [F, K, 1, A, 1]; eps_z: [F, K, 1, A, 1, Z]; eps_pair: [F, K, 1, A, A], the draw of ordered pair
@@ -67,11 +71,12 @@ class CommonNoise(Messenger):
         if base not in self.eps or msg["is_observed"] or not t.isdigit():
             return
         eps = self.eps[base][int(t) - 1]
-        normal = _normal(msg["fn"])
+        normal, lognormal = _normal(msg["fn"])
         if base == S.K_COL:
             idx = msg["infer"]["neighbour_idx"]  # [K, C, A, N]
             eps = eps.expand(*idx.shape[:-1], eps.shape[-1]).gather(-1, idx)
-        msg["value"] = normal.loc + normal.scale * eps
+        value = normal.loc + normal.scale * eps
+        msg["value"] = value.exp() if lognormal else value
         msg["done"] = True
 
 

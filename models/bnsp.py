@@ -5,7 +5,8 @@ observed position and velocity (semi-implicit Euler, ``dt`` = 0.4 s, model units
 
     k_env              ~ Normal(65, 10)                        global, shared by all agents and steps
     k_goal_t[w, i]     ~ Normal(1.1216, 0.1255)                eq. f_att (k_goal = 1/tau)
-    k_col_t[w, i, j]   ~ Normal(mu_c, sd_c),  j in Omega_i(t)  eq. repulsion, masked by the neighbourhood; m/s^2
+    k_col_t[w, i, j]   ~ LogNormal, mean 1, sd 0.5 m/s^2       eq. repulsion, j in Omega_i(t), masked by the
+                                                                neighbourhood (the paper's Normal: k_col_family)
     F   = k_goal ((p_T - p)/((T - t) dt) - v)
         + s_w sum_j k_col exp(-|r_ij|/r_col) r_ij/|r_ij|       s_w = px per metre of the window's scene,
                                                                 r_col = r_col_m s_w (physics in metres)
@@ -22,7 +23,7 @@ site               distribution                batch shape  event   plates
 =================  ==========================  ===========  ======  ==============================
 ``k_env``          Normal(65, 10)              ()           ()      none
 ``k_goal_{t}``     Normal(1.1216, 0.1255)      [W, A, 1]    ()      windows, agents
-``k_col_{t}``      Normal(1, 0.5) m/s^2        [W, A, N]    ()      windows, agents, neighbours
+``k_col_{t}``      LogNormal(-0.112, 0.472)    [W, A, N]    ()      windows, agents, neighbours
 ``z_residual_{t}`` Normal(0, s^2)              [W, A, 1]    [16]    windows, agents (residual=True)
 ``pos_{t}``        Normal(p_t, sigma_obs_t)    [W, A, 1]    [2]     windows, agents
 ``loc_{t}``        Delta(p_t) (deterministic)  [W, A, 1]    [2]     windows, agents
@@ -30,7 +31,7 @@ site               distribution                batch shape  event   plates
 
 The guide is amortised and conditions only on what is known at prediction time (the current rolled-out
 state and the goal, never the future): ``q(k_goal_t) = Normal(c GN(p, v, p_T))`` (both moments times the
-batch's forecast-time gain c, 1 as trained), ``q(k_col_t[j]) = Normal(CN(state_i, state_j))``, ``q(k_env) = Normal(mu_env, sigma_env)``. The residual
+batch's forecast-time gain c, 1 as trained), ``q(k_col_t[j]) = LogNormal(CN(state_i, state_j))``, ``q(k_env) = Normal(mu_env, sigma_env)``. The residual
 latents have their own amortised guide in :mod:`models.residual` (phase 2, where the residual is
 observed); when forecasting, the guide draws them from the model's inflated prior and applies the same
 residual, so guide and model roll out identical states. ``sigma_obs_t`` (one per future step) is fixed at 1 px as in the paper or learned by maximum likelihood:
@@ -55,8 +56,9 @@ from torch import nn
 
 from bnsp_pyro import physics
 from bnsp_pyro.data.batch import DT, F_FUT, H_OBS, SceneWindows
-from bnsp_pyro.nets import (K_COL_PRIOR_MEAN, K_COL_PRIOR_SD, K_GOAL_PRIOR_MEAN, K_GOAL_PRIOR_SD, CollisionNetwork,
-                            CollisionNetConfig, CVAEConfig, GoalNetConfig, GoalNetwork, ResidualCVAE, RowPacking)
+from bnsp_pyro.nets import (K_COL_FAMILIES, K_COL_PRIOR_MEAN, K_COL_PRIOR_SD, K_GOAL_PRIOR_MEAN, K_GOAL_PRIOR_SD,
+                            CollisionNetwork, CollisionNetConfig, CVAEConfig, GoalNetConfig, GoalNetwork, ResidualCVAE,
+                            RowPacking, k_col_distribution, k_col_law)
 from bnsp_pyro.obstacles import ObstacleGrid, environment_direction_at
 from models import sites as S
 
@@ -71,6 +73,9 @@ class PriorConfig:
     k_goal_sd: float = K_GOAL_PRIOR_SD
     k_col_mean: float = K_COL_PRIOR_MEAN     # m/s^2 at contact (force = k_col exp(-d / r_col), metre physics)
     k_col_sd: float = K_COL_PRIOR_SD
+    # The law of k_col with that mean and sd (prior and guide): "lognormal", a repulsion (ours, a departure: a free
+    # sign let phase 1 learn an attraction that ran away, docs/departures.md), or "normal" (the paper).
+    k_col_family: str = "lognormal"
 
 
 @dataclass(frozen=True)
@@ -252,7 +257,9 @@ class BNSP(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.goal_net = GoalNetwork(cfg.goal_net)
-        self.col_net = CollisionNetwork(cfg.col_net)
+        if cfg.priors.k_col_family not in K_COL_FAMILIES:
+            raise ValueError(f"priors.k_col_family must be one of {K_COL_FAMILIES}, got {cfg.priors.k_col_family!r}")
+        self.col_net = CollisionNetwork(cfg.col_net, family=cfg.priors.k_col_family)
         self.cvae = ResidualCVAE(cfg.cvae)
         pr = cfg.priors
         # q(k_env) = Normal(mu_env, sigma_env), parameterised in prior units so that Adam's step size
@@ -391,10 +398,11 @@ class BNSP(nn.Module):
                         hc = self.col_net.advance(v_rows, hc)
                         f_i = rows.unpack(self.col_net.state_out(hc[0]))  # [..., W, A, 16], 0 on padding
                         mc, sc = self.col_net.pairs(p, v, idx, nmask, f_i, others=others)
-                        d_col = dist.Normal(mc, sc)
+                        d_col = self.col_net.law(mc, sc)
                     else:
-                        d_col = dist.Normal(torch.tensor(pr.k_col_mean, device=dev),
-                                            torch.tensor(pr.k_col_sd, device=dev)).expand(nmask.shape)
+                        loc0, scale0 = k_col_law(pr.k_col_mean, pr.k_col_sd, pr.k_col_family)
+                        d_col = k_col_distribution(torch.tensor(loc0, device=dev), torch.tensor(scale0, device=dev),
+                                                   pr.k_col_family).expand(nmask.shape)
                     with neighbour_plate:
                         # the slots' agents ride along (inference.counterfactual keys its draws by pair)
                         k_col = pyro.sample(S.step_site(S.K_COL, t), d_col.mask(nmask & agent_mask),

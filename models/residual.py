@@ -81,7 +81,8 @@ def teacher_forced(bnsp: BNSP, win: SceneWindows, grid: ObstacleGrid) -> Residua
         force = mg[..., None] * physics.goal_direction(p, v, goal, steps_left, pc.dt)
         if cfg.use_collision:
             idx, nmask = physics.neighbours(p, v, valid_all[:, :, c], pc, px_per_m=ppm)
-            mc, _, hc = bnsp.col_net(p, v, idx, nmask, hc)
+            mc, sc, hc = bnsp.col_net(p, v, idx, nmask, hc)
+            mc = bnsp.col_net.law(mc, sc).mean  # the guide's mean k_col, m/s^2
             cdir = physics.collision_directions(p, idx, nmask, physics.radius_px(pc.r_col_m, ppm[..., None]), vel=v,
                                                 anticipation=pc.anticipation_s)
             force = force + ppm * (mc[..., None] * cdir * nmask[..., None]).sum(-2)

@@ -1,10 +1,12 @@
 """Networks: output shapes, positivity of sigma, translation invariance, prior at initialisation."""
 from __future__ import annotations
 
+import pytest
 import torch
 
-from bnsp_pyro.nets import (CVAEConfig, CollisionNetwork, GoalNetwork, ResidualCVAE,
-                            K_COL_PRIOR_MEAN, K_COL_PRIOR_SD, K_GOAL_PRIOR_MEAN, K_GOAL_PRIOR_SD, mlp)
+from bnsp_pyro.nets import (CVAEConfig, CollisionNetConfig, CollisionNetwork, GoalNetwork, ResidualCVAE, K_COL_FAMILIES,
+                            K_COL_PRIOR_MEAN, K_COL_PRIOR_SD, K_GOAL_PRIOR_MEAN, K_GOAL_PRIOR_SD, k_col_distribution,
+                            k_col_law, mlp)
 from bnsp_pyro.physics import PhysicsConfig, neighbours
 
 
@@ -63,7 +65,9 @@ def test_collision_network_shapes_masking_and_translation_invariance():
     mu, sigma, h2 = net(pos, vel, idx, mask, h)
     assert mu.shape == sigma.shape == idx.shape and h2[0].shape == (2, 3, 6, 256)
     assert (sigma > 0).all()
-    assert (mu[~mask] == K_COL_PRIOR_MEAN).all() and (sigma[~mask] == K_COL_PRIOR_SD).all()
+    prior = net.law(mu[~mask], sigma[~mask])  # masked slots: the prior, of mean 1 and sd 0.5 m/s^2
+    torch.testing.assert_close(prior.mean, torch.full_like(prior.mean, K_COL_PRIOR_MEAN))
+    torch.testing.assert_close(prior.stddev, torch.full_like(prior.mean, K_COL_PRIOR_SD))
     mu2, sigma2, _ = net(pos + torch.tensor([500.0, 7.0]), vel, idx, mask, h)
     torch.testing.assert_close(mu, mu2, atol=1e-3, rtol=1e-4)
     torch.testing.assert_close(sigma, sigma2, atol=1e-3, rtol=1e-4)
@@ -142,3 +146,27 @@ def test_fused_lstm_context_same_numbers_and_gradients():
     for a, b in zip(grads, ref_grads):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
     assert all(g.abs().sum() > 0 for g in grads)
+
+
+def test_k_col_laws_have_the_stated_moments_and_the_lognormal_only_repels():
+    for family in K_COL_FAMILIES:
+        loc, scale = k_col_law(1.0, 0.5, family)
+        law = k_col_distribution(torch.tensor(loc), torch.tensor(scale), family)
+        assert float(law.mean) == pytest.approx(1.0) and float(law.stddev) == pytest.approx(0.5)
+    draws = CollisionNetwork(family="lognormal").law(torch.tensor(-3.0), torch.tensor(2.0)).sample((10000,))
+    assert (draws > 0).all()
+    assert (CollisionNetwork(family="normal").law(torch.tensor(-3.0), torch.tensor(2.0)).sample((10000,)) < 0).any()
+    with pytest.raises(ValueError, match="positive mean"):
+        k_col_law(-1.0, 0.5, "lognormal")
+    with pytest.raises(ValueError, match="family"):
+        k_col_law(1.0, 0.5, "gamma")
+
+
+def test_collision_network_init_mean_sets_the_guide_mean_in_either_law():
+    for family in K_COL_FAMILIES:
+        net = CollisionNetwork(CollisionNetConfig(init_mean=2.0), family=family)
+        pos = torch.tensor([[0.0, 0.0], [30.0, 0.0]])
+        vel = torch.tensor([[20.0, 0.0], [-20.0, 0.0]])
+        idx, mask = torch.tensor([[1], [0]]), torch.tensor([[True], [True]])
+        mu, sigma, _ = net(pos, vel, idx, mask, net.init_hidden((2,)))
+        torch.testing.assert_close(net.law(mu, sigma).mean, torch.full((2, 1), 2.0), rtol=0.05, atol=0.0)

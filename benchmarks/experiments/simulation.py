@@ -318,12 +318,12 @@ class Simulator:
         mg, sg, hg = bn.goal_net(p, v, crowd.goal, hg)
         mc, sc, hc = bn.col_net(p, v, idx, nmask, hc)
         if self.cfg.k_col_source == "prior":
-            pr = bn.cfg.priors
-            mc, sc = torch.full_like(mc, pr.k_col_mean), torch.full_like(sc, pr.k_col_sd)
+            mc, sc = torch.full_like(mc, bn.col_net.prior_loc), torch.full_like(sc, bn.col_net.prior_scale)
         k_goal = torch.normal(mg, sg)
-        k_col = torch.normal(mc, sc)
+        law = bn.col_net.law(mc, sc)
+        k_col = law.sample()
         if bool(nmask.any()):
-            self.k_col_used.append(float(mc[nmask].mean()))
+            self.k_col_used.append(float(law.mean[nmask].mean()))
         force = k_goal[:, None] * gdir + ppm * (k_col[..., None] * cdir * nmask[..., None]).sum(-2) + k_env * edir
         force = physics.clamp_force(force, pc.max_force)
         p_next, v_next, p_bar = physics.step(p, v, force, DT)
