@@ -109,6 +109,36 @@ def test_model_and_guide_trace_the_same_latents_with_documented_shapes(windows, 
     assert math.isfinite(float(model_tr.log_prob_sum().detach() - guide_tr.log_prob_sum().detach()))
 
 
+@pytest.mark.parametrize("family", ["lognormal", "normal"])
+def test_k_col_sites_follow_the_configured_law(windows, family):
+    """Prior and guide of every k_col_t are the configured law; a guide pushed towards attraction attracts under the
+    paper's Normal and still only repels under the lognormal."""
+    from dataclasses import replace
+
+    from models.bnsp import BNSPConfig, PriorConfig
+
+    pyro.set_rng_seed(0)
+    m = BNSP(replace(BNSPConfig(), priors=PriorConfig(k_col_family=family)))
+    with torch.no_grad():  # a guide that has learned to attract: a mean 4 prior sds below the prior's
+        m.col_net.dec[-1].bias[0] = -4.0
+    rb = _batch(windows)
+    guide_tr = poutine.trace(m.guide).get_trace(rb)
+    model_tr = poutine.trace(poutine.replay(m.model, trace=guide_tr)).get_trace(rb)
+    want = torch.distributions.LogNormal if family == "lognormal" else torch.distributions.Normal
+    draws = []
+    for tr in (guide_tr, model_tr):
+        for t in STEPS:
+            site = tr.nodes[S.step_site(S.K_COL, t)]
+            law = site["fn"].base_dist
+            assert isinstance(law, want), type(law)
+            draws.append(site["value"][site["fn"]._mask])
+    prior = model_tr.nodes[S.step_site(S.K_COL, 1)]["fn"].base_dist
+    assert float(prior.mean.flatten()[0]) == pytest.approx(1.0) and float(prior.stddev.flatten()[0]) == pytest.approx(0.5)
+    draws = torch.cat(draws)
+    assert draws.numel() > 50
+    assert bool((draws > 0).all()) if family == "lognormal" else bool((draws < 0).any())
+
+
 # ---------------------------------------------------------------------------------------- phase 1
 def _group_names(model: BNSP, group: str) -> set:
     ids = {id(p) for p in model.parameter_groups()[group]}

@@ -327,6 +327,24 @@ def test_a_run_whose_physics_lacks_a_field_is_refused_with_one_line(cli_run, tmp
     assert "missing PhysicsConfig keys ['anticipation_s']" in err[0] and "retrain it" in err[0]
 
 
+def test_a_run_saved_before_the_k_col_family_loads_with_the_normal_it_was_made_with():
+    from bnsp_pyro.errors import DataError
+    from inference.config import TrainConfig, from_dict, to_dict
+    from models.bnsp import BNSP
+
+    assert TrainConfig().model.priors.k_col_family == "lognormal"
+    d = to_dict(TrainConfig())
+    del d["model"]["priors"]["k_col_family"]
+    cfg = from_dict(d, "old/config.json")
+    assert cfg.model.priors.k_col_family == "normal" and BNSP(cfg.model).col_net.family == "normal"
+    d["model"]["priors"]["k_col_family"] = "gamma"
+    with pytest.raises(DataError, match=r"old/config.json: model.priors.k_col_family must be one of"):
+        from_dict(d, "old/config.json")
+    del d["model"]["priors"]["k_col_family"], d["model"]["priors"]["k_col_sd"]
+    with pytest.raises(DataError, match=r"missing PriorConfig keys \['k_col_sd'\]"):
+        from_dict(d, "old/config.json")
+
+
 def test_goal_line_baseline_uses_the_runs_goal_sampler(cli_run, crowd, tmp_path):
     from inference.baselines import main as baselines_main
 
