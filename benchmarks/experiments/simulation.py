@@ -9,7 +9,7 @@ the scene's pixels (dt = 0.4 s, 75 steps = 30 s). The time loop is ours (the mod
 at 12 steps); each step does what the model's guide does when forecasting (DESIGN section 4):
 
     k_env ~ q(k_env) once per simulation
-    k_goal_t ~ Normal(GN(p, v, g)),   k_col_t[j] ~ Normal(CN(state_i, state_j)),  j in Omega_i(t)
+    k_goal_t ~ Normal(GN(p, v, g)),   k_col_t[j] ~ LogNormal(CN(state_i, state_j)),  j in Omega_i(t)  (the run's law)
     F = k_goal ((g - p)/(n_t dt) - v) + sum_j k_col exp(-|r_ij|/r_col) r_ij/|r_ij| + k_env F_env(map)
     v <- v + F dt ;  p_bar <- p + v dt ;  p <- p_bar + D6(z, E4(p^{t-M:t}, p_bar)),  z ~ N(0, 1.3^2 I)
 
@@ -423,7 +423,10 @@ def animate(m: SceneMap, out: dict, path: Path, radius: float, every: int = 1, w
 def markdown(res: dict) -> str:
     lines = ["# High-density simulation (paper Sec. 4.3, Figs. col_rate and col_number)", "",
              *common.provenance_lines(res),
-             f"- model: {res['model_run']} (the `{res['budget']}` SDD model, trained on SDD train, goals given by the simulator)",
+             f"- model: {res['model_run']} ("
+             + (f"the `{res['budget']}` SDD model, trained on SDD train" if res.get("runs_wall_s") is not None
+                else "the run given by --run; the budget above applies to nothing else here")
+             + ", goals given by the simulator)",
              f"- scene `{res['scene']}` ({res['map']}); {res['steps']} steps of {DT} s; "
              f"{res['seeds']} seed(s) per HNP; disc radius {res['radius']} px; mean over intervals "
              + ", ".join(f"{a:g}-{b:g} s" for a, b in PAPER_INTERVALS_S), "",
@@ -469,7 +472,7 @@ def claims(table: list[dict]) -> list[str]:
                      f"HNP {top['hnp']} is {100 * q['mean_rate']:.2f}% against {100 * b['mean_rate']:.2f}%.")
     elif kc is not None and q is not None:
         extra.append(f"Why: the trained Collision Network's mean k_col over the neighbour pairs is {kc:.2f} m/s^2 "
-                     f"(prior mean {PriorConfig().k_col_mean:g}), i.e. it learned almost no repulsion at this budget; with k_col drawn from the "
+                     f"(prior mean {PriorConfig().k_col_mean:g}); with k_col drawn from the "
                      f"prior instead (diagnostic) the rate at HNP {top['hnp']} is {100 * q['mean_rate']:.2f}% "
                      f"({q['mean_collisions']:.1f} collisions) against {100 * b['mean_rate']:.2f}% for the trained model.")
     return extra + [
