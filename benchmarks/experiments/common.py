@@ -277,7 +277,10 @@ def provenance_lines(res: dict) -> list[str]:
     own = res.get("experiments_code") or {}
     code = (f"; benchmarks/experiments code of commit `{own['last_commit']}`"
             + (" plus uncommitted changes" if own.get("uncommitted_changes") else "") if own else "")
-    return [f"- budget `{res['budget']}` ({json.dumps(res['budget_settings'])}), commit `{res['commit']}`{code}{dirty}",
+    given = " --run " in f" {res['command']} "  # the model is a finished run: the budget trained nothing
+    budget = f"budget `{res['budget']}` " + ("(the model is the run given by `--run`, trained under its own config)"
+                                             if given else f"({json.dumps(res['budget_settings'])})")
+    return [f"- {budget}, commit `{res['commit']}`{code}{dirty}",
             f"- command `{res['command']}`; wall time of this invocation {res['wall_time_s'] / 60:.1f} min ({res['finished']})"
             + (f"; training + test of the runs it used {res['runs_wall_s'] / 60:.1f} min (their metrics.json; a "
                "finished run of the same config is reused, not retrained)" if res.get("runs_wall_s") else ""),

@@ -425,7 +425,7 @@ def markdown(res: dict) -> str:
              *common.provenance_lines(res),
              f"- model: {res['model_run']} ("
              + (f"the `{res['budget']}` SDD model, trained on SDD train" if res.get("runs_wall_s") is not None
-                else "the run given by --run; the budget above applies to nothing else here")
+                else "the run given by --run")
              + ", goals given by the simulator)",
              f"- scene `{res['scene']}` ({res['map']}); {res['steps']} steps of {DT} s; "
              f"{res['seeds']} seed(s) per HNP; disc radius {res['radius']} px; mean over intervals "
