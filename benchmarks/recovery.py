@@ -2,8 +2,8 @@
 
 ``python -m benchmarks.recovery [--steps N] [--out DIR]`` (``make bench-recovery``) simulates
 :data:`bnsp_pyro.data.synthetic.RECOVERY` (the model's own goal form; ``k_goal ~ N(0.85, 0.15)`` against the
-prior ``N(1.12, 0.13)`` and ``k_env = 110`` against ``N(65, 10)``, while ``k_col ~ N(1, 0.5)`` m/s^2 sits at its
-prior), trains phase 1 (the alternation, :func:`inference.fit.fit`; the last parameters are kept, no model
+prior ``N(1.12, 0.13)`` and ``k_env = 110`` against ``N(65, 10)``, while ``k_col ~ N(1, 0.5)`` m/s^2 has its
+prior's mean and sd, the prior being the lognormal of those by default), trains phase 1 (the alternation, :func:`inference.fit.fit`; the last parameters are kept, no model
 selection: recovery asks where training converges) with the simulator's destinations and arrival steps as goals,
 and checks the issue's criteria.
 
