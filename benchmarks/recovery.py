@@ -43,7 +43,7 @@ from pyro import poutine
 from bnsp_pyro.data.batch import H_OBS
 from bnsp_pyro.data.synthetic import RECOVERY, destination_goals, simulate, simulate_record, split_config
 from bnsp_pyro.data.windows import make_windows
-from bnsp_pyro.nets import k_col_law
+from bnsp_pyro.nets import k_col_law, underlying_normal
 from bnsp_pyro.obstacles import grid_for_scenes
 from inference.config import TrainConfig
 from inference.fit import Checkpoint, PhaseSpec, fit
@@ -139,12 +139,12 @@ def summarise(model: BNSP, win, rec, grid, k_env_true: float, num_windows: int =
     F = model.cfg.future_steps
     scored = k_goal_means(tr, F)[sub.scored]  # [n, F]
     col = [tr.nodes[S.step_site(S.K_COL, t)] for t in range(1, F + 1)]
-    laws = [(n["fn"].base_dist, n["fn"]._mask) for n in col]  # the k_col law of each step and its real pairs
-    lognormal = bool(laws) and isinstance(laws[0][0], torch.distributions.LogNormal)
-    normal = [(law.base_dist if lognormal else law, m) for law, m in laws]  # log k_col's Normal if lognormal
-    col_means = torch.cat([law.mean[m] for law, m in laws]) if laws else torch.zeros(0)
-    col_locs = torch.cat([d.loc[m] for d, m in normal]) if laws else torch.zeros(0)
-    col_scales = torch.cat([d.scale[m] for d, m in normal]) if laws else torch.zeros(0)
+    masks = [n["fn"]._mask for n in col]  # each step's real pairs
+    normal = [underlying_normal(n["fn"]) for n in col]  # log k_col's Normal where the law is lognormal
+    lognormal = bool(normal) and normal[0][1]
+    col_means = torch.cat([n["fn"].base_dist.mean[m] for n, m in zip(col, masks)]) if col else torch.zeros(0)
+    col_locs = torch.cat([d.loc[m] for (d, _), m in zip(normal, masks)]) if col else torch.zeros(0)
+    col_scales = torch.cat([d.scale[m] for (d, _), m in zip(normal, masks)]) if col else torch.zeros(0)
     goal_nodes = [tr.nodes[S.step_site(S.K_GOAL, t)]["fn"].base_dist for t in range(1, F + 1)]
     goal_sds = torch.stack([d.scale[..., 0] for d in goal_nodes], -1)[sub.scored]  # [n, F]
     g = torch.Generator().manual_seed(seed)

@@ -65,6 +65,16 @@ def k_col_distribution(loc: Tensor, scale: Tensor, family: str) -> dist.Distribu
     return dist.LogNormal(loc, scale) if family == "lognormal" else dist.Normal(loc, scale)
 
 
+def underlying_normal(fn) -> tuple[torch.distributions.Normal, bool]:
+    """The Normal under a site's (masked, expanded, independent, log-normal) distribution, and whether a
+    ``LogNormal`` wraps it (then the site's value is the exponential of the Normal's)."""
+    lognormal = False
+    while hasattr(fn, "base_dist"):
+        lognormal = lognormal or isinstance(fn, torch.distributions.LogNormal)
+        fn = fn.base_dist
+    return fn, lognormal
+
+
 def mlp(dims: tuple[int, ...]) -> nn.Sequential:
     """``Linear(d0, d1) -> ReLU -> ... -> Linear(d_{n-1}, d_n)`` (no activation after the last)."""
     layers: list[nn.Module] = []

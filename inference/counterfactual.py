@@ -35,21 +35,12 @@ from pyro.poutine.messenger import Messenger
 from torch import Tensor
 
 from bnsp_pyro.data.batch import F_FUT, H_OBS, SceneWindows
+from bnsp_pyro.nets import underlying_normal
 from bnsp_pyro.predictions import model_to_world
 from models import sites as S
 from models.bnsp import BNSP, rollout_batch, sample_posterior_predictive
 
 ENVIRONMENT = "environment"  # the removal that sets k_env to 0
-
-
-def _normal(fn):
-    """The Normal under a site's (masked, expanded, independent, log-normal) distribution, and whether a
-    ``LogNormal`` wraps it (then the site's value is the exponential of the Normal's)."""
-    lognormal = False
-    while hasattr(fn, "base_dist"):
-        lognormal = lognormal or isinstance(fn, torch.distributions.LogNormal)
-        fn = fn.base_dist
-    return fn, lognormal
 
 
 class CommonNoise(Messenger):
@@ -71,7 +62,7 @@ class CommonNoise(Messenger):
         if base not in self.eps or msg["is_observed"] or not t.isdigit():
             return
         eps = self.eps[base][int(t) - 1]
-        normal, lognormal = _normal(msg["fn"])
+        normal, lognormal = underlying_normal(msg["fn"])
         if base == S.K_COL:
             idx = msg["infer"]["neighbour_idx"]  # [K, C, A, N]
             eps = eps.expand(*idx.shape[:-1], eps.shape[-1]).gather(-1, idx)

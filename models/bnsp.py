@@ -56,7 +56,7 @@ from torch import nn
 
 from bnsp_pyro import physics
 from bnsp_pyro.data.batch import DT, F_FUT, H_OBS, SceneWindows
-from bnsp_pyro.nets import (K_COL_FAMILIES, K_COL_PRIOR_MEAN, K_COL_PRIOR_SD, K_GOAL_PRIOR_MEAN, K_GOAL_PRIOR_SD,
+from bnsp_pyro.nets import (K_COL_PRIOR_MEAN, K_COL_PRIOR_SD, K_GOAL_PRIOR_MEAN, K_GOAL_PRIOR_SD,
                             CollisionNetwork, CollisionNetConfig, CVAEConfig, GoalNetConfig, GoalNetwork, ResidualCVAE,
                             RowPacking, k_col_distribution, k_col_law)
 from bnsp_pyro.obstacles import ObstacleGrid, environment_direction_at
@@ -257,8 +257,6 @@ class BNSP(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.goal_net = GoalNetwork(cfg.goal_net)
-        if cfg.priors.k_col_family not in K_COL_FAMILIES:
-            raise ValueError(f"priors.k_col_family must be one of {K_COL_FAMILIES}, got {cfg.priors.k_col_family!r}")
         self.col_net = CollisionNetwork(cfg.col_net, family=cfg.priors.k_col_family)
         self.cvae = ResidualCVAE(cfg.cvae)
         pr = cfg.priors
