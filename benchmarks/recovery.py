@@ -40,6 +40,7 @@ import pyro
 import torch
 from pyro import poutine
 
+from bnsp_pyro import physics
 from bnsp_pyro.data.batch import H_OBS
 from bnsp_pyro.data.synthetic import RECOVERY, destination_goals, simulate, simulate_record, split_config
 from bnsp_pyro.data.windows import make_windows
@@ -115,7 +116,8 @@ def fit_recovery(steps: int = 400, batch_size: int = 16, seed: int = 0, out: Pat
                      lr_overrides=phase1_lr_overrides(model, tc))
     st = fit(model, spec, ckpt, model.train_only, log=log, progress=progress)
     model.train_only()
-    return {**summarise(model, train, rec_tr, grid_tr, sim.k_env), "steps": st["step"], "best_step": st["best_step"],
+    return {**summarise(model, train, rec_tr, grid_tr, sim.k_env), "simulated_k_col_family": sim.k_col_family,
+            "steps": st["step"], "best_step": st["best_step"],
             "history": st["history"], "train_windows": len(train), "wall_time_s": time.time() - t0, "_model": model}
 
 
@@ -170,6 +172,7 @@ def summarise(model: BNSP, win, rec, grid, k_env_true: float, num_windows: int =
                   "k_col_family": model.cfg.priors.k_col_family,
                   "k_env": [model.cfg.priors.k_env_mean, model.cfg.priors.k_env_sd]},
         "q_k_env": {"mean": mu, "sd": sd, "interval90": [lo, hi]},
+        "k_env_unit": physics.k_env_unit(model.cfg.physics),
         "k_env_in_interval90": bool(lo <= k_env <= hi),
         "k_goal_learned_mean_steps_1_to_9": learned_informed,
         "k_goal_learned_mean_all_steps": learned_all,
@@ -195,15 +198,17 @@ def figure(res: dict, path: Path) -> None:
 
     fig, ax = plt.subplots(1, 5, figsize=(25, 4.2), constrained_layout=True)
     q, pr, tru = res["q_k_env"], res["prior"], res["truth"]
-    lo_x = min(pr["k_env"][0] - 4 * pr["k_env"][1], q["mean"] - 5 * q["sd"], tru["k_env"] - 10)
-    hi_x = max(pr["k_env"][0] + 4 * pr["k_env"][1], q["mean"] + 5 * q["sd"], tru["k_env"] + 10)
+    pad = 0.1 * abs(tru["k_env"])
+    lo_x = min(pr["k_env"][0] - 4 * pr["k_env"][1], q["mean"] - 5 * q["sd"], tru["k_env"] - pad)
+    hi_x = max(pr["k_env"][0] + 4 * pr["k_env"][1], q["mean"] + 5 * q["sd"], tru["k_env"] + pad)
+    unit = res.get("k_env_unit", "px^2/s^2").replace("^2", "$^2$")
     x = np.linspace(lo_x, hi_x, 600)
     gauss = lambda x, m, s: np.exp(-0.5 * ((x - m) / s) ** 2) / (s * math.sqrt(2 * math.pi))  # noqa: E731
-    ax[0].plot(x, gauss(x, *pr["k_env"]), color="grey", ls="--", label=f"prior N({pr['k_env'][0]:.0f}, {pr['k_env'][1]:.0f})")
-    ax[0].plot(x, gauss(x, q["mean"], q["sd"]), color="C0", label=f"q(k_env) N({q['mean']:.1f}, {q['sd']:.2f})")
+    ax[0].plot(x, gauss(x, *pr["k_env"]), color="grey", ls="--", label=f"prior N({pr['k_env'][0]:.3g}, {pr['k_env'][1]:.2g})")
+    ax[0].plot(x, gauss(x, q["mean"], q["sd"]), color="C0", label=f"q(k_env) N({q['mean']:.3g}, {q['sd']:.2g})")
     ax[0].axvspan(*q["interval90"], color="C0", alpha=0.15, label="q central 90%")
-    ax[0].axvline(tru["k_env"], color="k", label=f"truth {tru['k_env']:.0f}")
-    ax[0].set(xlabel="k_env (px$^2$/s$^2$)", ylabel="density", title="Environment coefficient")
+    ax[0].axvline(tru["k_env"], color="k", label=f"truth {tru['k_env']:.3g}")
+    ax[0].set(xlabel=f"k_env ({unit})", ylabel="density", title="Environment coefficient")
     ax[0].legend(fontsize=8)
     locs = res["_k_goal_locs"]
     xs = np.linspace(0.2, 1.8, 400)
@@ -230,7 +235,7 @@ def figure(res: dict, path: Path) -> None:
         ax[3].plot(st, mu, "o-", color="C0", label="q(k_env) mean, 90% band")
         ax[3].fill_between(st, mu - Z90 * sd, mu + Z90 * sd, color="C0", alpha=0.15)
         ax[3].axhline(tru["k_env"], color="C0", ls=":", label="k_env truth")
-        ax[3].set(xlabel="phase-1 SVI step", ylabel="k_env (px$^2$/s$^2$)", title="Training trajectory")
+        ax[3].set(xlabel="phase-1 SVI step", ylabel=f"k_env ({unit})", title="Training trajectory")
         tw = ax[3].twinx()
         tw.plot(st, [h["k_goal_mean_val"] for h in hist], "s-", color="C3", label="mean k_goal (validation)")
         tw.axhline(tru["k_goal_mean"], color="C3", ls=":", label="k_goal simulated mean")
@@ -249,13 +254,16 @@ def figure(res: dict, path: Path) -> None:
         xc = np.linspace(lo_c, hi_c, 400)
         ax[4].hist(kc, bins=60, range=(lo_c, hi_c), density=True, color="C1", alpha=0.5,
                    label="guide means (pair-steps)")
-        ax[4].plot(xc, gauss(xc, tru["k_col_mean"], tru["k_col_sd"]), color="k",
-                   label=f"simulated N({tru['k_col_mean']:.2g}, {tru['k_col_sd']:.2g})")
         fam = res["prior"].get("k_col_family", "normal")
-        loc0, scale0 = k_col_law(pk[0], pk[1], fam)
-        prior_pdf = (gauss(np.log(np.maximum(xc, 1e-12)), loc0, scale0) / np.maximum(xc, 1e-12) * (xc > 0)
-                     if fam == "lognormal" else gauss(xc, loc0, scale0))
-        ax[4].plot(xc, prior_pdf, color="grey", ls="--", label=f"prior {fam}, mean {pk[0]:.2g}, sd {pk[1]:.2g}")
+
+        def law_pdf(mean, sd, family):
+            loc, scale = k_col_law(mean, sd, family)
+            pos = np.maximum(xc, 1e-12)
+            return gauss(np.log(pos), loc, scale) / pos * (xc > 0) if family == "lognormal" else gauss(xc, loc, scale)
+        sim_fam = res.get("simulated_k_col_family", "normal")
+        ax[4].plot(xc, law_pdf(tru["k_col_mean"], tru["k_col_sd"], sim_fam), color="k",
+                   label=f"simulated {sim_fam}, mean {tru['k_col_mean']:.2g}, sd {tru['k_col_sd']:.2g}")
+        ax[4].plot(xc, law_pdf(pk[0], pk[1], fam), color="grey", ls="--", label=f"prior {fam}, mean {pk[0]:.2g}, sd {pk[1]:.2g}")
         ax[4].axvspan(*res["k_col_interval90"], color="C1", alpha=0.12, label="guide draws, central 90%")
         ax[4].set(xlabel="k_col (m/s$^2$)", ylabel="density", title="Collision coefficient: learned vs simulated")
         ax[4].legend(fontsize=8)
@@ -293,8 +301,8 @@ def main(argv=None) -> dict:
                           f"--seed {args.seed}", commit=commit, simulator=_sim_dict())
     (out / "recovery.json").write_text(json.dumps(public, indent=2))
     q = res["q_k_env"]
-    print(f"q(k_env) = N({q['mean']:.2f}, {q['sd']:.3f}), 90% [{q['interval90'][0]:.2f}, {q['interval90'][1]:.2f}], "
-          f"truth {res['truth']['k_env']:.1f}: {'inside' if res['k_env_in_interval90'] else 'OUTSIDE'}")
+    print(f"q(k_env) = N({q['mean']:.4g}, {q['sd']:.3g}), 90% [{q['interval90'][0]:.4g}, {q['interval90'][1]:.4g}] "
+          f"{res['k_env_unit']}, truth {res['truth']['k_env']:.4g}: {'inside' if res['k_env_in_interval90'] else 'OUTSIDE'}")
     print(f"k_goal: learned mean (all steps) {res['k_goal_learned_mean_all_steps']:.3f}, steps 1-{INFORMED_STEPS} "
           f"{res['k_goal_learned_mean_steps_1_to_9']:.3f}, simulated {res['truth']['k_goal_mean']:.3f} "
           f"({100 * res['k_goal_relative_error']:.1f}% off)")

@@ -1,14 +1,15 @@
 """Obstacle points from walkable masks, and a per-scene cell grid for fast, exact lookup.
 
 The environment force (eq. f_env, :func:`bnsp_pyro.physics.environment_direction`) only involves
-obstacle points inside the box ``[p, p + sign(v) env_reach]`` ahead of an agent (reference code,
-``k_scope = 50`` px). Testing every obstacle point of a scene for every agent and step would cost
-``O(W A O)`` per step; instead each scene is cut into square cells of side ``cell`` px and each cell
-lists the obstacle points within ``env_reach + margin`` of it along both axes. Any point in the box of
-an agent in cell ``c`` satisfies ``|q_d - p_d| <= env_reach`` on both axes, so it is in ``c``'s list:
+obstacle points within ``reach`` of an agent along both axes (:func:`bnsp_pyro.physics.env_reach_px`: the
+disc of ``env_range_m`` metres all around, at each scene's px per metre, or the reference's box
+``[p, p + sign(v) env_reach]`` ahead, ``k_scope = 50`` px). Testing every obstacle point of a scene for every
+agent and step would cost ``O(W A O)`` per step; instead each scene is cut into square cells of side ``cell``
+px and each cell lists the obstacle points within ``reach + margin`` of it along both axes. Any point that
+acts on an agent in cell ``c`` satisfies ``|q_d - p_d| <= reach`` on both axes, so it is in ``c``'s list:
 with ``K`` = the longest list (the default) the lookup returns a superset of the box and the force
 equals the brute-force sum over all points exactly. Agents outside the grid are clamped to the nearest
-edge cell; the grid extends ``env_reach + margin`` beyond the points, so such agents have no points in
+edge cell; the grid extends ``reach + margin`` beyond the points, so such agents have no points in
 their box and the superset property still holds.
 
 Obstacle points (reference code): the force uses *every* obstacle pixel of the semantic map inside
@@ -27,11 +28,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from bnsp_pyro.physics import DEFAULT_PX_PER_M, PhysicsConfig, environment_direction, in_obstacle_box
+from bnsp_pyro.physics import (DEFAULT_PX_PER_M, PhysicsConfig, centroid_repulsion, env_reach_px,
+                               environment_direction, in_obstacle_region)
 
 OBSTACLE_SPACING_PX = 8     # px, block side for subsampling obstacle pixels (ours; the reference uses every pixel)
 GRID_CELL_PX = 10.0         # px, side of a lookup cell (ours; K grows like (cell + 2 reach)^2 / spacing^2)
-GRID_MARGIN_PX = 1.0        # px, slack around env_reach for float rounding and the 1/2-px zero-axis line
+GRID_MARGIN_PX = 1.0        # px, slack around the reach for float rounding and the 1/2-px zero-axis line
 
 
 def obstacle_points(walkable: np.ndarray, spacing: float = OBSTACLE_SPACING_PX,
@@ -138,28 +140,32 @@ def _scene_cells(pts: np.ndarray, cell: float, reach: float):
 
 def build_obstacle_grid(points_per_scene: list, cfg: PhysicsConfig | None = None,
                         cell: float = GRID_CELL_PX, K: int | None = None,
-                        margin: float = GRID_MARGIN_PX) -> ObstacleGrid:
+                        margin: float = GRID_MARGIN_PX, px_per_m: list | None = None) -> ObstacleGrid:
     """Build the lookup grids of a list of scenes.
 
     Args:
         points_per_scene: per scene an array float [O_s, 2] of obstacle points, px (may be empty).
-        cfg: physics config (uses ``env_reach``, px); default :class:`PhysicsConfig`.
+        cfg: physics config (its reach, :func:`bnsp_pyro.physics.env_reach_px`); default :class:`PhysicsConfig`.
         cell: cell side, px.
         K: candidates kept per cell (the nearest to the cell centre); None = the longest list (exact).
-        margin: slack added to ``env_reach``, px.
+        margin: slack added to the reach, px.
+        px_per_m: per scene its px per metre (the disc's reach, and the grid's ``px_per_m``); None =
+            ``physics.DEFAULT_PX_PER_M`` for every scene.
 
     Returns:
         :class:`ObstacleGrid` on the CPU (move it with ``.to(device)``).
     """
     cfg = cfg or PhysicsConfig()
-    reach = cfg.env_reach + margin
+    ppm = [DEFAULT_PX_PER_M] * len(points_per_scene) if px_per_m is None else [float(x) for x in px_per_m]
+    if len(ppm) != len(points_per_scene):
+        raise ValueError(f"build_obstacle_grid: {len(ppm)} scales for {len(points_per_scene)} scenes")
     scenes = []
-    for pts in points_per_scene:  # loop over scenes (files), not agents or points
+    for pts, s_ppm in zip(points_per_scene, ppm):  # loop over scenes (files), not agents or points
         pts = np.asarray(pts, dtype=np.float64).reshape(-1, 2)
         if pts.shape[0] == 0:
             scenes.append((np.zeros(2), (1, 1), None, None, None, pts))
             continue
-        origin, shape, cid, p_idx, dist = _scene_cells(pts, cell, reach)
+        origin, shape, cid, p_idx, dist = _scene_cells(pts, cell, env_reach_px(cfg, s_ppm) + margin)
         order = np.lexsort((dist, cid))
         cid, p_idx = cid[order], p_idx[order]
         counts = np.bincount(cid, minlength=shape[0] * shape[1])
@@ -184,15 +190,14 @@ def build_obstacle_grid(points_per_scene: list, cfg: PhysicsConfig | None = None
         mask[s, cy, cx, rank[keep]] = True
     return ObstacleGrid(points=torch.from_numpy(points), mask=torch.from_numpy(mask),
                         origin=torch.from_numpy(origin), dims=torch.from_numpy(dims), cell=float(cell),
-                        exact=k >= longest)
+                        exact=k >= longest, px_per_m=None if px_per_m is None else torch.tensor(ppm, dtype=torch.float32))
 
 
 def grid_for_scenes(scenes, cfg: PhysicsConfig | None = None, **kwargs) -> ObstacleGrid:
     """:func:`build_obstacle_grid` of ``SceneInfo.obstacles`` of each scene (index = ``scene_idx``), with
     each scene's ``px_per_m`` (``physics.DEFAULT_PX_PER_M`` where it states none)."""
-    grid = build_obstacle_grid([s.obstacles for s in scenes], cfg, **kwargs)
     ppm = [DEFAULT_PX_PER_M if s.px_per_m is None else float(s.px_per_m) for s in scenes]
-    return replace(grid, px_per_m=torch.tensor(ppm, dtype=torch.float32))
+    return build_obstacle_grid([s.obstacles for s in scenes], cfg, px_per_m=ppm, **kwargs)
 
 
 def _cell_ids(grid: ObstacleGrid, scene_idx: Tensor, pos: Tensor) -> Tensor:
@@ -207,12 +212,13 @@ def _cell_ids(grid: ObstacleGrid, scene_idx: Tensor, pos: Tensor) -> Tensor:
 
 def environment_direction_at(grid: ObstacleGrid, scene_idx: Tensor, pos: Tensor, vel: Tensor,
                              cfg: PhysicsConfig, valid: Tensor | None = None) -> Tensor:
-    """``environment_direction(pos, vel, *lookup(grid, scene_idx, pos), cfg)``, computed on each agent's
-    real candidate points only.
+    """``environment_direction(pos, vel, *lookup(grid, scene_idx, pos), cfg, px_per_m)``, computed on each
+    agent's real candidate points only, at the px per metre of each window's scene (``grid.scale``).
 
     A cell lists up to ``K`` candidates (225 on zara1) but an agent has ~11 real ones on average; the
     dense form spends ~20x its work on padding. Here the (agent, candidate) pairs are enumerated, tested
-    against the box ahead and summed into per-agent centroids (``index_add``). Same result (the
+    against the region that acts (:func:`bnsp_pyro.physics.in_obstacle_region`) and summed into per-agent
+    centroids (``index_add``). Same result (the
     centroid is outside autograd in both: the obstacle points are data). Falls back to the dense form
     for ``env_reduce="sum"`` and on the shape-only meta device.
 
@@ -223,13 +229,14 @@ def environment_direction_at(grid: ObstacleGrid, scene_idx: Tensor, pos: Tensor,
             training batch of 16 windows, 14,896 of the 16,391 (agent, candidate) pairs were padding's.
 
     Returns:
-        float [..., W, A, 2] in 1/px (``F_env = k_env * out``).
+        float [..., W, A, 2] per unit ``k_env`` (``F_env = k_env * out``, :func:`bnsp_pyro.physics.environment_direction`).
     """
-    if cfg.env_reduce != "mean" or pos.device.type == "meta":
+    ppm = grid.scale(scene_idx).to(pos.dtype).unsqueeze(-1)  # [W, 1]
+    if cfg.env_reduce == "sum" or pos.device.type == "meta":
         pts, m = lookup(grid, scene_idx, pos)
         if valid is not None:
             m = m & valid[..., None]
-        return environment_direction(pos, vel, pts, m, cfg)
+        return environment_direction(pos, vel, pts, m, cfg, ppm)
     shape = pos.shape
     with torch.no_grad():
         flat = _cell_ids(grid, scene_idx, pos).expand(shape[:-1]).reshape(-1)  # [R]
@@ -241,17 +248,16 @@ def environment_direction_at(grid: ObstacleGrid, scene_idx: Tensor, pos: Tensor,
         k = torch.arange(row.numel(), device=pos.device) - start[row]
         q = grid.points.reshape(-1, grid.K, 2)[flat[row], k]  # [P, 2]
         p_r, v_r = pos.detach().reshape(-1, 2)[row], vel.detach().expand(shape).reshape(-1, 2)[row]
-        inside = in_obstacle_box(p_r, v_r, q.unsqueeze(-2), torch.ones_like(row, dtype=torch.bool).unsqueeze(-1),
-                                 cfg)[:, 0]
+        ppm_r = ppm.expand(shape[:-1]).reshape(-1)[row]  # [P]
+        inside = in_obstacle_region(p_r, v_r, q.unsqueeze(-2), torch.ones_like(row, dtype=torch.bool).unsqueeze(-1),
+                                    cfg, ppm_r)[:, 0]
         w = inside.to(pos.dtype)
         R = flat.numel()
         sums = torch.zeros(R, 2, dtype=pos.dtype, device=pos.device).index_add_(0, row, q * w[:, None])
         count = torch.zeros(R, dtype=pos.dtype, device=pos.device).index_add_(0, row, w)
         centroid = (sums / count.clamp_min(1)[:, None]).reshape(shape)
         count = count.reshape(*shape[:-1], 1)
-    diff = pos - centroid
-    out = diff / diff.square().sum(-1, keepdim=True).clamp_min(max(cfg.env_min_dist ** 2, cfg.eps))
-    return torch.where(count > 0, out, torch.zeros_like(out))
+    return centroid_repulsion(pos, centroid, count > 0, cfg, ppm)
 
 
 def lookup(grid: ObstacleGrid, scene_idx: Tensor, pos: Tensor) -> tuple[Tensor, Tensor]:

@@ -47,11 +47,24 @@ rules are in realcrane/Human-Trajectory-Prediction-via-Neural-Social-Physics):
   position is detached there (no gradient through F_env). We have one obstacle class (non-walkable
   pixels of a walkable mask), and implement the box continuously: an obstacle point ``q`` is in the box
   iff for each axis ``d`` with ``v_d != 0``: ``0 <= sign(v_d) (q_d - p_d) <= env_reach``, and for an
-  axis with ``v_d = 0``: ``|q_d - p_d| <= 1/2`` px. ``env_reduce = "mean"`` (default) reproduces the
+  axis with ``v_d = 0``: ``|q_d - p_d| <= 1/2`` px. ``env_reduce = "mean"`` reproduces the
   reference (one term at the centroid of the points in the box, which is independent of how densely
   the obstacle pixels are subsampled and is what the ``k_env ~ N(65, 10)`` prior was fitted with);
   ``env_reduce = "sum"`` is eq. (f_env) read literally (one term per point; scales with point density).
   Membership in the box is piecewise constant in ``p``; the gradient flows through ``p - c`` only.
+
+The obstacle force we use by default, ``env_reduce = "disc"`` (ours, docs/departures.md, "an obstacle force
+that looks all around"): the reference's box lies in the velocity's quadrant, so a wall that a neighbour pushes
+her towards from the side, or one she backs into, does not push back (the 200-person simulation put 49 of 600
+agents off the walkable area that way, and a 20x ``k_env`` still left 41). Instead ``c`` is the centroid of the
+obstacle points within ``env_range_m`` metres of her in *every* direction (standing agents included), and the
+force is stated in metres like the collision force: ``F_env = k_env (p - c)_m / max(|p - c|_m, env_min_dist_m)^2``
+m/s^2 with ``k_env`` in m^2/s^2, i.e. ``s^2 k_env (p - c) / max(|p - c|, env_min_dist_m s)^2`` px/s^2 with ``s``
+the scene's px per metre. Near a straight wall the centroid lies inside the wall, so she is pushed away from it;
+just inside an obstacle's edge the centroid lies deeper inside, so she is pushed out; in the middle of a
+symmetric corridor the two walls cancel. The radius, floor and prior are the reference's pixels at SDD's median
+scale (25.2 px/m): a disc of the 50 px box's area (1.1 m), 5 px (0.2 m), ``N(65, 10)`` px^2/s^2
+(``N(0.10, 0.016)`` m^2/s^2).
 """
 from __future__ import annotations
 
@@ -67,6 +80,9 @@ NEIGHBOUR_RADIUS_M = 2.0    # m, neighbour range (derivation: docs/departures.md
 ANTICIPATION_S = 1.0        # s, horizon of the predicted closest approach (derivation: docs/departures.md)
 CONTACT_RADIUS_M = 0.5      # m, personal space: closer neighbours count in any direction (docs/departures.md)
 DEFAULT_PX_PER_M = 40.0     # px per metre where a scene states none (the synthetic crowd's and users' default)
+ENV_RANGE_M = 1.1           # m, radius of the obstacle disc around a person (derivation: module docstring)
+ENV_MIN_DIST_M = 0.2        # m, floor of |p - c| in the disc rule (the reference's 5 px at 25.2 px/m)
+ENV_REDUCES = ("disc", "mean", "sum")
 
 
 @dataclass(frozen=True)
@@ -90,9 +106,13 @@ class PhysicsConfig:
             agent into someone beside or behind her, who is outside her field of view. 0 = off.
         fov_deg: full field of view centred on the velocity, degrees (reference ``cos(pi/3)`` = 120 deg).
         max_neighbours: neighbour slots per agent (reference ``max_peds = 25``).
-        env_reach: side of the obstacle box ahead of the agent, px (reference ``k_scope = 50``).
-        env_reduce: ``"mean"`` (reference code: one term at the centroid of the obstacle points in
-            the box) or ``"sum"`` (eq. f_env literally: one term per point).
+        env_reach: side of the obstacle box ahead of the agent, px (reference ``k_scope = 50``; the box rules).
+        env_reduce: ``"disc"`` (ours, default: one term at the centroid of the obstacle points within
+            ``env_range_m`` all around, ``k_env`` in m^2/s^2), ``"mean"`` (reference code: one term at the centroid
+            of the obstacle points in the box ahead, ``k_env`` in px^2/s^2) or ``"sum"`` (eq. f_env literally:
+            one term per point in the box).
+        env_range_m: radius of the obstacle disc, metres (``"disc"`` only).
+        env_min_dist_m: floor of ``|p - c|``, metres (``"disc"`` only; ``env_min_dist`` px for the box rules).
         eps: clamp for norms, px (and px/s for speeds).
     """
 
@@ -105,10 +125,12 @@ class PhysicsConfig:
     fov_deg: float = 120.0
     max_neighbours: int = 25
     env_reach: float = 50.0
-    env_reduce: str = "mean"
+    env_reduce: str = "disc"
+    env_range_m: float = ENV_RANGE_M
+    env_min_dist_m: float = ENV_MIN_DIST_M
     eps: float = 1e-6
     # Numerical safeguards (ours), far outside what pedestrians do (40 px ~ 1 m in ETH/UCY pixels):
-    env_min_dist: float = 5.0       # px; |p - c| is clamped here, so F_env <= k_env / 5 px
+    env_min_dist: float = 5.0       # px (box rules); |p - c| is clamped here, so F_env <= k_env / 5 px
     max_force: float = 1000.0       # px/s^2; the total force's magnitude is clamped to this
 
 
@@ -290,43 +312,99 @@ def in_obstacle_box(pos: Tensor, vel: Tensor, obs_pts: Tensor, obs_mask: Tensor,
     return per_axis.all(-1) & obs_mask & moving
 
 
+def _per_agent(x, like: Tensor) -> Tensor:
+    """A number or a tensor broadcastable to [..., A] as a tensor [..., A, 1] (or a 0-d one) of ``like``'s dtype."""
+    t = torch.as_tensor(x, dtype=like.dtype, device=like.device)
+    return t.unsqueeze(-1) if t.dim() > 0 else t
+
+
+def k_env_unit(cfg: PhysicsConfig) -> str:
+    """The unit of ``k_env`` under ``cfg``'s obstacle rule: ``"m^2/s^2"`` (the disc) or ``"px^2/s^2"`` (the box rules)."""
+    return "m^2/s^2" if cfg.env_reduce == "disc" else "px^2/s^2"
+
+
+def env_reach_px(cfg: PhysicsConfig, px_per_m=DEFAULT_PX_PER_M):
+    """How far from an agent, px per axis, an obstacle point can count: ``env_range_m * px_per_m`` for the disc,
+    ``env_reach`` for the box rules (what :func:`bnsp_pyro.obstacles.build_obstacle_grid` must cover)."""
+    return cfg.env_range_m * px_per_m if cfg.env_reduce == "disc" else cfg.env_reach
+
+
+def in_obstacle_region(pos: Tensor, vel: Tensor, obs_pts: Tensor, obs_mask: Tensor, cfg: PhysicsConfig,
+                       px_per_m=DEFAULT_PX_PER_M) -> Tensor:
+    """Which candidate obstacle points act on each agent: within ``env_range_m`` all around (``"disc"``), or in
+    the box ahead (:func:`in_obstacle_box`, the reference's rules).
+
+    Args:
+        pos, vel: float [..., A, 2] px, px/s; obs_pts: float [..., A, K, 2] px; obs_mask: bool [..., A, K].
+        px_per_m: a number or a tensor broadcastable to [..., A] (the disc only).
+
+    Returns:
+        bool [..., A, K].
+    """
+    if cfg.env_reduce != "disc":
+        return in_obstacle_box(pos, vel, obs_pts, obs_mask, cfg)
+    reach = _per_agent(radius_px(cfg.env_range_m, px_per_m), pos)  # [..., A, 1]
+    return ((obs_pts - pos.unsqueeze(-2)).square().sum(-1) <= reach * reach) & obs_mask
+
+
 def environment_direction(pos: Tensor, vel: Tensor, obs_pts: Tensor, obs_mask: Tensor,
-                          cfg: PhysicsConfig) -> Tensor:
-    """Obstacle repulsion per unit ``k_env`` (eq. f_env, obstacle selection of the reference code).
+                          cfg: PhysicsConfig, px_per_m=DEFAULT_PX_PER_M) -> Tensor:
+    """Obstacle repulsion per unit ``k_env`` (eq. f_env), with the obstacle points of ``cfg.env_reduce``.
 
     Args:
         pos: float [..., A, 2] positions, px.
         vel: float [..., A, 2] velocities, px/s.
         obs_pts: float [..., A, K, 2] candidate obstacle points per agent, px (e.g. from
-            :func:`bnsp_pyro.obstacles.lookup`; must include every point in the agent's box).
+            :func:`bnsp_pyro.obstacles.lookup`; must include every point that acts, :func:`in_obstacle_region`).
         obs_mask: bool [..., A, K] candidate in use.
         cfg: physics hyperparameters.
+        px_per_m: pixels per metre, a number or a tensor broadcastable to [..., A] (``"disc"`` only).
 
     Returns:
-        float [..., A, 2] in 1/px. With ``B`` the points in the box (:func:`in_obstacle_box`):
-        ``"mean"``: ``(p - c) / |p - c|^2`` with ``c`` the mean of ``B`` (0 if ``B`` is empty);
-        ``"sum"``: ``sum_{q in B} (p - q) / |p - q|^2``. ``F_env = k_env * out`` (px/s^2 with
-        ``k_env`` in px^2/s^2).
+        float [..., A, 2]. With ``B`` the points that act (:func:`in_obstacle_region`) and ``c`` their mean:
+        ``"disc"``: ``s^2 (p - c) / max(|p - c|, env_min_dist_m s)^2`` in px/m^2, ``s`` = ``px_per_m``
+        (``F_env = k_env * out`` px/s^2 with ``k_env`` in m^2/s^2);
+        ``"mean"``: ``(p - c) / |p - c|^2`` in 1/px (``k_env`` in px^2/s^2);
+        ``"sum"``: ``sum_{q in B} (p - q) / |p - q|^2`` in 1/px. 0 where ``B`` is empty.
     """
-    if cfg.env_reduce == "mean":
-        # Which points are in the box, and their centroid, are piecewise constant in (p, v): no gradient
-        # flows through them (the obstacle points are data), so they are computed outside autograd.
+    if cfg.env_reduce in ("mean", "disc"):
+        # Which points act, and their centroid, are piecewise constant in (p, v): no gradient flows through
+        # them (the obstacle points are data), so they are computed outside autograd.
         with torch.no_grad():
-            inside = in_obstacle_box(pos, vel, obs_pts, obs_mask, cfg)  # [..., A, K]
+            inside = in_obstacle_region(pos, vel, obs_pts, obs_mask, cfg, px_per_m)  # [..., A, K]
             w = inside.to(pos.dtype)
             pts = torch.where(inside.unsqueeze(-1), obs_pts, torch.zeros_like(obs_pts))  # keeps padding finite
             count = w.sum(-1, keepdim=True)  # [..., A, 1]
             centroid = torch.einsum("...k,...kd->...d", w, pts) / count.clamp_min(1)
-        diff = pos - centroid  # [..., A, 2]
-        out = diff / diff.square().sum(-1, keepdim=True).clamp_min(max(cfg.env_min_dist ** 2, cfg.eps))
-        return torch.where(count > 0, out, torch.zeros_like(out))
+        return centroid_repulsion(pos, centroid, count > 0, cfg, px_per_m)
     if cfg.env_reduce == "sum":
         inside = in_obstacle_box(pos, vel, obs_pts, obs_mask, cfg)  # [..., A, K]
         w = inside.to(pos.dtype).unsqueeze(-1)  # [..., A, K, 1]
         pts = torch.where(inside.unsqueeze(-1), obs_pts, torch.zeros_like(obs_pts))  # keeps padding finite
         diff = pos.unsqueeze(-2) - pts  # [..., A, K, 2]
         return (w * diff / diff.square().sum(-1, keepdim=True).clamp_min(max(cfg.env_min_dist ** 2, cfg.eps))).sum(-2)
-    raise ValueError(f"env_reduce must be 'mean' or 'sum', got {cfg.env_reduce!r}")
+    raise ValueError(f"env_reduce must be one of {ENV_REDUCES}, got {cfg.env_reduce!r}")
+
+
+def centroid_repulsion(pos: Tensor, centroid: Tensor, acts: Tensor, cfg: PhysicsConfig,
+                       px_per_m=DEFAULT_PX_PER_M) -> Tensor:
+    """The one term of eq. (f_env) at the obstacle points' centroid, per unit ``k_env`` (``"disc"`` and ``"mean"``).
+
+    Args:
+        pos, centroid: float [..., A, 2] px (the centroid outside autograd); acts: bool [..., A, 1] some point acts.
+        px_per_m: a number or a tensor broadcastable to [..., A] (``"disc"`` only).
+
+    Returns:
+        float [..., A, 2], see :func:`environment_direction`.
+    """
+    diff = pos - centroid  # [..., A, 2]
+    if cfg.env_reduce == "disc":
+        s = _per_agent(px_per_m, pos)  # [..., A, 1]
+        floor = (cfg.env_min_dist_m * s).square().clamp_min(cfg.eps)
+        out = s * s * diff / torch.maximum(diff.square().sum(-1, keepdim=True), floor)
+    else:
+        out = diff / diff.square().sum(-1, keepdim=True).clamp_min(max(cfg.env_min_dist ** 2, cfg.eps))
+    return torch.where(acts, out, torch.zeros_like(out))
 
 
 def clamp_force(force: Tensor, max_force: float) -> Tensor:
@@ -344,8 +422,8 @@ def total_force(k_goal: Tensor, goal_dir: Tensor, k_col: Tensor, col_dirs: Tenso
         goal_dir: [..., A, 2] px/s (:func:`goal_direction`).
         k_col: [..., A, N] m/s^2 (any value where the neighbour slot is masked: its direction is 0).
         col_dirs: [..., A, N, 2] (:func:`collision_directions`).
-        k_env: number or tensor broadcastable to [..., A], px^2/s^2.
-        env_dir: [..., A, 2] 1/px (:func:`environment_direction`).
+        k_env: number or tensor broadcastable to [..., A], m^2/s^2 (``"disc"``) or px^2/s^2 (box rules).
+        env_dir: [..., A, 2] per unit ``k_env`` (:func:`environment_direction`).
         px_per_m: pixels per metre, a number or a tensor broadcastable to [..., A, 1].
 
     Returns:

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from bnsp_pyro.errors import DataError
 from bnsp_pyro.nets import K_COL_FAMILIES
-from bnsp_pyro.physics import PhysicsConfig
+from bnsp_pyro.physics import ENV_MIN_DIST_M, ENV_RANGE_M, ENV_REDUCES, PhysicsConfig
 from inference.policy import PolicySearch
 from models.bnsp import BNSPConfig, PriorConfig
 from models.goal_sampler import GoalSamplerConfig
@@ -100,7 +100,9 @@ def to_dict(cfg) -> dict:
 # onto the defaults first, and are complete).
 COMPLETE = (PhysicsConfig, PriorConfig)
 # Fields of those sections whose value before they existed is known: a saved config without one was made with it.
-BEFORE = {(PriorConfig, "k_col_family"): "normal"}
+BEFORE = {(PriorConfig, "k_col_family"): "normal",
+          # the disc's radius and floor: unused by the box rule ("mean") that every run saved before them has
+          (PhysicsConfig, "env_range_m"): ENV_RANGE_M, (PhysicsConfig, "env_min_dist_m"): ENV_MIN_DIST_M}
 
 
 def _build(cls, d: dict, where: str):
@@ -143,6 +145,9 @@ def from_dict(d: dict, where: str = "config") -> TrainConfig:
     if cfg.model.priors.k_col_family not in K_COL_FAMILIES:
         raise DataError(f"{where}: model.priors.k_col_family must be one of {list(K_COL_FAMILIES)}, "
                         f"got {cfg.model.priors.k_col_family!r}")
+    if cfg.model.physics.env_reduce not in ENV_REDUCES:
+        raise DataError(f"{where}: model.physics.env_reduce must be one of {list(ENV_REDUCES)}, "
+                        f"got {cfg.model.physics.env_reduce!r}")
     return cfg
 
 

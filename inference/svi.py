@@ -18,6 +18,7 @@ from pathlib import Path
 import pyro
 import torch
 
+from bnsp_pyro import physics
 from bnsp_pyro.data import experiment_name
 from bnsp_pyro.data.paths import REPO_ROOT
 from bnsp_pyro.errors import DataError, cli_errors
@@ -187,7 +188,8 @@ def report(cfg: TrainConfig, out: Path, result: dict, data, model: BNSP, sampler
     log(f"  learned coefficients (posterior means on the test histories){', beside the simulated truth' if truth else ''}:")
     for name, val, true, unit in (("k_goal", k_goal, TRUE_K_GOAL_MEAN if truth else None, "1/s"),
                                   ("k_col", k_col, TRUE_K_COL_MEAN if truth else None, "m/s^2"),
-                                  ("k_env", float(model.mu_env.detach()), TRUE_K_ENV if truth else None, "px^3/s^2")):
+                                  ("k_env", float(model.mu_env.detach()), TRUE_K_ENV if truth else None,
+                                   physics.k_env_unit(model.cfg.physics))):
         log(f"    {name:7s} {val:9.3f} {unit:8s}" + (f"   simulated {true:g}" if true is not None else ""))
     files = ["config.json", "checkpoint.pt", POLICY_FILE, "metrics.json", "predictions.npz"]
     files += ["predictions_phase1.npz"] if "phase1" in rows else []

@@ -3,14 +3,15 @@
 Generative story, per window ``w``, agent ``i`` and future step ``t = 1..F``, starting from the last
 observed position and velocity (semi-implicit Euler, ``dt`` = 0.4 s, model units px):
 
-    k_env              ~ Normal(65, 10)                        global, shared by all agents and steps
+    k_env              ~ Normal(0.10, 0.016) m^2/s^2           global, shared by all agents and steps
     k_goal_t[w, i]     ~ Normal(1.1216, 0.1255)                eq. f_att (k_goal = 1/tau)
     k_col_t[w, i, j]   ~ LogNormal, mean 1, sd 0.5 m/s^2       eq. repulsion, j in Omega_i(t), masked by the
                                                                 neighbourhood (the paper's Normal: k_col_family)
     F   = k_goal ((p_T - p)/((T - t) dt) - v)
         + s_w sum_j k_col exp(-|r_ij|/r_col) r_ij/|r_ij|       s_w = px per metre of the window's scene,
                                                                 r_col = r_col_m s_w (physics in metres)
-        + k_env sum_obj (p - p_obj)/|p - p_obj|^2             eq. f_env, obstacles ahead within reach
+        + s_w^2 k_env (p - c)/|p - c|^2                        eq. f_env, c = centroid of the obstacle points
+                                                                within 1.1 m all around (physics.env_reduce)
     v  <- v + F dt ;  p_bar <- p + v dt
     z_residual_t       ~ Normal(0, s^2 I_16)                   only with ``residual=True``; s = 1 when
     p  <- p_bar + D6(z, E4(p^{t:t-M}, p_bar))                  training, sigma_latent = 1.3 when forecasting
@@ -21,7 +22,7 @@ Sites (names from :mod:`models.sites`; shapes without a leading sample dim):
 =================  ==========================  ===========  ======  ==============================
 site               distribution                batch shape  event   plates
 =================  ==========================  ===========  ======  ==============================
-``k_env``          Normal(65, 10)              ()           ()      none
+``k_env``          Normal(0.10, 0.016)         ()           ()      none
 ``k_goal_{t}``     Normal(1.1216, 0.1255)      [W, A, 1]    ()      windows, agents
 ``k_col_{t}``      LogNormal(-0.112, 0.472)    [W, A, N]    ()      windows, agents, neighbours
 ``z_residual_{t}`` Normal(0, s^2)              [W, A, 1]    [16]    windows, agents (residual=True)
@@ -63,12 +64,19 @@ from bnsp_pyro.obstacles import ObstacleGrid, environment_direction_at
 from models import sites as S
 
 
+K_ENV_PRIOR_MEAN = 0.10    # m^2/s^2 (65 px^2/s^2 / 25.2^2, rounded)
+K_ENV_PRIOR_SD = 0.016     # m^2/s^2 (10 px^2/s^2 / 25.2^2, rounded)
+
+
 @dataclass(frozen=True)
 class PriorConfig:
     """Priors of the explainable coefficients (reference code values; DESIGN section 4)."""
 
-    k_env_mean: float = 65.0      # px^3 / s^2 (force = k_env / distance)
-    k_env_sd: float = 10.0
+    # m^2/s^2 for the default obstacle rule, "disc" (force = k_env / distance in metres): the reference's N(65, 10)
+    # px^2/s^2 at SDD's median 25.2 px/m (bnsp_pyro.physics). The box rules ("mean", "sum") take px^2/s^2: set
+    # them to 65 and 10 there (every run saved with those rules stores its prior).
+    k_env_mean: float = K_ENV_PRIOR_MEAN
+    k_env_sd: float = K_ENV_PRIOR_SD
     k_goal_mean: float = K_GOAL_PRIOR_MEAN   # 1/s, k_goal = 1/tau
     k_goal_sd: float = K_GOAL_PRIOR_SD
     k_col_mean: float = K_COL_PRIOR_MEAN     # m/s^2 at contact (force = k_col exp(-d / r_col), metre physics)

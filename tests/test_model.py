@@ -336,7 +336,7 @@ def test_recorded_force_draws_are_coefficient_times_direction(windows):
     cdir = physics.collision_directions(p, idx, nmask, physics.radius_px(pc.r_col_m, ppm[..., None]), vel=v,
                                         anticipation=pc.anticipation_s)
     pts, pm = lookup(grid, win.scene_idx, p)
-    edir = physics.environment_direction(p, v, pts, pm, pc)
+    edir = physics.environment_direction(p, v, pts, pm, pc, ppm[..., 0])
     kg, kc, ke = rec["k_goal"][0], rec["k_col"][0], rec["k_env"][0]  # [K, W, A], [K, W, A, N], [K, 1, 1, 1]
     real = rb.valid
     torch.testing.assert_close(rec["F_goal"][0][:, real], (kg[..., None] * gdir)[:, real])

@@ -16,6 +16,7 @@ from bnsp_pyro.physics import (DEFAULT_PX_PER_M, PhysicsConfig, collision_direct
 CFG = PhysicsConfig(approaching_only=False, contact_radius_m=0.0, anticipation_s=0.0)
 R_COL_PX = CFG.r_col_m * DEFAULT_PX_PER_M  # the default scale, px
 SUM = PhysicsConfig(env_reduce="sum")
+BOX = PhysicsConfig(env_reduce="mean")  # the reference's obstacle box ahead (the default is the disc all around)
 FAST = settings(max_examples=25, deadline=None)
 
 
@@ -208,19 +209,58 @@ def test_environment_box_ahead_and_centroid_rule():
     pos, vel = torch.tensor([[0.0, 0.0]]), torch.tensor([[1.0, 1.0]])
     pts = torch.tensor([[[10.0, 20.0], [30.0, 20.0], [-5.0, 5.0], [60.0, 10.0]]])  # 2 in the box
     m = torch.ones(1, 4, dtype=torch.bool)
-    out = environment_direction(pos, vel, pts, m, CFG)
+    out = environment_direction(pos, vel, pts, m, BOX)
     c = torch.tensor([20.0, 20.0])
     torch.testing.assert_close(out[0], -c / c.square().sum())
     out_sum = environment_direction(pos, vel, pts, m, SUM)
     q = pts[0, :2]
     torch.testing.assert_close(out_sum[0], (-q / q.square().sum(-1, keepdim=True)).sum(0))
     # standing still or nothing ahead: no force
-    assert environment_direction(pos, torch.zeros(1, 2), pts, m, CFG).abs().max() == 0
-    assert environment_direction(pos, -vel, pts, m, CFG).abs().max() == 0
+    assert environment_direction(pos, torch.zeros(1, 2), pts, m, BOX).abs().max() == 0
+    assert environment_direction(pos, -vel, pts, m, BOX).abs().max() == 0
     # one velocity component zero: a 1-px line along the other axis
     line = environment_direction(pos, torch.tensor([[0.0, 2.0]]), torch.tensor([[[0.3, 25.0]]]),
-                                 torch.ones(1, 1, dtype=torch.bool), CFG)
+                                 torch.ones(1, 1, dtype=torch.bool), BOX)
     assert line[0, 1] < 0
+
+
+def test_environment_disc_closed_form_in_metres():
+    """The disc: one point within ``env_range_m`` acts whatever the velocity, with ``F = k_env (p - q)_m / |p - q|_m^2``
+    m/s^2; a point beyond the range does not; ``|p - q|`` is floored at ``env_min_dist_m``."""
+    cfg = PhysicsConfig()
+    assert cfg.env_reduce == "disc"
+    for ppm in (20.0, 45.0):
+        pos = torch.tensor([[0.0, 0.0]])
+        q_m = torch.tensor([0.6, -0.3])  # 0.67 m away, inside 1.1 m
+        pts = torch.stack([q_m * ppm, torch.tensor([1.2, 0.0]) * ppm])[None]  # the second is 1.2 m away
+        m = torch.ones(1, 2, dtype=torch.bool)
+        want_m = -q_m / q_m.square().sum()  # m/s^2 per unit k_env (m^2/s^2)
+        for vel in (torch.tensor([[1.0, 0.0]]), torch.tensor([[-1.0, 0.0]]), torch.zeros(1, 2)):
+            out = environment_direction(pos, vel * ppm, pts, m, cfg, px_per_m=ppm)  # px/s^2 per unit k_env
+            torch.testing.assert_close(out[0] / ppm, want_m)
+        close = environment_direction(pos, torch.zeros(1, 2), torch.tensor([[[0.1 * ppm, 0.0]]]),
+                                      torch.ones(1, 1, dtype=torch.bool), cfg, px_per_m=ppm)
+        torch.testing.assert_close(close[0] / ppm, torch.tensor([-0.1 / 0.2 ** 2, 0.0]))  # floored at 0.2 m
+
+
+def test_environment_disc_pushes_off_a_wall_from_any_side():
+    """A straight wall (obstacle half-plane y > 0, points every 2 px): someone beside it is pushed away whatever her
+    heading, someone just inside it is pushed back out, and in the middle of a corridor the two walls cancel."""
+    cfg, ppm = PhysicsConfig(), 40.0
+    xs, ys = torch.meshgrid(torch.arange(-100.0, 101.0, 2.0), torch.arange(1.0, 101.0, 2.0), indexing="ij")
+    wall = torch.stack([xs.flatten(), ys.flatten()], -1)  # y in (0, 100]
+    m = torch.ones(1, wall.shape[0], dtype=torch.bool)
+    for y in (-10.0, -30.0, 10.0):  # 0.25 m and 0.75 m before the wall, 0.25 m inside it
+        for heading in ((1.0, 0.0), (0.0, 1.0), (0.0, -1.0), (0.0, 0.0)):
+            out = environment_direction(torch.tensor([[0.0, y]]), torch.tensor([heading]) * 50, wall[None], m, cfg, ppm)
+            assert out[0, 1] < 0 and abs(float(out[0, 0])) < 1e-3 * abs(float(out[0, 1]))
+    near = environment_direction(torch.tensor([[0.0, -10.0]]), torch.zeros(1, 2), wall[None], m, cfg, ppm)
+    far = environment_direction(torch.tensor([[0.0, -30.0]]), torch.zeros(1, 2), wall[None], m, cfg, ppm)
+    assert near[0, 1] < far[0, 1] < 0  # stronger nearer the wall
+    corridor = torch.cat([wall, wall * torch.tensor([1.0, -1.0]) - torch.tensor([0.0, 60.0])])  # y > 0 and y < -60
+    mid = environment_direction(torch.tensor([[0.0, -30.0]]), torch.tensor([[50.0, 0.0]]), corridor[None],
+                                torch.ones(1, corridor.shape[0], dtype=torch.bool), cfg, ppm)
+    assert mid.abs().max() < 1e-3
 
 
 def test_gradients_finite_with_masked_self_slots():
@@ -352,7 +392,7 @@ def test_obstacle_points_blocks_keep_thin_walls():
     assert len(border) == 20  # the ring of a 6x6 block
 
 
-@pytest.mark.parametrize("reduce", ["mean", "sum"])
+@pytest.mark.parametrize("reduce", ["disc", "mean", "sum"])
 def test_obstacle_grid_lookup_equals_brute_force(reduce):
     cfg = PhysicsConfig(env_reduce=reduce)
     rng = np.random.default_rng(0)
@@ -369,7 +409,9 @@ def test_obstacle_grid_lookup_equals_brute_force(reduce):
     pts, mask = lookup(grid, scene_idx, pos)
     assert pts.shape == (3, 5, 40, grid.K, 2) and mask.shape == (3, 5, 40, grid.K)
     assert not mask[:, 2].any()
-    fast = environment_direction(pos, vel, pts, mask, cfg)
+    # in float64: the disc's centroids of many points round differently in float32 when summed in another order
+    pos, vel = pos.double(), vel.double()
+    fast = environment_direction(pos, vel, pts.double(), mask, cfg)
     o = max(len(s) for s in scenes)
     allp = torch.zeros(len(scenes), o, 2)
     allm = torch.zeros(len(scenes), o, dtype=torch.bool)
@@ -378,7 +420,7 @@ def test_obstacle_grid_lookup_equals_brute_force(reduce):
         allm[i, :len(s)] = True
     bp = allp[scene_idx][None, :, None].expand(3, 5, 40, o, 2)
     bm = allm[scene_idx][None, :, None].expand(3, 5, 40, o)
-    brute = environment_direction(pos, vel, bp, bm, cfg)
+    brute = environment_direction(pos, vel, bp.double(), bm, cfg)
     assert (brute.norm(dim=-1) > 0).sum() > 20  # the test exercises the force
     torch.testing.assert_close(fast, brute, atol=1e-6, rtol=1e-5)
 
@@ -407,23 +449,25 @@ def test_no_stray_cpu_tensors_on_another_device():
     assert p.device.type == d and p.dtype == torch.float32 and idx.shape == (3, 4, 6, 5)
 
 
-def test_sparse_environment_direction_equals_the_dense_lookup():
+@pytest.mark.parametrize("cfg", [CFG, BOX], ids=["disc", "box"])
+def test_sparse_environment_direction_equals_the_dense_lookup(cfg):
     """``environment_direction_at`` (real candidates only) = ``environment_direction`` on ``lookup``'s
-    padded candidate lists: values and gradients, on a scene with obstacles, agents moving every way."""
+    padded candidate lists: values and gradients, on a scene with obstacles, agents moving every way, at each
+    scene's own px per metre."""
     from bnsp_pyro.obstacles import build_obstacle_grid, environment_direction_at, lookup
 
     g = torch.Generator().manual_seed(3)
     wall = torch.stack([torch.linspace(0, 300, 61), torch.full((61,), 150.0)], -1)  # a wall at y = 150
     pillar = torch.tensor([[80.0, 60.0], [84.0, 60.0], [80.0, 64.0], [84.0, 64.0]])
-    grid = build_obstacle_grid([torch.cat([wall, pillar]).numpy(), np.zeros((0, 2))], CFG)
+    grid = build_obstacle_grid([torch.cat([wall, pillar]).numpy(), np.zeros((0, 2))], cfg, px_per_m=[30.0, 50.0])
     pos = (torch.rand(4, 2, 7, 2, generator=g) * 300).requires_grad_()  # [K, W, A, 2]
     vel = torch.randn(4, 2, 7, 2, generator=g) * 40
     vel[0, 0, 0] = 0.0  # standing: no force
     vel[0, 0, 1, 0] = 0.0  # moving along one axis only
     scene_idx = torch.tensor([0, 1])  # the second scene has no obstacles
     pts, m = lookup(grid, scene_idx, pos)
-    dense = environment_direction(pos, vel, pts, m, CFG)
-    sparse = environment_direction_at(grid, scene_idx, pos, vel, CFG)
+    dense = environment_direction(pos, vel, pts, m, cfg, px_per_m=torch.tensor([[30.0], [50.0]]))
+    sparse = environment_direction_at(grid, scene_idx, pos, vel, cfg)
     assert (dense.abs().sum(-1) > 0).sum() >= 3 and not sparse[:, 1].any()
     torch.testing.assert_close(sparse, dense, rtol=1e-6, atol=1e-9)
     gd = torch.autograd.grad(dense.square().sum(), pos)[0]
@@ -443,7 +487,7 @@ def test_environment_direction_with_valid_mask_zeroes_padding_only():
     vel = torch.randn(3, 1, 9, 2, generator=g) * 40
     valid = torch.rand(1, 9, generator=g) > 0.4
     scene_idx = torch.tensor([0])
-    for cfg in (CFG, SUM):
+    for cfg in (CFG, BOX, SUM):
         full = environment_direction_at(grid, scene_idx, pos, vel, cfg)
         masked = environment_direction_at(grid, scene_idx, pos, vel, cfg, valid)
         assert (full[:, valid].abs().sum(-1) > 0).any() and (full[:, ~valid].abs().sum(-1) > 0).any()

@@ -77,7 +77,7 @@ def test_recovery_crowd_follows_the_models_goal_form_exactly():
     from bnsp_pyro.data.windows import make_windows
 
     # goal force only, constant k_goal: k_col = k_env = 0, no noise
-    cfg = replace(split_config("train", RECOVERY), k_goal_sd=0.0, k_col_mean=0.0, k_col_sd=0.0, k_env=0.0,
+    cfg = replace(split_config("train", RECOVERY), k_goal_sd=0.0, k_col_mean=0.0, k_col_sd=0.0, k_col_family="normal", k_env=0.0,
                   accel_noise_sd=0.0, duration_s=40.0)
     rec = simulate_record(cfg)
     tracks, info = simulate(cfg)

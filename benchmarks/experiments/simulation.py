@@ -223,7 +223,7 @@ class Simulator:
         self.steps = int(round(cfg.duration_s / DT))
         self.pairs = entrance_goal_pairs(m, cfg, self.gen)
         self.pc = model.cfg.physics if model is not None else physics.PhysicsConfig()
-        self.grid = build_obstacle_grid([m.obstacles], self.pc)
+        self.grid = build_obstacle_grid([m.obstacles], self.pc, px_per_m=[m.px_per_m])
         self.hist_len = model.cfg.residual_history + 1 if model is not None else H_OBS
         self.k_col_used = []  # per step: mean k_col location over the neighbour pairs in use (m/s^2)
 
@@ -314,7 +314,7 @@ class Simulator:
         cdir = physics.collision_directions(p, idx, nmask, physics.radius_px(pc.r_col_m, ppm), vel=v,
                                             anticipation=pc.anticipation_s)  # [A, N, 2]
         pts, pmask = lookup(self.grid, torch.zeros(1, dtype=torch.long), p[None])  # [1, A, K, 2]
-        edir = physics.environment_direction(p, v, pts[0], pmask[0], pc)
+        edir = physics.environment_direction(p, v, pts[0], pmask[0], pc, px_per_m=ppm)
         mg, sg, hg = bn.goal_net(p, v, crowd.goal, hg)
         mc, sc, hc = bn.col_net(p, v, idx, nmask, hc)
         if self.cfg.k_col_source == "prior":

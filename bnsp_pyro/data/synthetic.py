@@ -7,12 +7,13 @@ preferred speed ``u ~ U(speed_min, speed_max)`` m/s, and leave on arrival (or wh
 plaza). Every ``dt`` = 0.4 s, for every agent ``i`` alive (model units, :mod:`bnsp_pyro.physics`):
 
     k_goal_i,t   ~ N(TRUE_K_GOAL_MEAN, TRUE_K_GOAL_SD)        per agent and step, 1/s
-    k_col_ij,t   ~ N(TRUE_K_COL_MEAN, TRUE_K_COL_SD)          per neighbour pair (same Omega_i rule), m/s^2
-    k_env        = TRUE_K_ENV                                fixed, px^2/s^2
+    k_col_ij,t   ~ LogNormal, mean TRUE_K_COL_MEAN, sd TRUE_K_COL_SD   per neighbour pair (same Omega_i rule),
+                                                             m/s^2 (the model's law, ``k_col_family``)
+    k_env        = TRUE_K_ENV                                fixed, m^2/s^2
     F_goal = k_goal (u_px * (d - p)/|d - p| - v)    (goal_form "speed": goal_direction, T - t = |d - p| / (u_px dt))
     F_goal = k_goal ((d - p)/((T_i - t) dt) - v)     (goal_form "countdown": T_i = spawn + |d - s| / (u_px dt))
     F_col  = s sum_j k_col_ij exp(-|r_ij| / r_col) r_ij / |r_ij|, s = px_per_m, r_col = r_col_m s  (eq. repulsion)
-    F_env  = k_env (p - c) / |p - c|^2, c = centroid of obstacle points in the box ahead (eq. f_env)
+    F_env  = s^2 k_env (p - c) / |p - c|^2, c = centroid of obstacle points within 1.1 m all around (eq. f_env)
     v' = v + (F + xi) dt ;  p' = p + v' dt + eps,  xi ~ N(0, accel_noise_sd^2 I), eps ~ N(0, noise_sd_px^2 I)
 
 The default crowd (``goal_form="speed"``) steers with the classic social-force *desired velocity*
@@ -36,6 +37,7 @@ from bnsp_pyro.data.batch import DT, SceneInfo, SceneWindows
 from bnsp_pyro.data.tracks import Tracks, tracks_from_arrays
 from bnsp_pyro.data.transforms import Scale
 from bnsp_pyro.data.windows import make_windows
+from bnsp_pyro.nets import k_col_law
 from bnsp_pyro.obstacles import build_obstacle_grid, lookup, obstacle_points
 from bnsp_pyro.physics import (PhysicsConfig, collision_directions, environment_direction, goal_direction,
                                neighbours, radius_px, step, total_force)
@@ -45,7 +47,7 @@ TRUE_K_GOAL_MEAN = 1.0      # 1/s (tau = 1 s; prior mean 1.1216)
 TRUE_K_GOAL_SD = 0.15       # 1/s
 TRUE_K_COL_MEAN = 1.0       # m/s^2 (the prior's mean; the recovery crowd's is off it)
 TRUE_K_COL_SD = 0.5         # m/s^2
-TRUE_K_ENV = 65.0           # px^2/s^2
+TRUE_K_ENV = 0.10           # m^2/s^2 (the prior mean of the default obstacle rule, "disc")
 TRUE_NOISE_SD_PX = 1.0      # px, isotropic position noise per step
 FRAME_STEP = 10             # frame ids per 0.4 s step (ETH/UCY convention)
 COLLISION_RADIUS_M = 0.2    # m, disc radius for the collision rate (DESIGN section 6)
@@ -63,13 +65,14 @@ class SyntheticConfig:
         split_duration_s: (train, val, test) durations used by :func:`synthetic_split`, s.
         spawn_rate: mean number of agents entering per second.
         plaza_m: side of the square plaza, m.
-        px_per_m: model units per metre (r_col = 0.5 m = 20 px, the obstacle box 50 px = 1.25 m).
+        px_per_m: model units per metre (the obstacle disc 1.1 m = 44 px).
         rects: rectangular obstacles ``(x0, y0, x1, y1)``, m.
         circles: round obstacles ``(cx, cy, radius)``, m.
         speed_min, speed_max: preferred speed range, m/s.
         k_goal_mean, k_goal_sd: truth of k_goal, 1/s.
-        k_col_mean, k_col_sd: truth of k_col, m/s^2.
-        k_env: truth of k_env, px^2/s^2.
+        k_col_mean, k_col_sd: truth of k_col's mean and sd, m/s^2.
+        k_col_family: its law, ``"lognormal"`` (the model's default) or ``"normal"`` (:func:`bnsp_pyro.nets.k_col_law`).
+        k_env: truth of k_env, m^2/s^2 (``"disc"``; px^2/s^2 under the box rules).
         noise_sd_px: position noise sd per step, px.
         accel_noise_sd: acceleration noise sd per step and axis, px/s^2 (0 = none).
         goal_form: ``"speed"`` (desired velocity ``u`` towards the destination) or ``"countdown"``
@@ -80,7 +83,7 @@ class SyntheticConfig:
         exit_margin_m: an agent leaves once this far outside the plaza, m.
         spawn_tries: candidate (start, destination) pairs drawn per spawn.
         sight_samples: points tested along a candidate's straight path for obstacles.
-        physics: force hyperparameters (neighbour rule, r_col, obstacle box).
+        physics: force hyperparameters (neighbour rule, r_col, obstacle rule).
     """
 
     seed: int = 0
@@ -97,6 +100,7 @@ class SyntheticConfig:
     k_goal_sd: float = TRUE_K_GOAL_SD
     k_col_mean: float = TRUE_K_COL_MEAN
     k_col_sd: float = TRUE_K_COL_SD
+    k_col_family: str = "lognormal"
     k_env: float = TRUE_K_ENV
     noise_sd_px: float = TRUE_NOISE_SD_PX
     accel_noise_sd: float = 0.0
@@ -111,22 +115,24 @@ class SyntheticConfig:
 
 
 # The crowd for parameter recovery (benchmarks/recovery.py, tests/test_recovery.py): the model's goal form,
-# truths away from the priors (k_goal prior N(1.1216, 0.1255), k_col prior N(1, 0.5), k_env prior N(65, 10)), no position noise.
+# truths away from the priors (k_goal prior N(1.1216, 0.1255); k_col prior lognormal, mean 1, sd 0.5 m/s^2; k_env prior
+# N(0.10, 0.016) m^2/s^2), no position noise.
 # Nine pillars instead of the default obstacles, so that ~10% of agent-steps feel the environment force.
 PILLARS = ((6.0, 6.0, 0.6), (10.0, 10.0, 0.8), (14.0, 14.0, 0.6), (6.0, 14.0, 0.6), (14.0, 6.0, 0.6),
            (10.0, 4.5, 0.5), (10.0, 15.5, 0.5), (4.5, 10.0, 0.5), (15.5, 10.0, 0.5))
-RECOVERY = SyntheticConfig(goal_form="countdown", k_goal_mean=0.85, k_goal_sd=0.15, k_env=110.0, noise_sd_px=0.0,
+RECOVERY = SyntheticConfig(goal_form="countdown", k_goal_mean=0.85, k_goal_sd=0.15, k_col_mean=2.0, k_col_sd=0.8,
+                           k_env=0.17, noise_sd_px=0.0,
                            accel_noise_sd=4.0, rects=(), circles=PILLARS)
 
 
 TRUE_PARAMETERS = {
     "k_goal": {"dist": "Normal", "mean": TRUE_K_GOAL_MEAN, "sd": TRUE_K_GOAL_SD, "unit": "1/s",
                "per": "agent and step", "form": "k_goal * (u * unit(dest - p) - v)"},
-    "k_col": {"dist": "Normal", "mean": TRUE_K_COL_MEAN, "sd": TRUE_K_COL_SD, "unit": "m/s^2",
+    "k_col": {"dist": "LogNormal", "mean": TRUE_K_COL_MEAN, "sd": TRUE_K_COL_SD, "unit": "m/s^2",
               "per": "approaching neighbour pair and step",
-              "form": "px_per_m * k_col * exp(-|r|/r_col) r/|r|, r_col = 0.5 m"},
-    "k_env": {"dist": "fixed", "value": TRUE_K_ENV, "unit": "px^2/s^2",
-              "form": "k_env * (p - c)/|p - c|^2, c = centroid of obstacle points in the 50 px box ahead"},
+              "form": "px_per_m * k_col * exp(-|r|/r_col) r/|r|, r_col = 0.3 m"},
+    "k_env": {"dist": "fixed", "value": TRUE_K_ENV, "unit": "m^2/s^2",
+              "form": "px_per_m^2 * k_env * (p - c)/|p - c|^2, c = centroid of obstacle points within 1.1 m"},
     "noise_sd": {"value": TRUE_NOISE_SD_PX, "unit": "px", "per": "agent, step and axis"},
     "speed": {"dist": "Uniform", "low": SyntheticConfig.speed_min, "high": SyntheticConfig.speed_max,
               "unit": "m/s"},
@@ -218,9 +224,14 @@ def _simulate(cfg: SyntheticConfig) -> SimulationRecord:
     rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 0]))
     gen = torch.Generator().manual_seed(int(np.random.SeedSequence([cfg.seed, 1]).generate_state(1)[0]))
     pc = cfg.physics
+    k_col_loc, k_col_scale = k_col_law(cfg.k_col_mean, cfg.k_col_sd, cfg.k_col_family)  # checks the family
+
+    def k_col_draw(noise):
+        k = k_col_loc + k_col_scale * noise
+        return k.exp() if cfg.k_col_family == "lognormal" else k
     ppm = cfg.px_per_m
     walk = plaza_mask(cfg)
-    grid = build_obstacle_grid([obstacle_points(walk)], pc)
+    grid = build_obstacle_grid([obstacle_points(walk)], pc, px_per_m=[ppm])
     scene0 = torch.zeros(1, dtype=torch.long)
     P = cfg.max_agents
     pos = torch.zeros(P, 2)
@@ -255,7 +266,7 @@ def _simulate(cfg: SyntheticConfig) -> SimulationRecord:
             next_id += slots.numel()
         # forces on every pool slot (dead slots are masked out of neighbours and discarded)
         idx, nmask = neighbours(pos, vel, alive, pc, px_per_m=ppm)  # [P, N]
-        k_col = cfg.k_col_mean + cfg.k_col_sd * torch.randn(idx.shape, generator=gen)  # [P, N]
+        k_col = k_col_draw(torch.randn(idx.shape, generator=gen))  # [P, N]
         k_goal = cfg.k_goal_mean + cfg.k_goal_sd * torch.randn(P, generator=gen)  # [P]
         if cfg.goal_form == "speed":
             steps_left = ((dest - pos).norm(dim=-1) / (speed * pc.dt)).clamp_min(1.0)  # [P]
@@ -265,7 +276,7 @@ def _simulate(cfg: SyntheticConfig) -> SimulationRecord:
         c_dir = collision_directions(pos, idx, nmask, radius_px(pc.r_col_m, ppm), pc.eps, vel=vel,
                                      anticipation=pc.anticipation_s)
         o_pts, o_mask = lookup(grid, scene0, pos[None])  # [1, P, K, 2]
-        e_dir = environment_direction(pos, vel, o_pts[0], o_mask[0], pc)
+        e_dir = environment_direction(pos, vel, o_pts[0], o_mask[0], pc, px_per_m=ppm)
         force = total_force(k_goal, g_dir, k_col, c_dir, cfg.k_env, e_dir, px_per_m=ppm)
         if cfg.accel_noise_sd > 0:
             force = force + cfg.accel_noise_sd * torch.randn(P, 2, generator=gen)
