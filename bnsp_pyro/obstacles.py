@@ -257,7 +257,7 @@ def environment_direction_at(grid: ObstacleGrid, scene_idx: Tensor, pos: Tensor,
         count = torch.zeros(R, dtype=pos.dtype, device=pos.device).index_add_(0, row, w)
         centroid = (sums / count.clamp_min(1)[:, None]).reshape(shape)
         count = count.reshape(*shape[:-1], 1)
-    return centroid_repulsion(pos, centroid, count > 0, cfg, ppm)
+    return centroid_repulsion(pos, vel, centroid, count > 0, cfg, ppm)
 
 
 def lookup(grid: ObstacleGrid, scene_idx: Tensor, pos: Tensor) -> tuple[Tensor, Tensor]:

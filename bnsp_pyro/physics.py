@@ -57,12 +57,13 @@ The obstacle force we use by default, ``env_reduce = "disc"`` (ours, docs/depart
 that looks all around"): the reference's box lies in the velocity's quadrant, so a wall that a neighbour pushes
 her towards from the side, or one she backs into, does not push back (the 200-person simulation put 49 of 600
 agents off the walkable area that way, and a 20x ``k_env`` still left 41). Instead ``c`` is the centroid of the
-obstacle points within ``env_range_m`` metres of her in *every* direction (standing agents included), and the
-force is stated in metres like the collision force: ``F_env = k_env (p - c)_m / max(|p - c|_m, env_min_dist_m)^2``
-m/s^2 with ``k_env`` in m^2/s^2, i.e. ``s^2 k_env (p - c) / max(|p - c|, env_min_dist_m s)^2`` px/s^2 with ``s``
+obstacle points within ``env_range_m`` metres of her in *every* direction, and the force is stated in metres like
+the collision force: ``F_env = k_env (p - c)_m / max(|p - c|_m, env_min_dist_m)^2`` m/s^2 with ``k_env`` in m^2/s^2, i.e. ``s^2 k_env (p - c) / max(|p - c|, env_min_dist_m s)^2`` px/s^2 with ``s``
 the scene's px per metre. Near a straight wall the centroid lies inside the wall, so she is pushed away from it;
 just inside an obstacle's edge the centroid lies deeper inside, so she is pushed out; in the middle of a
-symmetric corridor the two walls cancel. The radius, floor and prior are the reference's pixels at SDD's median
+symmetric corridor the two walls cancel. Like the collision force, which acts on pairs closing in, it acts only
+while she moves towards the centroid (``(c - p) . v > 0``): a person walking along a wall, or away from it, or
+standing, feels nothing. The radius, floor and prior are the reference's pixels at SDD's median
 scale (25.2 px/m): a disc of the 50 px box's area (1.1 m), 5 px (0.2 m), ``N(65, 10)`` px^2/s^2
 (``N(0.10, 0.016)`` m^2/s^2).
 """
@@ -363,7 +364,7 @@ def environment_direction(pos: Tensor, vel: Tensor, obs_pts: Tensor, obs_mask: T
     Returns:
         float [..., A, 2]. With ``B`` the points that act (:func:`in_obstacle_region`) and ``c`` their mean:
         ``"disc"``: ``s^2 (p - c) / max(|p - c|, env_min_dist_m s)^2`` in px/m^2, ``s`` = ``px_per_m``
-        (``F_env = k_env * out`` px/s^2 with ``k_env`` in m^2/s^2);
+        (``F_env = k_env * out`` px/s^2 with ``k_env`` in m^2/s^2), and 0 unless ``(c - p) . v > 0``;
         ``"mean"``: ``(p - c) / |p - c|^2`` in 1/px (``k_env`` in px^2/s^2);
         ``"sum"``: ``sum_{q in B} (p - q) / |p - q|^2`` in 1/px. 0 where ``B`` is empty.
     """
@@ -376,7 +377,7 @@ def environment_direction(pos: Tensor, vel: Tensor, obs_pts: Tensor, obs_mask: T
             pts = torch.where(inside.unsqueeze(-1), obs_pts, torch.zeros_like(obs_pts))  # keeps padding finite
             count = w.sum(-1, keepdim=True)  # [..., A, 1]
             centroid = torch.einsum("...k,...kd->...d", w, pts) / count.clamp_min(1)
-        return centroid_repulsion(pos, centroid, count > 0, cfg, px_per_m)
+        return centroid_repulsion(pos, vel, centroid, count > 0, cfg, px_per_m)
     if cfg.env_reduce == "sum":
         inside = in_obstacle_box(pos, vel, obs_pts, obs_mask, cfg)  # [..., A, K]
         w = inside.to(pos.dtype).unsqueeze(-1)  # [..., A, K, 1]
@@ -386,12 +387,13 @@ def environment_direction(pos: Tensor, vel: Tensor, obs_pts: Tensor, obs_mask: T
     raise ValueError(f"env_reduce must be one of {ENV_REDUCES}, got {cfg.env_reduce!r}")
 
 
-def centroid_repulsion(pos: Tensor, centroid: Tensor, acts: Tensor, cfg: PhysicsConfig,
+def centroid_repulsion(pos: Tensor, vel: Tensor, centroid: Tensor, acts: Tensor, cfg: PhysicsConfig,
                        px_per_m=DEFAULT_PX_PER_M) -> Tensor:
     """The one term of eq. (f_env) at the obstacle points' centroid, per unit ``k_env`` (``"disc"`` and ``"mean"``).
 
     Args:
-        pos, centroid: float [..., A, 2] px (the centroid outside autograd); acts: bool [..., A, 1] some point acts.
+        pos, vel, centroid: float [..., A, 2] px, px/s, px (the centroid outside autograd).
+        acts: bool [..., A, 1] some point acts (the disc also needs ``(c - p) . v > 0``).
         px_per_m: a number or a tensor broadcastable to [..., A] (``"disc"`` only).
 
     Returns:
@@ -399,6 +401,11 @@ def centroid_repulsion(pos: Tensor, centroid: Tensor, acts: Tensor, cfg: Physics
     """
     diff = pos - centroid  # [..., A, 2]
     if cfg.env_reduce == "disc":
+        # A wall pushes only while she is moving towards it (the centroid ahead, ``(c - p) . v > 0``), as the collision
+        # force acts only on pairs closing in: walking along or away from a wall, or standing beside it, is what people
+        # do there, and a push then is only a bias the goal force has to undo (phase 1 on univ, validation ADE with
+        # true goals at step 50: 0.121 m ungated, 0.108 gated, 0.106 with the reference's box; docs/history.md).
+        acts = acts & ((centroid - pos).detach() * vel.detach()).sum(-1, keepdim=True).gt(0)
         s = _per_agent(px_per_m, pos)  # [..., A, 1]
         floor = (cfg.env_min_dist_m * s).square().clamp_min(cfg.eps)
         out = s * s * diff / torch.maximum(diff.square().sum(-1, keepdim=True), floor)

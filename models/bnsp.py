@@ -107,7 +107,9 @@ class BNSPConfig:
     # the prior even where repulsion makes forecasts worse; so the default follows the paper.
     sigma_obs_init: float = 1.0
     learn_sigma_obs: bool = False
-    sigma_env_init: float = 5.0    # initial q(k_env) scale
+    # Initial q(k_env) scale, in k_env's unit; None = half the prior's sd (5 px^2/s^2 under the box rule's N(65, 10),
+    # 0.008 m^2/s^2 under the disc's N(0.10, 0.016)). Runs saved before None existed store 5.0 (their box's half).
+    sigma_env_init: float | None = None
     # Which forces the rollout has (both True = the paper's model). ``use_collision=False`` drops the
     # Collision Network and the ``k_col_t`` sites, ``use_environment=False`` the obstacle term (``k_env``
     # stays a site, unused): the reference code's goal-network-only configuration, and ablations.
@@ -271,7 +273,8 @@ class BNSP(nn.Module):
         # q(k_env) = Normal(mu_env, sigma_env), parameterised in prior units so that Adam's step size
         # means the same for it as for the networks' outputs: mu_env = mean + sd * env_loc.
         self.env_loc = nn.Parameter(torch.tensor(0.0))
-        self.log_sigma_env = nn.Parameter(torch.tensor(math.log(cfg.sigma_env_init)))
+        init = 0.5 * cfg.priors.k_env_sd if cfg.sigma_env_init is None else cfg.sigma_env_init
+        self.log_sigma_env = nn.Parameter(torch.tensor(math.log(init)))
         self.log_sigma_obs = nn.Parameter(torch.full((cfg.future_steps,), math.log(cfg.sigma_obs_init)))
         self.log_sigma_residual = nn.Parameter(torch.tensor(0.0))  # px, scale of the CVAE likelihood
 
