@@ -2,8 +2,8 @@
 
 ``python -m benchmarks.recovery [--steps N] [--out DIR]`` (``make bench-recovery``) simulates
 :data:`bnsp_pyro.data.synthetic.RECOVERY` (the model's own goal form; ``k_goal ~ N(0.85, 0.15)`` against the
-prior ``N(1.12, 0.13)`` and ``k_env = 110`` against ``N(65, 10)``, while ``k_col ~ N(1, 0.5)`` m/s^2 has its
-prior's mean and sd, the prior being the lognormal of those by default), trains phase 1 (the alternation, :func:`inference.fit.fit`; the last parameters are kept, no model
+prior ``N(1.12, 0.13)``, ``k_env`` = 0.17 m^2/s^2 against ``N(0.10, 0.016)``, and ``k_col`` lognormal with mean 2 and
+sd 0.8 m/s^2 against the prior's lognormal of mean 1 and sd 0.5), trains phase 1 (the alternation, :func:`inference.fit.fit`; the last parameters are kept, no model
 selection: recovery asks where training converges) with the simulator's destinations and arrival steps as goals,
 and checks the issue's criteria.
 

@@ -42,6 +42,10 @@ K_GOAL_PRIOR_MEAN = 1.1216
 K_GOAL_PRIOR_SD = 0.1255
 K_COL_PRIOR_MEAN = 1.0
 K_COL_PRIOR_SD = 0.5
+# k_env in m^2/s^2 under the default obstacle rule ("disc", bnsp_pyro.physics): the reference's N(65, 10) px^2/s^2 at
+# SDD's median 25.2 px/m, rounded (docs/departures.md, seventh session).
+K_ENV_PRIOR_MEAN = 0.10
+K_ENV_PRIOR_SD = 0.016
 # The law of every k_col_t (docs/departures.md, sixth session): "lognormal", a repulsion (k_col > 0); "normal", the
 # paper's sign-free Normal. Either is parameterised by the mean and sd above.
 K_COL_FAMILIES = ("lognormal", "normal")

@@ -21,7 +21,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.figure import Figure
 
-from bnsp_pyro.nets import K_COL_PRIOR_MEAN, K_COL_PRIOR_SD, K_GOAL_PRIOR_MEAN, K_GOAL_PRIOR_SD, k_col_law
+from bnsp_pyro.nets import (K_COL_PRIOR_MEAN, K_COL_PRIOR_SD, K_ENV_PRIOR_MEAN, K_ENV_PRIOR_SD, K_GOAL_PRIOR_MEAN,
+                            K_GOAL_PRIOR_SD, k_col_law)
 
 HISTORY_COLOUR = "tab:red"
 NEIGHBOUR_COLOUR = "tab:blue"
@@ -37,7 +38,7 @@ DT = 0.4                  # s per step (DESIGN section 3)
 # priors of the coefficients (DESIGN section 4, prior (code)): drawn as grey bands for reference
 PRIOR_K_GOAL = (K_GOAL_PRIOR_MEAN, K_GOAL_PRIOR_SD)   # 1/s
 PRIOR_K_COL = (K_COL_PRIOR_MEAN, K_COL_PRIOR_SD)      # m/s^2 (the collision physics is in metres), lognormal
-PRIOR_K_ENV = (65.0, 10.0)        # px/s^2
+PRIOR_K_ENV = (K_ENV_PRIOR_MEAN, K_ENV_PRIOR_SD)      # m^2/s^2 (the default obstacle rule, "disc")
 
 
 def _band(ax, x, draws, colour, label, axis=0):
@@ -107,8 +108,8 @@ def plot_trajectories(ax, history, samples, truth=None, neighbours=None, sample_
 
 
 def explanation_figure(history, samples, forces: Mapping[str, np.ndarray], *, truth=None, neighbours=None,
-                       k_goal=None, k_col=None, neighbour_id=None, k_env=None, units="px",
-                       force_units="px/s^2", image=None, extent=None, image_frame=False, arrow_scale=None,
+                       k_goal=None, k_col=None, neighbour_id=None, k_env=None, k_env_prior=PRIOR_K_ENV,
+                       k_env_unit="m^2/s^2", units="px", force_units="px/s^2", image=None, extent=None, image_frame=False, arrow_scale=None,
                        title=None, max_neighbour_lines=4) -> Figure:
     """Why did the agent steer, and how sure is the model? One agent, one figure.
 
@@ -125,7 +126,8 @@ def explanation_figure(history, samples, forces: Mapping[str, np.ndarray], *, tr
             ``force_units`` (same frame as the positions; keys may also be ``F_goal``/``F_col``/``F_env``).
         neighbours: [M, H, 2] observed histories of the other agents (NaN where absent), or None.
         k_goal: [K, F] 1/s. k_col: [K, F, Nn] (NaN = empty slot). neighbour_id: [K, F, Nn] (-1 = empty).
-        k_env: [K] draws of the global environment coefficient.
+        k_env: [K] draws of the global environment coefficient, in ``k_env_unit``; k_env_prior: its prior's
+            (mean, sd) (the run's, :func:`bnsp_pyro.physics.k_env_unit`).
         units: position unit label; force_units: force unit label.
         image: path or array of a background image whose pixel frame the positions are in (``extent``
             optional: (left, right, bottom, top)); image_frame: invert y (pixel rows go down) without image.
@@ -202,13 +204,13 @@ def explanation_figure(history, samples, forces: Mapping[str, np.ndarray], *, tr
     a = fig.add_subplot(gs[2, 2])
     if k_env is not None:
         k_env = np.asarray(k_env, float).reshape(-1)
-        m, s = PRIOR_K_ENV
+        m, s = k_env_prior
         grid = np.linspace(min(m - 4 * s, k_env.min()), max(m + 4 * s, k_env.max()), 200)
         a.plot(grid, np.exp(-0.5 * ((grid - m) / s) ** 2) / (s * np.sqrt(2 * np.pi)), color="0.5", ls="--",
-               label="prior Normal(65, 10)")
+               label=f"prior Normal({m:.3g}, {s:.2g})")
         a.hist(k_env, bins=max(5, min(30, len(k_env) // 2)), density=True, color=FORCE_COLOURS["environment"],
                alpha=0.6, label=f"posterior draws (K={len(k_env)})")
-    a.set(title="environment coefficient k_env (global)", xlabel="k_env [px/s^2]", ylabel="density")
+    a.set(title="environment coefficient k_env (global)", xlabel=f"k_env [{k_env_unit}]", ylabel="density")
     a.legend(fontsize=7, loc="upper right")
     if title:
         fig.suptitle(title)

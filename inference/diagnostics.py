@@ -208,7 +208,7 @@ def agent_view(ctx: RunDiagnostics, i: int) -> dict:
     view = {"forces": {k: post[k].isel(sel).values for k in ("F_goal", "F_col", "F_env")},
             "k_goal": post["k_goal"].isel(sel).values, "k_col": post["k_col"].isel(sel).values,
             "neighbour_id": post["neighbour_id"].isel(sel).values, "k_env": post["k_env"].isel(chain=0).values,
-            "force_units": "px/s^2"}
+            **_k_env_prior(ctx), "force_units": "px/s^2"}
     if ctx.windows is None:
         view.update(history=hist, samples=samples, truth=truth, units=ctx.units,
                     title=f"agent {ctx.label(i)} (world frame; force arrows from the model pixel frame)")
@@ -228,6 +228,17 @@ def agent_view(ctx: RunDiagnostics, i: int) -> dict:
                 image=info.image, image_frame=info.image is not None,
                 title=f"agent {ctx.label(i)}: why it steers and how sure the model is")
     return view
+
+
+def _k_env_prior(ctx) -> dict:
+    """``k_env_prior`` and ``k_env_unit`` of :func:`bnsp_pyro.plots.explanation_figure` from the run's config."""
+    from inference.config import from_dict
+    from models.bnsp import BNSPConfig
+
+    path = ctx.run / "config.json"
+    model = from_dict(json.loads(path.read_text()), str(path)).model if path.exists() else BNSPConfig()
+    return {"k_env_prior": (model.priors.k_env_mean, model.priors.k_env_sd),
+            "k_env_unit": physics.k_env_unit(model.physics)}
 
 
 def _range_m(ctx) -> float:
@@ -447,7 +458,7 @@ def k_env_figure(ctx: RunDiagnostics):
     pc = azp.plot_dist(chosen_posterior(ctx, [], ("k_env",)), var_names=["k_env"], figure_kwargs={"figsize": (6, 4)})
     del pc
     fig = plt.gcf()
-    fig.axes[0].set_xlabel("k_env [px/s^2] (global environment coefficient)")
+    fig.axes[0].set_xlabel(f"k_env [{_k_env_prior(ctx)['k_env_unit']}] (global environment coefficient)")
     fig.axes[0].set_title(f"k_env: posterior draws (K={ctx.pred.num_samples}), 89% interval")
     return fig
 

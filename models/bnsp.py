@@ -57,15 +57,11 @@ from torch import nn
 
 from bnsp_pyro import physics
 from bnsp_pyro.data.batch import DT, F_FUT, H_OBS, SceneWindows
-from bnsp_pyro.nets import (K_COL_PRIOR_MEAN, K_COL_PRIOR_SD, K_GOAL_PRIOR_MEAN, K_GOAL_PRIOR_SD,
+from bnsp_pyro.nets import (K_COL_PRIOR_MEAN, K_COL_PRIOR_SD, K_ENV_PRIOR_MEAN, K_ENV_PRIOR_SD, K_GOAL_PRIOR_MEAN, K_GOAL_PRIOR_SD,
                             CollisionNetwork, CollisionNetConfig, CVAEConfig, GoalNetConfig, GoalNetwork, ResidualCVAE,
                             RowPacking, k_col_distribution, k_col_law)
 from bnsp_pyro.obstacles import ObstacleGrid, environment_direction_at
 from models import sites as S
-
-
-K_ENV_PRIOR_MEAN = 0.10    # m^2/s^2 (65 px^2/s^2 / 25.2^2, rounded)
-K_ENV_PRIOR_SD = 0.016     # m^2/s^2 (10 px^2/s^2 / 25.2^2, rounded)
 
 
 @dataclass(frozen=True)

@@ -6,14 +6,16 @@ import pytest
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*requires_grad=False")
 
+from bnsp_pyro.data.synthetic import RECOVERY
+
 RECOVERY_STEPS = 400  # benchmarks/results/recovery; ~3 min on one core
 
 
 @pytest.fixture(scope="module")
 def recovery():
-    """Phase 1 fitted briefly on the recovery crowd (model's goal form; truths k_goal ~ N(0.85, 0.15),
-    k_env = 110 against the priors N(1.12, 0.13) and N(65, 10), k_col at its prior N(1, 0.5) m/s^2); see
-    benchmarks/recovery.py."""
+    """Phase 1 fitted briefly on the recovery crowd (model's goal form; truths k_goal ~ N(0.85, 0.15), k_env = 0.17
+    m^2/s^2 and k_col lognormal with mean 2 and sd 0.8 m/s^2, against the priors N(1.12, 0.13), N(0.10, 0.016) and
+    the lognormal of mean 1 and sd 0.5); see benchmarks/recovery.py."""
     from benchmarks.recovery import fit_recovery
 
     return fit_recovery(steps=RECOVERY_STEPS, batch_size=16, seed=0, progress=False, log=lambda *a: None)
@@ -24,8 +26,8 @@ def test_recovery_moves_the_coefficients_from_the_priors_towards_the_truth(recov
     res = recovery
     assert res["steps"] == RECOVERY_STEPS
     mu, prior, truth = res["q_k_env"]["mean"], res["prior"]["k_env"][0], res["truth"]["k_env"]
-    assert mu > prior + 0.2 * (truth - prior), res["q_k_env"]  # q(k_env) left the prior, towards 110
-    assert res["truth"]["k_col_mean"] == pytest.approx(1.0, abs=0.05)
+    assert mu > prior + 0.2 * (truth - prior), res["q_k_env"]  # q(k_env) left the prior, towards the truth
+    assert res["truth"]["k_col_mean"] == pytest.approx(RECOVERY.k_col_mean, rel=0.05)  # the pairs' draws, off the prior
     assert res["k_col_learned_mean"] == pytest.approx(res["truth"]["k_col_mean"], rel=0.2)
 
 
