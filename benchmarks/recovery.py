@@ -7,13 +7,12 @@ sd 0.8 m/s^2 against the prior's lognormal of mean 1 and sd 0.5), trains phase 1
 selection: recovery asks where training converges) with the simulator's destinations and arrival steps as goals,
 and checks the issue's criteria.
 
-**Not met since the collision physics is in metres** (``docs/history.md``, 2026-12-22 fourth session): ``k_col``
-is recovered (0.98 against 0.99), but the learned ``k_goal`` stays near its prior (1.08 against 0.85) and
-``q(k_env)`` drifts on past 110 (148 at 400 steps, 164 at 1200), with ``k_col`` at its prior or off it
-(truth 2 m/s^2: learned 1.39), and with a 0.3 m/s velocity offset at entry or a 3x acceleration noise in the
-crowd. Under the pixel physics the 100 px potential braked everyone ahead and the goal force re-accelerated
-them, which is what identified ``k_goal``; the short-range repulsion leaves few such departures from the goal
-velocity. The criteria:
+**Not met** (``docs/history.md``, seventh session; 400 steps): with every truth off its prior, the learned ``k_goal``
+stays near its prior (1.07 against 0.85), ``q(k_env)`` drifts past its truth (0.209 against 0.17 m^2/s^2) and the
+learned ``k_col`` stays at its prior's mean (0.97 against 1.99 m/s^2). While the ``k_col`` truth was the prior's
+mean, it was "recovered" (1.03 against 1.00); the fourth session had seen 1.39 against 2. Under the pixel physics
+the 100 px potential braked everyone ahead and the goal force re-accelerated them, which is what identified
+``k_goal``; the short-range repulsion leaves few such departures from the goal velocity. The criteria:
 
 * the central 90% interval of the learned ``q(k_env)`` holds the true ``k_env``;
 * the central 90% of the guide's ``k_goal`` and ``k_col`` draws (one per agent-step / neighbour pair-step) hold
