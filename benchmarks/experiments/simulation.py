@@ -36,6 +36,11 @@ is collisions / (N (N - 1) / 2) with N the agents present during the interval; t
 mean over the three intervals against HNP. Baseline: constant velocity (every agent keeps its entry
 velocity), with the identical agents, goals and spawn schedule.
 
+The scene is closed: a band of obstacle points just outside the image (:func:`border_points`) makes its edge a
+wall for the environment force, as every other obstacle of the map. Without it nothing pushes back a person
+pushed across the edge (there are no obstacle points there): in the default model's 200-person runs most of the
+agents off the walkable area were just outside the image (``docs/history.md``, seventh session).
+
 Stability checks (reported, and asserted by the test): no NaN/inf, and no agent more than one disc
 radius outside the walkable area for more than one consecutive step.
 """
@@ -60,6 +65,7 @@ from models.bnsp import PriorConfig
 
 # Paper Sec. 4.3: HNP 50..200, 30-second simulations, intervals 0-8, 4-12, 8-16 s, disc 7.5 px.
 PAPER_HNP = (50, 100, 150, 200)
+EDGE_BAND_M = 2.0   # m, width of the wall of obstacle points just outside the image (wider than the obstacle disc)
 PAPER_INTERVALS_S = ((0.0, 8.0), (4.0, 12.0), (8.0, 16.0))
 # Paper Sec. 4.3 text on Fig. collision_coupa0 (HNP = 200; the figure itself is not in the source): the
 # highest interval rate is 0.5% for BNSP-SFM and 0.8% for NSP-SFM; averaged over the intervals, Y-net,
@@ -156,9 +162,22 @@ def scene_map(scene: str, clearance: float) -> SceneMap:
     if info.walkable is None:
         raise DataError(f"{scene}: no semantic map found for this SDD scene")
     walk = torch.as_tensor(np.asarray(info.walkable) != 0)
+    obstacles = np.concatenate([info.obstacles, border_points(walk.numpy(), EDGE_BAND_M * info.px_per_m)])
     return SceneMap(name=scene, walkable=walk, clear=clear_of_obstacles(walk, clearance),
-                    near_walkable=_dilate(walk, COLLISION_RADIUS_PX), obstacles=info.obstacles, image=info.image,
+                    near_walkable=_dilate(walk, COLLISION_RADIUS_PX), obstacles=obstacles, image=info.image,
                     radius=COLLISION_RADIUS_PX, speeds=observed_speeds(scene), px_per_m=info.px_per_m)
+
+
+def border_points(walkable: np.ndarray, band_px: float) -> np.ndarray:
+    """Obstacle points of a band ``band_px`` wide just outside the image: the simulated scene is closed (its
+    people leave at their goals, inside the image), so its edge is a wall like any obstacle. float32 [O, 2] px."""
+    from bnsp_pyro.obstacles import obstacle_points
+
+    pad = int(np.ceil(band_px))
+    pts = obstacle_points(np.pad(np.ones(walkable.shape, bool), pad, constant_values=False)) - pad
+    rows, cols = walkable.shape
+    outside = (pts[:, 0] < 0) | (pts[:, 0] >= cols) | (pts[:, 1] < 0) | (pts[:, 1] >= rows)
+    return pts[outside].astype(np.float32)
 
 
 def _at(mask: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
