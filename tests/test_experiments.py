@@ -341,3 +341,20 @@ def test_ablations_of_a_finished_run_on_its_whole_test_split(tmp_path):
         assert (run / "ablations" / name).stat().st_size > 0, name
     assert "the whole test split" in (run / "ablations" / "ablations.md").read_text()
     assert not (run / "ablations" / "README.md").exists()  # the experiments' summary is not rewritten
+
+
+def test_the_image_edge_is_a_wall_in_the_simulated_scene():
+    """``border_points`` lie in a band just outside the image, and with them the disc pushes someone heading out over
+    an edge back in (without them nothing acts there: a plaza open to the edge has no obstacle points)."""
+    from bnsp_pyro import physics
+
+    walk = np.ones((120, 200), bool)  # all walkable: no obstacle inside the image
+    pts = sim.border_points(walk, 30.0)
+    outside = (pts[:, 0] < 0) | (pts[:, 0] >= 200) | (pts[:, 1] < 0) | (pts[:, 1] >= 120)
+    assert len(pts) and outside.all() and pts.min() >= -30 and pts[:, 0].max() < 230 and pts[:, 1].max() < 150
+    assert len(obstacle_points(walk)) == 0
+    cfg, ppm = physics.PhysicsConfig(), 30.0
+    pos, vel = torch.tensor([[100.0, 5.0], [195.0, 60.0]]), torch.tensor([[0.0, -40.0], [40.0, 0.0]])  # out: top, right
+    q = torch.as_tensor(pts)[None].expand(2, -1, -1)
+    f = physics.environment_direction(pos, vel, q, torch.ones(q.shape[:2], dtype=torch.bool), cfg, px_per_m=ppm)
+    assert f[0, 1] > 0 and f[1, 0] < 0  # pushed back into the image
