@@ -341,6 +341,16 @@ def test_ablations_of_a_finished_run_on_its_whole_test_split(tmp_path):
         assert (run / "ablations" / name).stat().st_size > 0, name
     assert "the whole test split" in (run / "ablations" / "ablations.md").read_text()
     assert not (run / "ablations" / "README.md").exists()  # the experiments' summary is not rewritten
+    # a labelled seeded subset, with one switch beside the full model; the same agents' full rows match
+    sub = ablations.main(["--run", str(run), "--no-progress", "--switches", "collision", "--test-windows", "3",
+                          "--out", str(tmp_path / "sub")])
+    assert set(sub["rows"]) == {ablations.FULL, "no collision term"}
+    assert sub["test_windows"] == 3 and sub["subset_of"] == len(test) and sub["agents"] < test.num_scored
+    assert "collision" in sub["part_metrics"]["no collision term"]
+    assert "a seeded subset of 3 of the" in (tmp_path / "sub" / "ablations.md").read_text()
+    for bad in (["--switches", "gravity"], ["--test-windows", "0"]):
+        with pytest.raises(DataError):
+            ablations.parse_args(["--run", str(run), *bad])
 
 
 def test_the_image_edge_is_a_wall_in_the_simulated_scene():

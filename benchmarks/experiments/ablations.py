@@ -35,7 +35,7 @@ import numpy as np
 import torch
 from pyro.poutine.messenger import Messenger
 
-from bnsp_pyro.errors import cli_errors
+from bnsp_pyro.errors import DataError, cli_errors
 from bnsp_pyro.obstacles import grid_for_scenes
 from bnsp_pyro.predictions import from_windows
 from benchmarks.experiments import common
@@ -173,12 +173,29 @@ def part_changes(parts: dict) -> dict:
     return out
 
 
+# --switches names -> the single-switch variants (the full model is always forecast beside them)
+SWITCHES = {"collision": "no collision term", "environment": "no environment term",
+            "aleatoric": "no aleatoric part (coefficients at their means)", "epistemic": "no epistemic part (no residual)"}
+
+
 def parse_args(argv=None):
     ap = argparse.ArgumentParser(prog="python -m benchmarks.experiments.ablations", description=__doc__.split("\n")[0])
     common.parse_common(ap)
     ap.add_argument("--run", default=None, help="a finished run of python -m inference.svi to ablate on its whole test "
                     "split, instead of training the budget's SDD model (default --out: RUN/ablations)")
+    ap.add_argument("--switches", default=None, help=f"comma list of single switches ({', '.join(SWITCHES)}) to forecast "
+                    "beside the full model, instead of all eight variants (the paper's cumulative columns need all)")
+    ap.add_argument("--test-windows", type=int, default=None, help="with --run: a seeded subset of this many test "
+                    "windows instead of the whole split (labelled as such in the outputs)")
     args = ap.parse_args(argv)
+    if args.switches is not None:
+        names = [x.strip() for x in args.switches.split(",") if x.strip()]
+        bad = [x for x in names if x not in SWITCHES]
+        if bad or not names:
+            raise DataError(f"--switches: expected a comma list of {', '.join(SWITCHES)}, got {args.switches!r}")
+        args.switches = names
+    if args.test_windows is not None and (args.run is None or args.test_windows < 1):
+        raise DataError("--test-windows: needs --run and a positive number of windows")
     if args.run is not None and args.out == str(common.RESULTS_DIR):
         args.out = str(Path(args.run) / "ablations")
     return args
@@ -251,13 +268,17 @@ def claims(rows: dict, changes: dict, unit: str = "px") -> list[str]:
                 f"{rows[a]['ultra_oracle']['ade']:{fmt}} -> {rows[b]['ultra_oracle']['ade']:{fmt}} {unit} "
                 f"({common.change_text(u, unit)}, {u['verdict']}): " + ("holds." if held else "does NOT hold."))
 
-    out = [line(*PAPER_COLUMNS[0:2], "Paper: the collision and environment terms improve on the goal force alone "
-                "(6.52 -> 6.46 px ADE, no uncertainty)."),
-           line(*PAPER_COLUMNS[1:3], "Paper: the aleatoric part gives a large gain (6.46 -> 2.32 px ADE; its "
-                "uncertainty columns are ultra-sampling).", key="ultra_oracle"),
-           line(*PAPER_COLUMNS[2:4], "Paper: the epistemic part improves further (2.32 -> 1.52 px ADE, "
-                "ultra-sampling).", key="ultra_oracle")]
+    out = []
+    if all(n in rows for n in PAPER_COLUMNS):
+        out = [line(*PAPER_COLUMNS[0:2], "Paper: the collision and environment terms improve on the goal force alone "
+                    "(6.52 -> 6.46 px ADE, no uncertainty)."),
+               line(*PAPER_COLUMNS[1:3], "Paper: the aleatoric part gives a large gain (6.46 -> 2.32 px ADE; its "
+                    "uncertainty columns are ultra-sampling).", key="ultra_oracle"),
+               line(*PAPER_COLUMNS[2:4], "Paper: the epistemic part improves further (2.32 -> 1.52 px ADE, "
+                    "ultra-sampling).", key="ultra_oracle")]
     for a, b in COMPARISONS[3:]:
+        if f"{a} -> {b}" not in changes:
+            continue
         c = changes[f"{a} -> {b}"]["best_of_20"]
         out.append(f"Single switch (not in the paper), {b}: best-of-20 ADE {rows[a]['ade']:{fmt}} -> {rows[b]['ade']:{fmt}} "
                    f"{unit} ({common.change_text(c, unit)}): switching it off makes {SWITCH_EFFECT[c['verdict']]}.")
@@ -299,7 +320,9 @@ def markdown(res: dict) -> str:
     rows = res["rows"]
     unit = res.get("units", "px")
     digits = 2 if unit == "px" else 3
-    which = (f"the whole test split of {res['data']}, {res['test_windows']} windows" if res.get("data") else
+    which = (f"a seeded subset of {res['test_windows']} of the {res['subset_of']} test windows of {res['data']}"
+             if res.get("subset_of") else
+             f"the whole test split of {res['data']}, {res['test_windows']} windows" if res.get("data") else
              f"a seeded subset of {res['test_windows']} SDD test windows")
     lines = [f"# Ablations (paper Table 9{', SDD' if not res.get('data') else ''})", "", *common.provenance_lines(res),
              f"- model: {res['model_run']}; test-time switches on this one trained model (not retrained); "
@@ -339,13 +362,20 @@ def main(argv=None) -> dict:
     else:
         from bnsp_pyro.data import load_split
 
+        from inference.forecast import seeded_windows
+
         run, wall = Path(args.run), None
         cfg, model, goal_fn = common.load_trained(run)
         windows = load_split(cfg.data, "test")
         extra = {"data": cfg.data, "units": windows.scenes[0].unit}
+        if args.test_windows is not None and args.test_windows < len(windows):
+            extra["subset_of"] = len(windows)
+            windows = seeded_windows(windows, args.test_windows, args.seed)
     unit = extra.get("units", "px")
-    print(f"ablations on {windows.summary()}", flush=True)
-    rows, per_agent, parts = run_variants(model, cfg, windows, goal_fn, args.seed, not args.no_progress)
+    variants = VARIANTS if args.switches is None else {n: VARIANTS[n] for n in [FULL, *(SWITCHES[x] for x in args.switches)]}
+    print(f"ablations on {windows.summary()}" + (f" (a seeded subset of {extra['subset_of']} test windows)"
+                                                  if "subset_of" in extra else ""), flush=True)
+    rows, per_agent, parts = run_variants(model, cfg, windows, goal_fn, args.seed, not args.no_progress, variants)
     changes = paired_changes(per_agent)
     res = {**common.provenance("ablations", args.budget, argv, t0), "model_run": common.repo_relative(run), "runs_wall_s": wall,
            **extra, "test_windows": len(windows), "agents": windows.num_scored, "rows": rows, "paired_changes": changes,
@@ -356,10 +386,15 @@ def main(argv=None) -> dict:
     common.grouped_bars(ax1, [n.split(" (")[0] for n in names], {"best-of-20 ADE": [rows[n]["ade"] for n in names],
                                                                   "best-of-20 FDE": [rows[n]["fde"] for n in names]},
                         unit, "ablations: best-of-20")
-    common.grouped_bars(ax2, ["goal only", "all forces", "+ aleatoric", "+ epistemic"],
-                        {"ours, ultra-sampling ORACLE ADE": [rows[n]["ultra_oracle"]["ade"] for n in PAPER_COLUMNS],
-                         "ours, best-of-20 ADE": [rows[n]["ade"] for n in PAPER_COLUMNS]},
-                        f"ADE ({unit})", "paper Table 9 columns", paper={"BNSP-SFM ADE": [PAPER[n][0] for n in PAPER_COLUMNS]})
+    if all(n in rows for n in PAPER_COLUMNS):
+        common.grouped_bars(ax2, ["goal only", "all forces", "+ aleatoric", "+ epistemic"],
+                            {"ours, ultra-sampling ORACLE ADE": [rows[n]["ultra_oracle"]["ade"] for n in PAPER_COLUMNS],
+                             "ours, best-of-20 ADE": [rows[n]["ade"] for n in PAPER_COLUMNS]},
+                            f"ADE ({unit})", "paper Table 9 columns",
+                            paper={"BNSP-SFM ADE": [PAPER[n][0] for n in PAPER_COLUMNS]})
+    else:
+        ax2.set_axis_off()
+        ax2.set_title("paper Table 9 columns: not run (--switches)")
     common.write_outputs("ablations", res, markdown(res), fig, Path(args.out))
     if args.run is None:
         common.write_summary(Path(args.out))
