@@ -268,6 +268,135 @@ def test_environment_disc_pushes_off_a_wall_from_any_side():
     assert mid.abs().max() < 1e-3
 
 
+def test_gradients_finite_with_masked_self_slots():
+    pos = torch.tensor([[0.0, 0.0], [500.0, 0.0]], requires_grad=True)
+    vel = torch.tensor([[1.0, 0.0], [1.0, 0.0]])
+    idx, mask = neighbours(pos, vel, torch.ones(2, dtype=torch.bool), CFG)
+    assert not mask.any()
+    out = collision_directions(pos, idx, mask, R_COL_PX).sum()
+    (g,) = torch.autograd.grad(out, pos)
+    assert torch.isfinite(g).all() and g.abs().max() == 0
+
+
+def test_agents_standing_on_one_spot_push_nowhere_and_have_finite_gradients():
+    # a track annotated twice: two standing agents at the same position are each other's neighbours
+    pos = torch.tensor([[10.0, 20.0], [10.0, 20.0], [40.0, 20.0]], requires_grad=True)
+    vel = torch.zeros(3, 2)
+    idx, mask = neighbours(pos, vel, torch.ones(3, dtype=torch.bool), CFG)
+    assert idx[0, 0] == 1 and mask[0, 0]  # standing: every direction counts, nearest first
+    d = collision_directions(pos, idx, mask, R_COL_PX)
+    assert d[0, 0].abs().max() == 0 and d[1, 0].abs().max() == 0  # no direction, no force
+    torch.testing.assert_close(d[0, 1], math.exp(-30.0 / R_COL_PX) * torch.tensor([-1.0, 0.0]))  # others as before
+    (g,) = torch.autograd.grad((d * torch.randn_like(d)).sum(), pos)
+    assert torch.isfinite(g).all() and g.abs().max() < 1.0  # was 1 / eps = 1e6 per unit force
+
+
+# ---- properties ----------------------------------------------------------------------------------
+coords = st.floats(-150.0, 150.0, allow_nan=False, width=32)
+
+
+def scene(seed: int, A: int = 6, K: int = 30):
+    g = torch.Generator().manual_seed(seed)
+    pos = torch.rand(A, 2, generator=g) * 200 - 100
+    vel = torch.randn(A, 2, generator=g) * 40
+    goal = torch.rand(A, 2, generator=g) * 400 - 200
+    obs = (pos[:, None] + torch.rand(A, K, 2, generator=g) * 120 - 60)
+    obs_mask = torch.rand(A, K, generator=g) > 0.2
+    valid = torch.rand(A, generator=g) > 0.15
+    k_goal = 1 + 0.1 * torch.randn(A, generator=g)
+    k_col = 50 + 10 * torch.randn(A, 1, generator=g)
+    return pos, vel, goal, k_goal, k_col, obs, obs_mask, valid
+
+
+@FAST
+@given(st.integers(0, 10_000), coords, coords)
+def test_translation_invariance(seed, dx, dy):
+    pos, vel, goal, kg, kc, obs, om, valid = scene(seed)
+    shift = torch.tensor([dx, dy])
+    f0, i0, m0 = forces(pos, vel, goal, kg, kc, 65.0, obs, om, valid, SUM)
+    f1, i1, m1 = forces(pos + shift, vel, goal + shift, kg, kc, 65.0, obs + shift, om, valid, SUM)
+    assert torch.equal(m0, m1)
+    torch.testing.assert_close(f0, f1, atol=2e-3, rtol=1e-3)
+
+
+@FAST
+@given(st.integers(0, 10_000), st.integers(0, 3))
+def test_rotation_equivariance(seed, quarter):
+    # Quarter turns with the default obstacle disc (the reference's axis-aligned box would be exact under them too);
+    # goal and collision forces are equivariant under any rotation (checked with 0.7 rad below).
+    pos, vel, goal, kg, kc, obs, om, valid = scene(seed)
+    R = rot(quarter * math.pi / 2).round()
+    f0, _, _ = forces(pos, vel, goal, kg, kc, 65.0, obs, om, valid)
+    f1, _, _ = forces(pos @ R.T, vel @ R.T, goal @ R.T, kg, kc, 65.0, obs @ R.T, om, valid)
+    torch.testing.assert_close(f0 @ R.T, f1, atol=1e-3, rtol=1e-4)
+    R = rot(0.7)
+    f0, _, _ = forces(pos, vel, goal, kg, kc, 0.0, obs, om, valid)
+    f1, _, _ = forces(pos @ R.T, vel @ R.T, goal @ R.T, kg, kc, 0.0, obs @ R.T, om, valid)
+    torch.testing.assert_close(f0 @ R.T, f1, atol=1e-3, rtol=1e-4)
+
+
+@FAST
+@given(st.integers(0, 10_000), st.permutations(list(range(6))))
+def test_agent_permutation(seed, perm):
+    pos, vel, goal, kg, kc, obs, om, valid = scene(seed)
+    p = torch.tensor(perm)
+    f0, _, _ = forces(pos, vel, goal, kg, kc, 65.0, obs, om, valid)
+    f1, _, _ = forces(pos[p], vel[p], goal[p], kg[p], kc[p], 65.0, obs[p], om[p], valid[p])
+    torch.testing.assert_close(f0[p], f1, atol=1e-4, rtol=1e-5)
+
+
+@FAST
+@given(st.integers(0, 10_000))
+def test_masked_dummy_neighbour_changes_nothing(seed):
+    pos, vel, goal, kg, kc, obs, om, valid = scene(seed)
+    f0, _, _ = forces(pos, vel, goal, kg, kc, 65.0, obs, om, valid)
+    pos2 = torch.cat([pos, pos[:1] + 1.0])  # a padding agent right next to agent 0
+    vel2, goal2 = torch.cat([vel, vel[:1]]), torch.cat([goal, goal[:1]])
+    f1, _, _ = forces(pos2, vel2, goal2, torch.cat([kg, kg[:1]]), torch.cat([kc, kc[:1]]), 65.0,
+                      torch.cat([obs, obs[:1]]), torch.cat([om, om[:1]]), torch.cat([valid, torch.tensor([False])]))
+    torch.testing.assert_close(f0, f1[:-1])
+    # a masked obstacle point changes nothing either
+    om2 = torch.cat([om, torch.zeros(om.shape[0], 1, dtype=torch.bool)], 1)
+    obs2 = torch.cat([obs, pos[:, None] + 3.0], 1)
+    f2, _, _ = forces(pos, vel, goal, kg, kc, 65.0, obs2, om2, valid)
+    torch.testing.assert_close(f0, f2)
+
+
+@FAST
+@given(st.integers(0, 10_000))
+def test_batched_equals_one_by_one(seed):
+    scenes = [scene(seed + i) for i in range(3)]
+    batched = [torch.stack(x) for x in zip(*scenes)]
+    fb, ib, mb = forces(*batched[:5], 65.0, *batched[5:])
+    for i, sc in enumerate(scenes):
+        f, idx, m = forces(*sc[:5], 65.0, *sc[5:])
+        torch.testing.assert_close(fb[i], f)
+        assert torch.equal(mb[i], m) and torch.equal(ib[i][m], idx[m])
+
+
+def test_gather_neighbours_broadcasts_leading_dims():
+    x = torch.arange(12.0).reshape(2, 3, 2)  # [S=2, A=3, 2]
+    idx = torch.tensor([[1, 2], [0, 0], [2, 1]])  # [A, N] shared across S
+    out = gather_neighbours(x, idx)
+    assert out.shape == (2, 3, 2, 2)
+    torch.testing.assert_close(out[1, 2, 0], x[1, 2])
+    torch.testing.assert_close(out[0, 0, 1], x[0, 2])
+
+
+# ---- obstacles -------------------------------------------------------------------------------------
+def test_obstacle_points_blocks_keep_thin_walls():
+    walk = np.ones((40, 60), np.uint8)
+    walk[10:30, 20] = 0  # 1-px wall, thinner than the block
+    pts = obstacle_points(walk, spacing=8)
+    assert pts.dtype == np.float32 and pts.shape[1] == 2 and len(pts) >= 3
+    assert np.all(pts[:, 0] == 20) and pts[:, 1].min() >= 10 and pts[:, 1].max() <= 29
+    assert len(obstacle_points(np.ones((5, 5), np.uint8))) == 0
+    full = obstacle_points(1 - walk, spacing=1)  # every obstacle pixel = every walkable pixel of walk
+    assert len(full) == int(walk.sum())
+    border = obstacle_points(np.pad(np.zeros((6, 6), np.uint8), 2, constant_values=1), 1, boundary_only=True)
+    assert len(border) == 20  # the ring of a 6x6 block
+
+
 @pytest.mark.parametrize("reduce", ["disc", "mean", "sum"])
 def test_obstacle_grid_lookup_equals_brute_force(reduce):
     cfg = PhysicsConfig(env_reduce=reduce)
