@@ -436,10 +436,8 @@ def total_force(k_goal: Tensor, goal_dir: Tensor, k_col: Tensor, col_dirs: Tenso
     Returns:
         float [..., A, 2] total force (acceleration), px/s^2.
     """
-    k_env = torch.as_tensor(k_env, dtype=goal_dir.dtype, device=goal_dir.device)
-    if k_env.dim() > 0:
-        k_env = k_env.unsqueeze(-1)
-    return k_goal.unsqueeze(-1) * goal_dir + px_per_m * (k_col.unsqueeze(-1) * col_dirs).sum(-2) + k_env * env_dir
+    return (k_goal.unsqueeze(-1) * goal_dir + px_per_m * (k_col.unsqueeze(-1) * col_dirs).sum(-2)
+            + _per_agent(k_env, goal_dir) * env_dir)
 
 
 def step(pos: Tensor, vel: Tensor, force: Tensor, dt: float,

@@ -230,24 +230,25 @@ def agent_view(ctx: RunDiagnostics, i: int) -> dict:
     return view
 
 
-def _k_env_prior(ctx) -> dict:
-    """``k_env_prior`` and ``k_env_unit`` of :func:`bnsp_pyro.plots.explanation_figure` from the run's config."""
+def _run_model(ctx):
+    """The run's model config (``config.json``; the defaults where a run directory has none)."""
     from inference.config import from_dict
     from models.bnsp import BNSPConfig
 
     path = ctx.run / "config.json"
-    model = from_dict(json.loads(path.read_text()), str(path)).model if path.exists() else BNSPConfig()
+    return from_dict(json.loads(path.read_text()), str(path)).model if path.exists() else BNSPConfig()
+
+
+def _k_env_prior(ctx) -> dict:
+    """``k_env_prior`` and ``k_env_unit`` of :func:`bnsp_pyro.plots.explanation_figure` from the run's config."""
+    model = _run_model(ctx)
     return {"k_env_prior": (model.priors.k_env_mean, model.priors.k_env_sd),
             "k_env_unit": physics.k_env_unit(model.physics)}
 
 
 def _range_m(ctx) -> float:
-    """The run's neighbour range, m (the physics default where its config does not say)."""
-    try:
-        cfg = json.loads((ctx.run / "config.json").read_text())
-        return float(cfg["model"]["physics"]["neighbour_radius_m"])
-    except (OSError, KeyError, TypeError, ValueError):
-        return physics.PhysicsConfig().neighbour_radius_m
+    """The run's neighbour range, m."""
+    return _run_model(ctx).physics.neighbour_radius_m
 
 
 def explain_agent(ctx: RunDiagnostics, i: int):
