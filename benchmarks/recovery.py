@@ -47,7 +47,7 @@ from bnsp_pyro.nets import k_col_law, underlying_normal
 from bnsp_pyro.obstacles import grid_for_scenes
 from inference.config import TrainConfig
 from inference.fit import Checkpoint, PhaseSpec, fit
-from inference.phases import phase1_lr_overrides
+from inference.phases import one_step_at, phase1_lr_overrides
 from models import sites as S
 from models.bnsp import BNSP, rollout_batch, sample_posterior_predictive
 
@@ -63,13 +63,14 @@ def recovery_split(split: str, sim=RECOVERY):
     return win, simulate_record(cfg), grid_for_scenes(win.scenes, TrainConfig().model.physics)
 
 
-def destination_batch(win, rec, grid, observe_future=True, num_windows=None, goal_samples: int | None = None):
+def destination_batch(win, rec, grid, observe_future=True, num_windows=None, goal_samples: int | None = None,
+                      one_step: bool = False):
     """:func:`models.bnsp.rollout_batch` with the simulator's destinations and arrival steps as goals."""
     goal, steps = destination_goals(win, rec)
     if goal_samples is not None:
         goal = goal.expand(goal_samples, *goal.shape)
-    return rollout_batch(win, grid, goal=goal, observe_future=observe_future,
-                         num_windows=num_windows).with_goal(goal, steps)
+    return rollout_batch(win, grid, goal=goal, observe_future=observe_future, num_windows=num_windows,
+                         one_step=one_step).with_goal(goal, steps)
 
 
 def k_goal_means(tr, num_steps: int) -> torch.Tensor:
@@ -95,7 +96,7 @@ def fit_recovery(steps: int = 400, batch_size: int = 16, seed: int = 0, out: Pat
         epoch, k = divmod(step, per_epoch)
         perm = torch.randperm(len(train), generator=torch.Generator().manual_seed(seed * 100003 + epoch))
         return destination_batch(train.index(perm[k * batch_size:(k + 1) * batch_size]), rec_tr, grid_tr,
-                                 num_windows=len(train))
+                                 num_windows=len(train), one_step=one_step_at(tc, step))
 
     def validate():
         rb = destination_batch(val, rec_va, grid_va, observe_future=False, goal_samples=4)

@@ -56,6 +56,11 @@ class TrainConfig:
                                     # the sampler's goals. On zara1 validation neither beat the other beyond noise and
                                     # "alternate" calibrates better (docs/tried.md, 2026-12-22 fourth session)
     collision_steps: int | None = None  # SVI steps of the collision stage ("algorithm1"); None = phase1_steps
+    phase1_likelihood: str = "rollout"  # "rollout" (paper eq. 373): each window's 12 steps rolled out from its last
+                                    # observed state and scored against the observed future. "one_step": every step
+                                    # restarts from the observed state before it (the transition likelihood of the
+                                    # SDE; models.bnsp.RolloutBatch.forced). "one_step_collision": one-step on the
+                                    # Collision Network + q(k_env) steps only. Forecasts always roll out.
     test_samples: int = 20          # K for the final test evaluation (best-of-20)
     eval_chunk: int = 32            # windows per forward pass when evaluating
     test_windows: int | None = None  # test windows forecast at the end: None = the whole split (every benchmark

@@ -120,6 +120,7 @@ def phase1_lr_overrides(model: BNSP, cfg: TrainConfig) -> dict:
 
 
 PHASE1_SCHEDULES = ("alternate", "algorithm1")
+PHASE1_LIKELIHOODS = ("rollout", "one_step", "one_step_collision")
 GROUPS_PHASE1 = [("goal",), ("collision_env",)]
 COLLISION_PHASE = "phase1_collision"
 
@@ -143,8 +144,7 @@ def phase1(cfg: TrainConfig, model: BNSP, ckpt: Checkpoint, data: Data, device, 
         log("phase 1: phase1_schedule 'algorithm1' needs a goal sampler (phase0_steps > 0): alternating instead")
         sequential = False
     over = phase1_lr_overrides(model, cfg)
-    build = lambda w: rollout_batch(w, data.grids["train"], num_windows=len(data.train))  # noqa: E731
-    batches = _batcher(data.train, cfg, device, build)
+    batches = phase1_batches(cfg, data, device)
     spec = PhaseSpec("phase1", model.model, model.guide, GROUPS_PHASE1[:1] if sequential else GROUPS_PHASE1,
                      cfg.lr_phase1, batches, _validation(cfg, model, data, device, "oracle"), cfg.phase1_steps,
                      alternate_every=cfg.alternate_every, lr_overrides=over, eval_every=cfg.eval_every,
@@ -159,13 +159,35 @@ def phase1(cfg: TrainConfig, model: BNSP, ckpt: Checkpoint, data: Data, device, 
                            cfg.val_samples, chunk=cfg.eval_chunk)
     steps = cfg.phase1_steps if cfg.collision_steps is None else cfg.collision_steps
     spec = PhaseSpec(COLLISION_PHASE, model.model, model.guide, GROUPS_PHASE1[1:], cfg.lr_phase1,
-                     _on_sampled_goals(batches, sampler, cfg), _validation(cfg, model, data, device, val_goals),
+                     _on_sampled_goals(phase1_batches(cfg, data, device, collision_only=True), sampler, cfg), _validation(cfg, model, data, device, val_goals),
                      steps, lr_overrides=over, eval_every=cfg.eval_every,
                      checkpoint_every=cfg.checkpoint_every, patience=cfg.patience)
     log(f"phase 1 (collisions): {steps} SVI steps of the Collision Network and q(k_env), the Goal "
         f"Network frozen, each agent rolled out to one goal-sampler draw; model selection on validation "
         f"best-of-{cfg.val_samples} ADE with the sampler's goals (validation split only)")
     return fit(model, spec, ckpt, model.train_only, log=log, progress=progress)
+
+
+def phase1_batches(cfg: TrainConfig, data: Data, device, collision_only: bool = False):
+    """``batches(step)`` of phase 1 under ``cfg.phase1_likelihood``: ``"rollout"`` rolls every window out from its
+    last observed state; ``"one_step"`` restarts every step from the observed state (``rollout_batch(one_step=True)``);
+    ``"one_step_collision"`` does so on the Collision Network + ``q(k_env)`` steps only (the steps the alternation
+    gives that group, or every step of a stage that trains only it: ``collision_only``), the Goal Network's steps
+    roll out. Both kinds of batch take the same windows at the same step."""
+    grid, n = data.grids["train"], len(data.train)
+    rolled = _batcher(data.train, cfg, device, lambda w: rollout_batch(w, grid, num_windows=n))
+    forced = _batcher(data.train, cfg, device, lambda w: rollout_batch(w, grid, num_windows=n, one_step=True))
+    return lambda step: (forced if one_step_at(cfg, step, collision_only) else rolled)(step)
+
+
+def one_step_at(cfg: TrainConfig, step: int, collision_only: bool = False) -> bool:
+    """Whether phase-1 step ``step`` trains on the one-step likelihood (:func:`phase1_batches`)."""
+    if cfg.phase1_likelihood not in PHASE1_LIKELIHOODS:
+        raise DataError(f"phase1_likelihood must be one of {PHASE1_LIKELIHOODS}, got {cfg.phase1_likelihood!r}")
+    if cfg.phase1_likelihood != "one_step_collision":
+        return cfg.phase1_likelihood == "one_step"
+    collision = GROUPS_PHASE1.index(("collision_env",))
+    return collision_only or (step // cfg.alternate_every) % len(GROUPS_PHASE1) == collision
 
 
 def _validation(cfg: TrainConfig, model: BNSP, data: Data, device, goals):

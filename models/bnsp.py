@@ -140,6 +140,12 @@ class RolloutBatch:
         goal_gain: c, forecast-time gain on every ``k_goal`` draw: the guide's ``q(k_goal_t)`` becomes
             ``Normal(c mu, c sigma)`` (1 = as trained; :mod:`inference.policy` chooses it).
         velocity_steps: n, the rollout starts at the mean velocity of the last n observed steps (1 = as trained).
+        forced: float32 [W, A, F, 2] or None. Training only (the one-step likelihood, ``rollout_batch(one_step=True)``):
+            after step ``t`` is predicted and scored, every agent annotated at ``t`` restarts from its observed
+            position, with the velocity that reaches it (``(p_t - p_{t-1}) / dt``), so each step is predicted from
+            the observed state before it. Model and guide both read it; step ``t``'s coefficients see states up to
+            ``t - 1`` only, never the position they are scored against.
+        forced_mask: bool [W, A, F] where ``forced`` is annotated.
     """
 
     hist: torch.Tensor
@@ -155,6 +161,8 @@ class RolloutBatch:
     neighbour_future_mask: torch.Tensor | None = None
     goal_gain: float = 1.0
     velocity_steps: int = 1
+    forced: torch.Tensor | None = None
+    forced_mask: torch.Tensor | None = None
 
     @property
     def sample_shape(self) -> torch.Size:
@@ -219,11 +227,12 @@ def true_goals(win: SceneWindows, F: int = F_FUT, H: int = H_OBS):
 
 def rollout_batch(win: SceneWindows, grid: ObstacleGrid, goal=None, observe_future: bool = True,
                   num_windows: int | None = None, ground_truth_neighbours: bool = False, goal_gain: float = 1.0,
-                  velocity_steps: int = 1) -> RolloutBatch:
+                  velocity_steps: int = 1, one_step: bool = False) -> RolloutBatch:
     """Build a :class:`RolloutBatch` from windows (true goals unless ``goal`` [..., W, A, 2] is given).
 
     ``ground_truth_neighbours=True`` is the paper's ORACLE setting: agents see each other at their true
-    future positions (see :attr:`RolloutBatch.neighbour_future`)."""
+    future positions (see :attr:`RolloutBatch.neighbour_future`). ``one_step=True`` (training only, needs
+    ``observe_future``) restarts every step from the observed states (:attr:`RolloutBatch.forced`)."""
     H = H_OBS
     filled = fill_history(win.pos[:, :, :H], win.mask[:, :, :H])
     goal_steps = torch.full(win.rolled.shape, float(win.pos.shape[2] - H), device=win.device)
@@ -236,13 +245,18 @@ def rollout_batch(win: SceneWindows, grid: ObstacleGrid, goal=None, observe_futu
     # recovery crowd those ~5% of agents alone pulled the learned k_goal from 0.9 to 1.1).
     known = win.mask[:, :, H - 2] & win.mask[:, :, H - 1] & win.rolled
     fmask = (win.mask[:, :, H:] & known[..., None]) if observe_future else None
+    if one_step and not observe_future:
+        raise ValueError("rollout_batch: one_step restarts from the observed future, so it needs observe_future=True")
+    forced = win.pos[:, :, H:] if one_step else None
+    forced_mask = (win.mask[:, :, H:] & win.rolled[..., None]) if one_step else None
     nf = nfm = None
     if ground_truth_neighbours:
         nf, nfm = win.pos[:, :, H:], win.mask[:, :, H:]
     return RolloutBatch(hist=filled, valid=win.rolled, goal=goal, goal_steps=goal_steps, scene_idx=win.scene_idx,
                         grid=grid, future=fut, future_mask=fmask, num_windows=num_windows or len(win),
                         neighbour_future=nf, neighbour_future_mask=nfm, goal_gain=float(goal_gain),
-                        velocity_steps=check_velocity_steps(int(velocity_steps)))
+                        velocity_steps=check_velocity_steps(int(velocity_steps)), forced=forced,
+                        forced_mask=forced_mask)
 
 
 def check_velocity_steps(n: int, history: int = H_OBS) -> int:
@@ -429,6 +443,7 @@ class BNSP(nn.Module):
                                      ("neighbour_idx", idx), ("neighbour_mask", nmask & agent_mask),
                                      ("col_decay", cdir.norm(dim=-1) if cfg.use_collision else k_col)):
                         record.setdefault(key, []).append(val)
+                p_prev = p
                 p, v, p_bar = physics.step(p, v, force, pc.dt)
                 if residual:
                     # Epistemic residual (paper Fig. cvae): z from the (inflated) prior, decoded with E4.
@@ -440,7 +455,6 @@ class BNSP(nn.Module):
                                     .to_event(1).mask(agent_mask))
                     p = p_bar + self.cvae.decode_masked(z.squeeze(-2), recent, p_bar, valid)
                 p = torch.where(valid[..., None], p, torch.zeros_like(p))
-                recent = torch.cat([recent[..., 1:, :], p[..., None, :]], -2)
                 traj.append(p)
                 if not is_guide:
                     pyro.deterministic(S.step_site(S.LOC, t), p.unsqueeze(-2), event_dim=1)
@@ -457,6 +471,12 @@ class BNSP(nn.Module):
                                            physics.radius_px(2 * cfg.overlap_radius_m, ppm)[:, None, None])
                         pyro.factor(S.step_site(S.OVERLAP, t),
                                     (-0.5 * cfg.overlap_weight * gap.square().sum(-1)).unsqueeze(-1))
+                if batch.forced is not None:  # one-step likelihood: restart from the observed state
+                    fm = (batch.forced_mask[..., t - 1] & valid)[..., None]
+                    seen = batch.forced[..., t - 1, :]
+                    v = torch.where(fm, (seen - p_prev) / pc.dt, v)
+                    p = torch.where(fm, seen, p)
+                recent = torch.cat([recent[..., 1:, :], p[..., None, :]], -2)
         return torch.stack(traj, -2)  # [..., W, A, F, 2]
 
 

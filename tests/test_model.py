@@ -631,3 +631,45 @@ def test_overlap_factor_only_in_training_and_only_when_switched_on(windows):
     assert f["type"] == "sample" and float(f["fn"].log_prob(f["value"]).sum()) <= 0
     assert not any(k.startswith(S.OVERLAP) for k in poutine.trace(m.model).get_trace(rb.without_future()).nodes)
     assert not any(k.startswith(S.OVERLAP) for k in poutine.trace(m.guide).get_trace(rb).nodes)
+
+
+def test_one_step_likelihood_predicts_every_step_from_the_observed_state_before_it(windows):
+    """``rollout_batch(one_step=True)``: step t is predicted from the observed state at t - 1 where it is annotated
+    (velocity ``(p_{t-1} - p_{t-2}) / dt``), from the agent's own prediction where it is not; each prediction is one
+    semi-implicit Euler step of the recorded force. The guide reads the same states (model replay agrees), the first
+    step equals the rollout's, and one_step without the observed future is refused."""
+    win, grid, n = windows
+    m = BNSP()
+    pc = m.cfg.physics
+    rb = _batch(windows, one_step=True)
+    gap = rb.forced_mask.clone()
+    agent = torch.nonzero(rb.valid[0])[1, 0]
+    gap[0, agent, 2] = False  # one annotated agent loses step 3: it must go on from its own prediction
+    rb = dataclasses.replace(rb, forced_mask=gap)
+    rec = {}
+    pyro.set_rng_seed(2)
+    with torch.no_grad():
+        tr = poutine.trace(m.guide).get_trace(rb, record=rec)
+        pred = tr.nodes["_RETURN"]["value"]  # [W, A, F, 2]
+        replayed = poutine.replay(m.model, trace=tr)(rb)
+    torch.testing.assert_close(replayed, pred)
+    valid = rb.valid
+    p, v = rb.hist[..., -1, :], (rb.hist[..., -1, :] - rb.hist[..., -2, :]) / pc.dt
+    forced_steps = 0
+    for t in range(m.cfg.future_steps):
+        force = physics.clamp_force(rec["F_goal"][t] + rec["F_col"][t] + rec["F_env"][t], pc.max_force)
+        want = p + (v + force * pc.dt) * pc.dt
+        torch.testing.assert_close(pred[:, :, t][valid], want[valid], rtol=1e-5, atol=1e-3)
+        fm = (rb.forced_mask[:, :, t] & valid)[..., None]
+        nxt = torch.where(fm, rb.forced[:, :, t], pred[:, :, t])
+        v, p = (nxt - p) / pc.dt, nxt
+        forced_steps += int(fm.sum())
+    assert forced_steps > 0 and not rb.forced_mask[0, agent, 2]
+    # the first step is the rollout's; later steps are not (the synthetic walkers' paths are not the rollout's)
+    pyro.set_rng_seed(2)
+    with torch.no_grad():
+        rolled = m.guide(_batch(windows))
+    torch.testing.assert_close(rolled[:, :, 0], pred[:, :, 0])
+    assert not torch.allclose(rolled[:, :, 1:][valid], pred[:, :, 1:][valid])
+    with pytest.raises(ValueError, match="one_step"):
+        _batch(windows, one_step=True, observe_future=False)

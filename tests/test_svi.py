@@ -669,3 +669,32 @@ def test_the_collision_stage_rolls_out_to_sampled_goals_seeded_by_the_step():
     assert not torch.allclose(g1.goal[real], true.goal[real]) and torch.equal(g1.goal, again)
     assert not torch.equal(g1.goal, g2)
     assert torch.equal(g1.hist, true.hist) and torch.equal(g1.future, true.future)
+
+
+def test_phase1_likelihood_picks_one_step_batches_by_group_and_refuses_unknown_values():
+    """``phase1_likelihood``: "rollout" never restarts from the observed states, "one_step" always does, and
+    "one_step_collision" only on the steps the alternation gives the Collision Network + q(k_env) (odd steps at
+    ``alternate_every`` 1, pairs of steps at 2) or every step of a collision-only stage; the same windows either way."""
+    from dataclasses import replace
+
+    from bnsp_pyro.data.synthetic import synthetic_split
+    from bnsp_pyro.errors import DataError
+    from bnsp_pyro.obstacles import grid_for_scenes
+    from inference.config import TrainConfig
+    from inference.phases import Data, one_step_at, phase1_batches
+
+    win = synthetic_split("val")
+    data = Data(train=win, val=win, val_sub=win, test=win, grids={"train": grid_for_scenes(win.scenes)})
+    tc = TrainConfig(batch_size=4)
+    kinds = {lik: [one_step_at(replace(tc, phase1_likelihood=lik), s) for s in range(4)]
+             for lik in ("rollout", "one_step", "one_step_collision")}
+    assert kinds == {"rollout": [False] * 4, "one_step": [True] * 4, "one_step_collision": [False, True, False, True]}
+    two = replace(tc, phase1_likelihood="one_step_collision", alternate_every=2)
+    assert [one_step_at(two, s) for s in range(4)] == [False, False, True, True]
+    assert one_step_at(two, 0, collision_only=True)
+    b = phase1_batches(replace(tc, phase1_likelihood="one_step_collision"), data, "cpu")
+    goal_step, col_step = b(2), b(3)
+    assert goal_step.forced is None and col_step.forced is not None
+    assert torch.equal(phase1_batches(tc, data, "cpu")(3).hist, col_step.hist)  # same windows, same order
+    with pytest.raises(DataError, match="phase1_likelihood"):
+        one_step_at(replace(tc, phase1_likelihood="teacher"), 0)
