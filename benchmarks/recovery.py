@@ -1,18 +1,21 @@
 """Parameter recovery: fit phase 1 on a crowd simulated with known coefficient distributions.
 
-``python -m benchmarks.recovery [--steps N] [--out DIR]`` (``make bench-recovery``) simulates
-:data:`bnsp_pyro.data.synthetic.RECOVERY` (the model's own goal form; ``k_goal ~ N(0.85, 0.15)`` against the
-prior ``N(1.12, 0.13)``, ``k_env`` = 0.17 m^2/s^2 against ``N(0.10, 0.016)``, and ``k_col`` lognormal with mean 2 and
-sd 0.8 m/s^2 against the prior's lognormal of mean 1 and sd 0.5), trains phase 1 (the alternation, :func:`inference.fit.fit`; the last parameters are kept, no model
-selection: recovery asks where training converges) with the simulator's destinations and arrival steps as goals,
-and checks the issue's criteria.
+``python -m benchmarks.recovery [--steps N] [--likelihood L] [--learn-population] [--out DIR]`` (``make bench-recovery``)
+simulates :data:`bnsp_pyro.data.synthetic.RECOVERY` (the BNSP story itself, with the model's own goal form and no
+noise but the per-step coefficients'; ``k_goal ~ N(0.85, 0.15)`` against the prior ``N(1.12, 0.13)``, ``k_env`` = 0.17
+m^2/s^2 against ``N(0.10, 0.016)``, and ``k_col`` lognormal with mean 2 and sd 0.8 m/s^2 against the prior's lognormal
+of mean 1 and sd 0.5), trains phase 1 (the alternation, :func:`inference.fit.fit`; the last parameters are kept, no
+model selection: recovery asks where training converges) with the simulator's destinations and arrival steps as
+goals, and checks the issue's criteria. The model is the product's (``TrainConfig``'s defaults) unless
+``--likelihood`` (``phase1_likelihood``) or ``--learn-population`` (``BNSPConfig.learn_population``) change it.
 
-**Not met** (``docs/history.md``, seventh session; 400 steps): with every truth off its prior, the learned ``k_goal``
-stays near its prior (1.07 against 0.85), ``q(k_env)`` drifts past its truth (0.209 against 0.17 m^2/s^2) and the
-learned ``k_col`` stays at its prior's mean (0.97 against 1.99 m/s^2). While the ``k_col`` truth was the prior's
-mean, it was "recovered" (1.03 against 1.00); the fourth session had seen 1.39 against 2. Under the pixel physics
-the 100 px potential braked everyone ahead and the goal force re-accelerated them, which is what identified
-``k_goal``; the short-range repulsion leaves few such departures from the goal velocity. The criteria:
+**Not met with the product's defaults** (``docs/measurements/recovery_likelihood/``; 400 steps): the learned
+``k_goal`` stays near its prior (1.09 against 0.85), ``k_col`` at its prior's mean (1.00 against 1.96) and ``q(k_env)``
+drifts past its truth (0.210 against 0.17 m^2/s^2). Every step's coefficient is its own latent, seen by that step's
+data only, which carry about as much information as the fixed prior: the truths, 1.5 to 4.4 prior sds away, are not
+where Bayesian inference with these priors goes. With ``--learn-population`` the coefficients' population laws are
+learned (empirical Bayes): ``k_goal`` is recovered (0.857), ``k_col``'s truth lies inside its draws (0.64-2.23, mean
+1.39) and ``q(k_env)`` misses narrowly (0.1727 ± 0.0013). The criteria:
 
 * the central 90% interval of the learned ``q(k_env)`` holds the true ``k_env``;
 * the central 90% of the guide's ``k_goal`` and ``k_col`` draws (one per agent-step / neighbour pair-step) hold
@@ -22,7 +25,8 @@ the 100 px potential braked everyone ahead and the goal force re-accelerated the
   reported beside it: the last steps' coefficients are seen by few positions, where the prior weighs most).
 
 Writes ``recovery.json`` and ``recovery.png`` (``q(k_env)`` against prior and truth; learned ``k_goal``
-against the truth, per step; learned ``k_col`` against the truth) to ``--out`` (default ``benchmarks/results/recovery``).
+against the truth, per step; learned ``k_col`` against the truth; the learned population laws where there are
+any) to ``--out`` (default ``benchmarks/results/recovery``).
 """
 from __future__ import annotations
 
@@ -47,7 +51,7 @@ from bnsp_pyro.nets import k_col_law, underlying_normal
 from bnsp_pyro.obstacles import grid_for_scenes
 from inference.config import TrainConfig
 from inference.fit import Checkpoint, PhaseSpec, fit
-from inference.phases import one_step_at, phase1_lr_overrides
+from inference.phases import PHASE1_LIKELIHOODS, one_step_at, phase1_lr_overrides
 from models import sites as S
 from models.bnsp import BNSP, rollout_batch, sample_posterior_predictive
 
@@ -185,9 +189,22 @@ def summarise(model: BNSP, win, rec, grid, k_env_true: float, num_windows: int =
         "k_col_interval90": kc90,
         "k_col_in_interval90": bool(kc90[0] <= true_kc <= kc90[1]),
         "k_col_relative_error": abs(kc - true_kc) / true_kc if true_kc else math.nan,
+        "population": population_laws(model),
         "_k_goal_locs": scored.flatten().numpy(),
         "_k_col_locs": col_means.numpy(),
     }
+
+
+def population_laws(model: BNSP) -> dict | None:
+    """The learned population laws (``learn_population``) as (mean, sd) of k_goal (1/s) and k_col (m/s^2), else None."""
+    if not model.cfg.learn_population:
+        return None
+    gm, gs = (float(x) for x in model.goal_law())
+    loc, scale = (float(x) for x in model.col_law())
+    if model.cfg.priors.k_col_family == "lognormal":
+        mean = math.exp(loc + scale ** 2 / 2)
+        loc, scale = mean, mean * math.sqrt(math.expm1(scale ** 2))
+    return {"k_goal": [gm, gs], "k_col": [loc, scale]}
 
 
 def figure(res: dict, path: Path) -> None:
@@ -217,6 +234,10 @@ def figure(res: dict, path: Path) -> None:
                label=f"simulated N({tru['k_goal_mean']:.2f}, {tru['k_goal_sd']:.2f})")
     ax[1].plot(xs, gauss(xs, *pr["k_goal"]), color="grey", ls="--",
                label=f"prior N({pr['k_goal'][0]:.2f}, {pr['k_goal'][1]:.2f})")
+    pop = res.get("population")
+    if pop:
+        ax[1].plot(xs, gauss(xs, *pop["k_goal"]), color="C3",
+                   label=f"learned population law N({pop['k_goal'][0]:.2f}, {pop['k_goal'][1]:.2f})")
     ax[1].set(xlabel="k_goal (1/s)", ylabel="density", title="Goal coefficient: learned vs simulated")
     ax[1].legend(fontsize=8)
     per = res["k_goal_learned_mean_per_step"]
@@ -264,6 +285,9 @@ def figure(res: dict, path: Path) -> None:
         ax[4].plot(xc, law_pdf(tru["k_col_mean"], tru["k_col_sd"], sim_fam), color="k",
                    label=f"simulated {sim_fam}, mean {tru['k_col_mean']:.2g}, sd {tru['k_col_sd']:.2g}")
         ax[4].plot(xc, law_pdf(pk[0], pk[1], fam), color="grey", ls="--", label=f"prior {fam}, mean {pk[0]:.2g}, sd {pk[1]:.2g}")
+        if pop:
+            ax[4].plot(xc, law_pdf(*pop["k_col"], fam), color="C3",
+                       label=f"learned population law, mean {pop['k_col'][0]:.2g}, sd {pop['k_col'][1]:.2g}")
         ax[4].axvspan(*res["k_col_interval90"], color="C1", alpha=0.12, label="guide draws, central 90%")
         ax[4].set(xlabel="k_col (m/s$^2$)", ylabel="density", title="Collision coefficient: learned vs simulated")
         ax[4].legend(fontsize=8)
@@ -283,6 +307,10 @@ def main(argv=None) -> dict:
     ap.add_argument("--steps", type=int, default=None, help="phase-1 SVI steps (overrides --budget)")
     ap.add_argument("--batch-size", type=int, default=16)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--likelihood", choices=PHASE1_LIKELIHOODS, default=TrainConfig.phase1_likelihood,
+                    help="phase-1 likelihood (TrainConfig.phase1_likelihood; default the product's)")
+    ap.add_argument("--fixed-priors", action="store_true",
+                    help="keep the paper's fixed priors (BNSPConfig.learn_population off; the product learns them)")
     ap.add_argument("--out", default="benchmarks/results/recovery")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
@@ -292,13 +320,18 @@ def main(argv=None) -> dict:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "recovery_checkpoint.pt").unlink(missing_ok=True)
-    res = fit_recovery(args.steps, args.batch_size, args.seed, out=out, progress=not args.no_progress)
+    tc = TrainConfig(lr_goal_offset=0.01)
+    tc = replace(tc, phase1_likelihood=args.likelihood,
+                 model=replace(tc.model, learn_population=tc.model.learn_population and not args.fixed_priors))
+    res = fit_recovery(args.steps, args.batch_size, args.seed, out=out, progress=not args.no_progress, tc=tc)
     figure(res, out / "recovery.png")
     (out / "recovery_checkpoint.pt").unlink(missing_ok=True)
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
     public = {k: v for k, v in res.items() if not k.startswith("_")}
+    flags = f" --likelihood {args.likelihood}" + (" --fixed-priors" if args.fixed_priors else "")
     public.update(command=f"python -m benchmarks.recovery --steps {args.steps} --batch-size {args.batch_size} "
-                          f"--seed {args.seed}", commit=commit, simulator=_sim_dict())
+                          f"--seed {args.seed}{flags}", commit=commit, simulator=_sim_dict(),
+                  phase1_likelihood=tc.phase1_likelihood, learn_population=tc.model.learn_population)
     (out / "recovery.json").write_text(json.dumps(public, indent=2))
     q = res["q_k_env"]
     print(f"q(k_env) = N({q['mean']:.4g}, {q['sd']:.3g}), 90% [{q['interval90'][0]:.4g}, {q['interval90'][1]:.4g}] "
@@ -309,6 +342,10 @@ def main(argv=None) -> dict:
     print(f"k_col: learned mean {res['k_col_learned_mean']:.2f}, 90% of the guide's draws "
           f"[{res['k_col_interval90'][0]:.2f}, {res['k_col_interval90'][1]:.2f}], simulated mean "
           f"{res['truth']['k_col_mean']:.2f}: {'inside' if res['k_col_in_interval90'] else 'OUTSIDE'}")
+    if res["population"]:
+        pop = res["population"]
+        print(f"learned population laws: k_goal N({pop['k_goal'][0]:.3f}, {pop['k_goal'][1]:.3f}) 1/s, k_col mean "
+              f"{pop['k_col'][0]:.2f} sd {pop['k_col'][1]:.2f} m/s^2")
     print(f"wrote {out / 'recovery.json'}, {out / 'recovery.png'}")
     return public
 

@@ -56,7 +56,7 @@ class TrainConfig:
                                     # the sampler's goals. On zara1 validation neither beat the other beyond noise and
                                     # "alternate" calibrates better (docs/tried.md, 2026-12-22 fourth session)
     collision_steps: int | None = None  # SVI steps of the collision stage ("algorithm1"); None = phase1_steps
-    phase1_likelihood: str = "rollout"  # "rollout" (paper eq. 373): each window's 12 steps rolled out from its last
+    phase1_likelihood: str = "one_step"  # "rollout" (paper eq. 373): each window's 12 steps rolled out from its last
                                     # observed state and scored against the observed future. "one_step": every step
                                     # restarts from the observed state before it (the transition likelihood of the
                                     # SDE; models.bnsp.RolloutBatch.forced). "one_step_collision": one-step on the
@@ -104,8 +104,9 @@ def to_dict(cfg) -> dict:
 # before a field existed fails to load instead of running under today's default (configs given by users are merged
 # onto the defaults first, and are complete).
 COMPLETE = (PhysicsConfig, PriorConfig)
-# Fields of those sections whose value before they existed is known: a saved config without one was made with it.
-BEFORE = {(PriorConfig, "k_col_family"): "normal",
+# Fields whose value before they existed is known (any section): a saved config without one was made with it.
+BEFORE = {(PriorConfig, "k_col_family"): "normal", (BNSPConfig, "learn_population"): False,
+          (TrainConfig, "phase1_likelihood"): "rollout",
           # the disc's radius and floor: unused by the box rule ("mean") that every run saved before them has
           (PhysicsConfig, "env_range_m"): ENV_RANGE_M, (PhysicsConfig, "env_min_dist_m"): ENV_MIN_DIST_M}
 
@@ -118,9 +119,8 @@ def _build(cls, d: dict, where: str):
     if unknown:
         raise DataError(f"{where}: unknown {cls.__name__} keys {sorted(unknown)}")
     missing = set(names) - set(d)
-    if cls in COMPLETE:
-        d = {**{k: BEFORE[cls, k] for k in missing if (cls, k) in BEFORE}, **d}
-        missing = set(names) - set(d)
+    d = {**{k: BEFORE[cls, k] for k in missing if (cls, k) in BEFORE}, **d}
+    missing = set(names) - set(d)
     if missing and cls in COMPLETE:
         raise DataError(f"{where}: missing {cls.__name__} keys {sorted(missing)}")
     kw = {}

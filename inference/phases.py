@@ -112,8 +112,11 @@ def _batcher(windows: SceneWindows, cfg: TrainConfig, device, build):
 
 def phase1_lr_overrides(model: BNSP, cfg: TrainConfig) -> dict:
     """Parameters of phase 1 with their own learning rate: q(k_env)'s two scalars (``lr_env``) and, if
-    ``lr_goal_offset`` is set, the Goal Network's output bias (the global offset of the k_goal means)."""
+    ``lr_goal_offset`` is set, the Goal Network's output bias (the global offset of the k_goal means); with
+    ``learn_population``, the population laws' two pairs of scalars (``lr_env``)."""
     over = {"env_loc": cfg.lr_env, "log_sigma_env": cfg.lr_env}
+    if model.cfg.learn_population:  # scalars in prior units, like q(k_env)'s
+        over.update(goal_population=cfg.lr_env, col_population=cfg.lr_env)
     if cfg.lr_goal_offset is not None:
         over[f"goal_net.dec.{len(model.goal_net.dec) - 1}.bias"] = cfg.lr_goal_offset
     return over

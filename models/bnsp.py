@@ -117,6 +117,13 @@ class BNSPConfig:
     # cost nothing). In px^-2, like the 1 px observation scale: 1 weighs a px of overlap as a px of misfit.
     overlap_weight: float = 0.0
     overlap_radius_m: float = 0.2
+    # Learned population laws (ours, a departure; off = the paper's fixed priors): the prior of every k_goal_t is
+    # Normal(m_g, s_g) and that of every log k_col_t Normal(m_c, s_c) (the k_col law's underlying Normal), with
+    # (m, log s) learned with the rest by maximising the ELBO (type-II maximum likelihood: empirical Bayes). They
+    # start at ``priors`` and move in its units (m = prior mean + prior sd * a, s = prior sd * e^b). A per-step
+    # coefficient is seen by one step's data, about as much evidence as the fixed prior carries, so under a fixed
+    # prior the posterior of a population off it stays near it (docs/departures.md, eighth session).
+    learn_population: bool = True
 
 
 @dataclass
@@ -287,13 +294,17 @@ class BNSP(nn.Module):
         self.log_sigma_env = nn.Parameter(torch.tensor(math.log(init)))
         self.log_sigma_obs = nn.Parameter(torch.full((cfg.future_steps,), math.log(cfg.sigma_obs_init)))
         self.log_sigma_residual = nn.Parameter(torch.tensor(0.0))  # px, scale of the CVAE likelihood
+        if cfg.learn_population:  # (a, b) of each population law, see BNSPConfig.learn_population
+            self.goal_population = nn.Parameter(torch.zeros(2))
+            self.col_population = nn.Parameter(torch.zeros(2))
 
     # ----------------------------------------------------------------------------- groups
     def parameter_groups(self) -> dict[str, list[nn.Parameter]]:
+        pop = self.cfg.learn_population
         return {
-            "goal": list(self.goal_net.parameters()),
+            "goal": list(self.goal_net.parameters()) + ([self.goal_population] if pop else []),
             "collision_env": list(self.col_net.parameters()) + [self.env_loc, self.log_sigma_env]
-            + ([self.log_sigma_obs] if self.cfg.learn_sigma_obs else []),
+            + ([self.log_sigma_obs] if self.cfg.learn_sigma_obs else []) + ([self.col_population] if pop else []),
             "cvae": list(self.cvae.parameters()) + [self.log_sigma_residual],
             "fixed": [] if self.cfg.learn_sigma_obs else [self.log_sigma_obs],  # never trained
         }
@@ -312,6 +323,24 @@ class BNSP(nn.Module):
     @property
     def sigma_env(self) -> torch.Tensor:
         return self.log_sigma_env.exp()
+
+    def goal_law(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(mean, sd) of the prior of every ``k_goal_t``, 1/s: the configured prior, or its learned population law."""
+        pr, dev = self.cfg.priors, self.env_loc.device
+        if not self.cfg.learn_population:
+            return torch.tensor(pr.k_goal_mean, device=dev), torch.tensor(pr.k_goal_sd, device=dev)
+        a, b = self.goal_population
+        return pr.k_goal_mean + pr.k_goal_sd * a, pr.k_goal_sd * b.exp()
+
+    def col_law(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(loc, scale) of the prior of every ``k_col_t`` (:func:`bnsp_pyro.nets.k_col_law`'s parameters: log-space
+        under the lognormal family): the configured prior, or its learned population law."""
+        pr, dev = self.cfg.priors, self.env_loc.device
+        loc0, scale0 = k_col_law(pr.k_col_mean, pr.k_col_sd, pr.k_col_family)
+        if not self.cfg.learn_population:
+            return torch.tensor(loc0, device=dev), torch.tensor(scale0, device=dev)
+        a, b = self.col_population
+        return loc0 + scale0 * a, scale0 * b.exp()
 
     # ----------------------------------------------------------------------------- model / guide
     def model(self, batch: RolloutBatch, residual: bool = False, latent_scale: float = 1.0, record: dict | None = None):
@@ -402,8 +431,7 @@ class BNSP(nn.Module):
                     d_goal = dist.Normal(rows.unpack(mg[..., None], pr.k_goal_mean),
                                          rows.unpack(sg[..., None], pr.k_goal_sd))  # [..., W, A, 1]
                 else:
-                    d_goal = dist.Normal(torch.tensor(pr.k_goal_mean, device=dev),
-                                         torch.tensor(pr.k_goal_sd, device=dev)).expand(agent_mask.shape)
+                    d_goal = dist.Normal(*self.goal_law()).expand(agent_mask.shape)
                 k_goal = pyro.sample(S.step_site(S.K_GOAL, t), d_goal.mask(agent_mask))
                 f_goal = k_goal * gdir
                 if cfg.use_collision:
@@ -419,9 +447,7 @@ class BNSP(nn.Module):
                         mc, sc = self.col_net.pairs(p, v, idx, nmask, f_i, others=others)
                         d_col = self.col_net.law(mc, sc)
                     else:
-                        loc0, scale0 = k_col_law(pr.k_col_mean, pr.k_col_sd, pr.k_col_family)
-                        d_col = k_col_distribution(torch.tensor(loc0, device=dev), torch.tensor(scale0, device=dev),
-                                                   pr.k_col_family).expand(nmask.shape)
+                        d_col = k_col_distribution(*self.col_law(), pr.k_col_family).expand(nmask.shape)
                     with neighbour_plate:
                         # the slots' agents ride along (inference.counterfactual keys its draws by pair)
                         k_col = pyro.sample(S.step_site(S.K_COL, t), d_col.mask(nmask & agent_mask),

@@ -16,6 +16,7 @@ from pyro.infer import SVI, Trace_ELBO
 
 from bnsp_pyro import physics
 from bnsp_pyro.data.synthetic import synthetic_split
+from bnsp_pyro.nets import k_col_law, underlying_normal
 from bnsp_pyro.obstacles import grid_for_scenes
 from inference.fit import Checkpoint, save_atomic
 from models import sites as S
@@ -673,3 +674,37 @@ def test_one_step_likelihood_predicts_every_step_from_the_observed_state_before_
     assert not torch.allclose(rolled[:, :, 1:][valid], pred[:, :, 1:][valid])
     with pytest.raises(ValueError, match="one_step"):
         _batch(windows, one_step=True, observe_future=False)
+
+
+def test_learned_population_laws_are_the_model_priors_and_train_with_their_group(windows):
+    """``learn_population``: the model's k_goal_t prior is Normal(m + s a, s e^b) and k_col_t's underlying Normal is
+    (loc + scale a', scale e^b') for the learned (a, b), (a', b'); they start at the configured prior, belong to the
+    goal and collision groups, and an SVI step of each group moves its own law only. Off (the paper), the module has
+    no such parameter (saved runs load as before)."""
+    assert not any("population" in n for n, _ in BNSP().named_parameters())
+    m = BNSP(BNSPConfig(learn_population=True))
+    pr = m.cfg.priors
+    loc0, scale0 = k_col_law(pr.k_col_mean, pr.k_col_sd, pr.k_col_family)
+    torch.testing.assert_close(torch.stack(m.goal_law()), torch.tensor([pr.k_goal_mean, pr.k_goal_sd]))
+    torch.testing.assert_close(torch.stack(m.col_law()), torch.tensor([loc0, scale0]))
+    assert "goal_population" in _group_names(m, "goal") and "col_population" in _group_names(m, "collision_env")
+    with torch.no_grad():
+        m.goal_population.copy_(torch.tensor([-2.0, 0.2]))
+        m.col_population.copy_(torch.tensor([1.5, -0.3]))
+    rb = _batch(windows)
+    pyro.set_rng_seed(0)
+    tr = poutine.trace(m.model).get_trace(rb)
+    d_goal = tr.nodes[S.step_site(S.K_GOAL, 2)]["fn"].base_dist
+    torch.testing.assert_close(d_goal.loc.flatten()[0], torch.tensor(pr.k_goal_mean - 2.0 * pr.k_goal_sd))
+    torch.testing.assert_close(d_goal.scale.flatten()[0], torch.tensor(pr.k_goal_sd * math.exp(0.2)))
+    normal, _ = underlying_normal(tr.nodes[S.step_site(S.K_COL, 2)]["fn"])
+    torch.testing.assert_close(normal.loc.flatten()[0], torch.tensor(loc0 + 1.5 * scale0))
+    torch.testing.assert_close(normal.scale.flatten()[0], torch.tensor(scale0 * math.exp(-0.3)))
+    for group, own, other in (("goal", "goal_population", "col_population"),
+                              ("collision_env", "col_population", "goal_population")):
+        pyro.clear_param_store()
+        before = _params(m)
+        m.train_only(group)
+        SVI(m.model, m.guide, pyro.optim.ClippedAdam({"lr": 1e-2}), loss=Trace_ELBO()).step(rb)
+        changed = _changed(before, m)
+        assert own in changed and other not in changed, (group, sorted(changed))

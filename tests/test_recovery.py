@@ -13,9 +13,9 @@ RECOVERY_STEPS = 400  # benchmarks/results/recovery; ~3 min on one core
 
 @pytest.fixture(scope="module")
 def recovery():
-    """Phase 1 fitted briefly on the recovery crowd (model's goal form; truths k_goal ~ N(0.85, 0.15), k_env = 0.17
-    m^2/s^2 and k_col lognormal with mean 2 and sd 0.8 m/s^2, against the priors N(1.12, 0.13), N(0.10, 0.016) and
-    the lognormal of mean 1 and sd 0.5); see benchmarks/recovery.py."""
+    """Phase 1 fitted briefly on the recovery crowd (the BNSP story with the model's goal form; truths
+    k_goal ~ N(0.85, 0.15), k_env = 0.17 m^2/s^2 and k_col lognormal with mean 2 and sd 0.8 m/s^2, against the priors
+    N(1.12, 0.13), N(0.10, 0.016) and the lognormal of mean 1 and sd 0.5); see benchmarks/recovery.py."""
     from benchmarks.recovery import fit_recovery
 
     return fit_recovery(steps=RECOVERY_STEPS, batch_size=16, seed=0, progress=False, log=lambda *a: None)
@@ -31,16 +31,16 @@ def test_recovery_moves_the_coefficients_from_the_priors_towards_the_truth(recov
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 37 Build 5: with its truth off the prior (2 m/s^2), the learned k_col "
-                   "stays at the prior's mean (0.97; benchmarks/results/recovery)")
+@pytest.mark.xfail(strict=True, reason="issue 37 Build 5: with its truth off the prior (1.96 m/s^2), the learned k_col "
+                   "moves only part of the way (1.49; docs/measurements/recovery_likelihood)")
 def test_recovery_finds_k_col_off_its_prior(recovery):
     assert recovery["k_col_learned_mean"] == pytest.approx(recovery["truth"]["k_col_mean"], rel=0.2)
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 37 Build 5, not met: k_goal stays near its prior (1.07 against 0.85), "
-                   "q(k_env) drifts past its truth (0.209 against 0.17 m^2/s^2) and k_col stays at its prior "
-                   "(0.97 against 1.99 m/s^2; benchmarks/recovery.py)")
+@pytest.mark.xfail(strict=True, reason="issue 37 Build 5, not met: k_goal is recovered, but k_col's truth (1.96 m/s^2) "
+                   "lies above the guide's draws (1.22-1.79) and q(k_env) misses its truth (0.161 +- 0.0025 against "
+                   "0.17 m^2/s^2; docs/measurements/recovery_likelihood)")
 def test_recovery_criteria_of_the_issue(recovery):
     """The issue's criteria: 90% interval of q(k_env) holds the truth; mean learned k_goal within 15%."""
     assert recovery["k_env_in_interval90"], recovery["q_k_env"]
@@ -48,3 +48,18 @@ def test_recovery_criteria_of_the_issue(recovery):
     # the central 90% of the guide's draws hold the simulated means of k_goal and k_col
     assert recovery["k_goal_in_interval90"], (recovery["k_goal_interval90"], recovery["truth"])
     assert recovery["k_col_in_interval90"], (recovery["k_col_interval90"], recovery["truth"])
+
+
+
+@pytest.mark.slow
+def test_learned_population_laws_recover_k_goal_and_move_k_col_towards_its_truth(recovery):
+    """The product learns the coefficients' population laws (BNSPConfig.learn_population) with the one-step phase-1
+    likelihood: k_goal is recovered (0.863 against 0.847 at 400 steps; its population law N(0.852, 0.096)) and k_col
+    leaves its prior towards the truth (1.49 against 1.96; the truth is outside its draws and q(k_env) misses,
+    0.161 +- 0.0025: test_recovery_criteria_of_the_issue, docs/measurements/recovery_likelihood)."""
+    res = recovery
+    truth = res["truth"]
+    assert res["k_goal_within_15pct"] and res["k_goal_in_interval90"], (res["k_goal_learned_mean_all_steps"], truth)
+    assert res["population"]["k_goal"][0] == pytest.approx(truth["k_goal_mean"], rel=0.15), res["population"]
+    prior_mean = res["prior"]["k_col"][0]
+    assert res["k_col_learned_mean"] > prior_mean + 0.2 * (truth["k_col_mean"] - prior_mean), res["k_col_learned_mean"]

@@ -345,6 +345,22 @@ def test_a_run_saved_before_the_k_col_family_loads_with_the_normal_it_was_made_w
         from_dict(d, "old/config.json")
 
 
+def test_a_run_saved_before_the_population_laws_and_the_one_step_likelihood_loads_as_it_was_made():
+    """Runs trained before ``learn_population`` and ``phase1_likelihood`` existed had fixed priors and the rollout
+    likelihood: their configs load so (and their checkpoints, without population parameters), today's default is
+    the learned laws with the one-step likelihood."""
+    from inference.config import TrainConfig, from_dict, to_dict
+    from models.bnsp import BNSP
+
+    assert TrainConfig().model.learn_population and TrainConfig().phase1_likelihood == "one_step"
+    d = to_dict(TrainConfig())
+    del d["model"]["learn_population"], d["phase1_likelihood"]
+    cfg = from_dict(d, "old/config.json")
+    assert cfg.model.learn_population is False and cfg.phase1_likelihood == "rollout"
+    assert not any("population" in n for n, _ in BNSP(cfg.model).named_parameters())
+    assert {"goal_population", "col_population"} <= {n for n, _ in BNSP(TrainConfig().model).named_parameters()}
+
+
 def test_goal_line_baseline_uses_the_runs_goal_sampler(cli_run, crowd, tmp_path):
     from inference.baselines import main as baselines_main
 

@@ -21,8 +21,8 @@ towards a far destination; the model instead sees the window's last position ``p
 its ``k_goal`` is not the same quantity. :data:`RECOVERY` is the crowd for parameter recovery: the goal
 force has the model's own countdown form towards a destination reached at a scheduled step ``T_i``
 (recorded per agent, see :func:`destination_goals`), the coefficients' truths differ from the priors,
-there is no position noise (the observed velocity is the true one) and the unexplained part is an
-acceleration noise ``xi``. Positions are recorded every step (frame step 10, as ETH/UCY).
+and it follows the BNSP story itself: all its randomness is in the per-step coefficients, with neither
+position nor acceleration noise (the observed velocity is the true one). Positions are recorded every step (frame step 10, as ETH/UCY).
 Agents live in a fixed pool of ``max_agents`` slots with an alive mask, so every step is vectorised
 over agents; the only Python loop is over time steps.
 """
@@ -116,13 +116,15 @@ class SyntheticConfig:
 
 # The crowd for parameter recovery (benchmarks/recovery.py, tests/test_recovery.py): the model's goal form,
 # truths away from the priors (k_goal prior N(1.1216, 0.1255); k_col prior lognormal, mean 1, sd 0.5 m/s^2; k_env prior
-# N(0.10, 0.016) m^2/s^2), no position noise.
+# N(0.10, 0.016) m^2/s^2), no position or acceleration noise: the BNSP generative story itself, whose only randomness
+# is in the per-step coefficients. (An acceleration noise of 4 px/s^2 until 2026-12-23: not part of the story, and under
+# it the model's rollout likelihood is centred on half the true k_col; docs/measurements/recovery_likelihood.)
 # Nine pillars instead of the default obstacles, so that ~10% of agent-steps feel the environment force.
 PILLARS = ((6.0, 6.0, 0.6), (10.0, 10.0, 0.8), (14.0, 14.0, 0.6), (6.0, 14.0, 0.6), (14.0, 6.0, 0.6),
            (10.0, 4.5, 0.5), (10.0, 15.5, 0.5), (4.5, 10.0, 0.5), (15.5, 10.0, 0.5))
 RECOVERY = SyntheticConfig(goal_form="countdown", k_goal_mean=0.85, k_goal_sd=0.15, k_col_mean=2.0, k_col_sd=0.8,
                            k_env=0.17, noise_sd_px=0.0,
-                           accel_noise_sd=4.0, rects=(), circles=PILLARS)
+                           rects=(), circles=PILLARS)
 
 
 TRUE_PARAMETERS = {
