@@ -199,8 +199,8 @@ def population_laws(model: BNSP) -> dict | None:
     """The learned population laws (``learn_population``) as (mean, sd) of k_goal (1/s) and k_col (m/s^2), else None."""
     if not model.cfg.learn_population:
         return None
-    gm, gs = (float(x) for x in model.goal_law())
-    loc, scale = (float(x) for x in model.col_law())
+    gm, gs = (float(x.detach()) for x in model.goal_law())
+    loc, scale = (float(x.detach()) for x in model.col_law())
     if model.cfg.priors.k_col_family == "lognormal":
         mean = math.exp(loc + scale ** 2 / 2)
         loc, scale = mean, mean * math.sqrt(math.expm1(scale ** 2))

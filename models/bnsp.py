@@ -4,9 +4,11 @@ Generative story, per window ``w``, agent ``i`` and future step ``t = 1..F``, st
 observed position and velocity (semi-implicit Euler, ``dt`` = 0.4 s, model units px):
 
     k_env              ~ Normal(0.10, 0.016) m^2/s^2           global, shared by all agents and steps
-    k_goal_t[w, i]     ~ Normal(1.1216, 0.1255)                eq. f_att (k_goal = 1/tau)
-    k_col_t[w, i, j]   ~ LogNormal, mean 1, sd 0.5 m/s^2       eq. repulsion, j in Omega_i(t), masked by the
-                                                                neighbourhood (the paper's Normal: k_col_family)
+    k_goal_t[w, i]     ~ Normal(m_g, s_g)                      eq. f_att (k_goal = 1/tau); (m_g, s_g) learned, from
+                                                                the paper's Normal(1.1216, 0.1255) (learn_population)
+    k_col_t[w, i, j]   ~ LogNormal(m_c, s_c)                   eq. repulsion, j in Omega_i(t), masked by the
+                                                                neighbourhood; learned, from mean 1, sd 0.5 m/s^2
+                                                                (the paper's Normal: k_col_family)
     F   = k_goal ((p_T - p)/((T - t) dt) - v)
         + s_w sum_j k_col exp(-|r_ij|/r_col) r_ij/|r_ij|       s_w = px per metre of the window's scene,
                                                                 r_col = r_col_m s_w (physics in metres)
@@ -15,7 +17,9 @@ observed position and velocity (semi-implicit Euler, ``dt`` = 0.4 s, model units
     v  <- v + F dt ;  p_bar <- p + v dt
     z_residual_t       ~ Normal(0, s^2 I_16)                   only with ``residual=True``; s = 1 when
     p  <- p_bar + D6(z, E4(p^{t:t-M}, p_bar))                  training, sigma_latent = 1.3 when forecasting
-    pos_t              ~ Normal(p, sigma_obs_t)                observed where the future is given
+    pos_t              ~ Normal(p, sigma_obs_t)                observed where the future is given; in training
+                                                                with RolloutBatch.forced (phase1_likelihood
+                                                                "one_step"), p then restarts from the observed pos_t
 
 Sites (names from :mod:`models.sites`; shapes without a leading sample dim):
 
@@ -23,8 +27,8 @@ Sites (names from :mod:`models.sites`; shapes without a leading sample dim):
 site               distribution                batch shape  event   plates
 =================  ==========================  ===========  ======  ==============================
 ``k_env``          Normal(0.10, 0.016)         ()           ()      none
-``k_goal_{t}``     Normal(1.1216, 0.1255)      [W, A, 1]    ()      windows, agents
-``k_col_{t}``      LogNormal(-0.112, 0.472)    [W, A, N]    ()      windows, agents, neighbours
+``k_goal_{t}``     Normal(m_g, s_g)            [W, A, 1]    ()      windows, agents
+``k_col_{t}``      LogNormal(m_c, s_c)         [W, A, N]    ()      windows, agents, neighbours
 ``z_residual_{t}`` Normal(0, s^2)              [W, A, 1]    [16]    windows, agents (residual=True)
 ``pos_{t}``        Normal(p_t, sigma_obs_t)    [W, A, 1]    [2]     windows, agents
 ``loc_{t}``        Delta(p_t) (deterministic)  [W, A, 1]    [2]     windows, agents
