@@ -1,21 +1,21 @@
 """Parameter recovery: fit phase 1 on a crowd simulated with known coefficient distributions.
 
-``python -m benchmarks.recovery [--steps N] [--likelihood L] [--learn-population] [--out DIR]`` (``make bench-recovery``)
+``python -m benchmarks.recovery [--steps N] [--likelihood L] [--fixed-priors] [--out DIR]`` (``make bench-recovery``)
 simulates :data:`bnsp_pyro.data.synthetic.RECOVERY` (the BNSP story itself, with the model's own goal form and no
 noise but the per-step coefficients'; ``k_goal ~ N(0.85, 0.15)`` against the prior ``N(1.12, 0.13)``, ``k_env`` = 0.17
 m^2/s^2 against ``N(0.10, 0.016)``, and ``k_col`` lognormal with mean 2 and sd 0.8 m/s^2 against the prior's lognormal
 of mean 1 and sd 0.5), trains phase 1 (the alternation, :func:`inference.fit.fit`; the last parameters are kept, no
 model selection: recovery asks where training converges) with the simulator's destinations and arrival steps as
-goals, and checks the issue's criteria. The model is the product's (``TrainConfig``'s defaults) unless
-``--likelihood`` (``phase1_likelihood``) or ``--learn-population`` (``BNSPConfig.learn_population``) change it.
+goals, and checks the issue's criteria. The model is the product's (``TrainConfig``'s defaults: the one-step
+likelihood and learned population laws) unless ``--likelihood`` (``phase1_likelihood``) or ``--fixed-priors``
+(``BNSPConfig.learn_population`` off, the paper's priors) change it.
 
-**Not met with the product's defaults** (``docs/measurements/recovery_likelihood/``; 400 steps): the learned
-``k_goal`` stays near its prior (1.09 against 0.85), ``k_col`` at its prior's mean (1.00 against 1.96) and ``q(k_env)``
-drifts past its truth (0.210 against 0.17 m^2/s^2). Every step's coefficient is its own latent, seen by that step's
-data only, which carry about as much information as the fixed prior: the truths, 1.5 to 4.4 prior sds away, are not
-where Bayesian inference with these priors goes. With ``--learn-population`` the coefficients' population laws are
-learned (empirical Bayes): ``k_goal`` is recovered (0.857), ``k_col``'s truth lies inside its draws (0.64-2.23, mean
-1.39) and ``q(k_env)`` misses narrowly (0.1727 ± 0.0013). The criteria:
+**Partly met** (``docs/measurements/recovery_likelihood/``; 400 steps): ``k_goal`` is recovered (0.863 against
+0.847; its learned population law N(0.852, 0.096)), but ``k_col`` moves only part of the way from its prior
+(1.49 against 1.96, the truth above the guide's draws 1.22-1.79) and ``q(k_env)`` misses its truth (0.161 ± 0.0025
+against 0.17 m^2/s^2). Under the paper's fixed priors nothing leaves its prior (1.09, 1.00, 0.210): every step's
+coefficient is its own latent, seen by one step's data, which carry about as much information as the prior.
+The criteria:
 
 * the central 90% interval of the learned ``q(k_env)`` holds the true ``k_env``;
 * the central 90% of the guide's ``k_goal`` and ``k_col`` draws (one per agent-step / neighbour pair-step) hold

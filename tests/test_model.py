@@ -152,7 +152,9 @@ def test_parameter_groups_partition_the_module():
     names = {n for n, _ in m.named_parameters()}
     assert set().union(*groups.values()) == names
     assert sum(map(len, groups.values())) == len(names)
-    assert groups["goal"] == {n for n in names if n.startswith("goal_net.")}
+    population = m.cfg.learn_population  # the goal group owns k_goal's population law, the collision group k_col's
+    assert groups["goal"] == {n for n in names if n.startswith("goal_net.")} | ({"goal_population"} if population else set())
+    assert ("col_population" in groups["collision_env"]) == population
     assert {n for n in names if n.startswith("col_net.")} < groups["collision_env"]
     assert {"log_sigma_env"} < groups["collision_env"]
     # the observation scale is fixed at 1 px (paper) unless learn_sigma_obs
@@ -681,7 +683,8 @@ def test_learned_population_laws_are_the_model_priors_and_train_with_their_group
     (loc + scale a', scale e^b') for the learned (a, b), (a', b'); they start at the configured prior, belong to the
     goal and collision groups, and an SVI step of each group moves its own law only. Off (the paper), the module has
     no such parameter (saved runs load as before)."""
-    assert not any("population" in n for n, _ in BNSP().named_parameters())
+    assert not any("population" in n for n, _ in BNSP(BNSPConfig(learn_population=False)).named_parameters())
+    assert BNSPConfig().learn_population
     m = BNSP(BNSPConfig(learn_population=True))
     pr = m.cfg.priors
     loc0, scale0 = k_col_law(pr.k_col_mean, pr.k_col_sd, pr.k_col_family)
