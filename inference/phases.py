@@ -138,7 +138,8 @@ def phase1(cfg: TrainConfig, model: BNSP, ckpt: Checkpoint, data: Data, device, 
     Network + ``q(k_env)`` for ``cfg.collision_steps`` steps (default ``phase1_steps``) that roll out to one draw of
     the goal sampler per agent (the true endpoint already encodes the path that went around the others, so with it
     no repulsion is needed),
-    selected on validation best-of-K ADE with the sampler's goals, drawn once. Returns the last stage's state.
+    selected on validation best-of-K ADE with the sampler's goals, drawn once. Every training batch follows
+    ``cfg.phase1_likelihood`` (:func:`phase1_batches`); validation always rolls out. Returns the last stage's state.
     """
     if cfg.phase1_schedule not in PHASE1_SCHEDULES:
         raise DataError(f"phase1_schedule must be one of {PHASE1_SCHEDULES}, got {cfg.phase1_schedule!r}")
@@ -153,8 +154,9 @@ def phase1(cfg: TrainConfig, model: BNSP, ckpt: Checkpoint, data: Data, device, 
                      alternate_every=cfg.alternate_every, lr_overrides=over, eval_every=cfg.eval_every,
                      checkpoint_every=cfg.checkpoint_every, patience=cfg.patience)
     what = "the Goal Network alone" if sequential else "the Goal Network alternating with the Collision Network"
-    log(f"phase 1: {cfg.phase1_steps} SVI steps, {what}, batch {cfg.batch_size} windows; model selection on "
-        f"validation ADE given the true endpoints ({ORACLE}, validation split only)")
+    one_step_at(cfg, 0)  # an unknown phase1_likelihood stops here, before training
+    log(f"phase 1: {cfg.phase1_steps} SVI steps, {what}, batch {cfg.batch_size} windows, {cfg.phase1_likelihood} "
+        f"likelihood; model selection on validation ADE given the true endpoints ({ORACLE}, validation split only)")
     st = fit(model, spec, ckpt, model.train_only, log=log, progress=progress)
     if not sequential:
         return st
@@ -162,7 +164,8 @@ def phase1(cfg: TrainConfig, model: BNSP, ckpt: Checkpoint, data: Data, device, 
                            cfg.val_samples, chunk=cfg.eval_chunk)
     steps = cfg.phase1_steps if cfg.collision_steps is None else cfg.collision_steps
     spec = PhaseSpec(COLLISION_PHASE, model.model, model.guide, GROUPS_PHASE1[1:], cfg.lr_phase1,
-                     _on_sampled_goals(phase1_batches(cfg, data, device, collision_only=True), sampler, cfg), _validation(cfg, model, data, device, val_goals),
+                     _on_sampled_goals(phase1_batches(cfg, data, device, collision_only=True), sampler, cfg),
+                     _validation(cfg, model, data, device, val_goals),
                      steps, lr_overrides=over, eval_every=cfg.eval_every,
                      checkpoint_every=cfg.checkpoint_every, patience=cfg.patience)
     log(f"phase 1 (collisions): {steps} SVI steps of the Collision Network and q(k_env), the Goal "
