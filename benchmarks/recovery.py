@@ -47,7 +47,7 @@ from bnsp_pyro import physics
 from bnsp_pyro.data.batch import H_OBS
 from bnsp_pyro.data.synthetic import RECOVERY, destination_goals, simulate, simulate_record, split_config
 from bnsp_pyro.data.windows import make_windows
-from bnsp_pyro.nets import k_col_law, underlying_normal
+from bnsp_pyro.nets import k_col_law, k_col_moments, underlying_normal
 from bnsp_pyro.obstacles import grid_for_scenes
 from inference.config import TrainConfig
 from inference.fit import Checkpoint, PhaseSpec, fit
@@ -201,10 +201,7 @@ def population_laws(model: BNSP) -> dict | None:
         return None
     gm, gs = (float(x.detach()) for x in model.goal_law())
     loc, scale = (float(x.detach()) for x in model.col_law())
-    if model.cfg.priors.k_col_family == "lognormal":
-        mean = math.exp(loc + scale ** 2 / 2)
-        loc, scale = mean, mean * math.sqrt(math.expm1(scale ** 2))
-    return {"k_goal": [gm, gs], "k_col": [loc, scale]}
+    return {"k_goal": [gm, gs], "k_col": list(k_col_moments(loc, scale, model.cfg.priors.k_col_family))}
 
 
 def figure(res: dict, path: Path) -> None:

@@ -64,6 +64,14 @@ def k_col_law(mean: float, sd: float, family: str) -> tuple[float, float]:
     return math.log(mean) - var / 2, math.sqrt(var)
 
 
+def k_col_moments(loc: float, scale: float, family: str) -> tuple[float, float]:
+    """``(mean, sd)`` of the ``family`` law with :func:`k_col_law`'s parameters ``(loc, scale)`` (its inverse)."""
+    if family == "normal":
+        return float(loc), float(scale)
+    mean = math.exp(loc + scale ** 2 / 2)
+    return mean, mean * math.sqrt(math.expm1(scale ** 2))
+
+
 def k_col_distribution(loc: Tensor, scale: Tensor, family: str) -> dist.Distribution:
     """The law of ``k_col`` (m/s^2) from :func:`k_col_law`'s parameters: ``Normal`` or ``LogNormal(loc, scale)``."""
     return dist.LogNormal(loc, scale) if family == "lognormal" else dist.Normal(loc, scale)

@@ -6,7 +6,7 @@ import torch
 
 from bnsp_pyro.nets import (CVAEConfig, CollisionNetConfig, CollisionNetwork, GoalNetwork, ResidualCVAE, K_COL_FAMILIES,
                             K_COL_PRIOR_MEAN, K_COL_PRIOR_SD, K_GOAL_PRIOR_MEAN, K_GOAL_PRIOR_SD, k_col_distribution,
-                            k_col_law, mlp)
+                            k_col_law, k_col_moments, mlp)
 from bnsp_pyro.physics import PhysicsConfig, neighbours
 
 
@@ -151,6 +151,7 @@ def test_fused_lstm_context_same_numbers_and_gradients():
 def test_k_col_laws_have_the_stated_moments_and_the_lognormal_only_repels():
     for family in K_COL_FAMILIES:
         loc, scale = k_col_law(1.0, 0.5, family)
+        assert k_col_moments(loc, scale, family) == pytest.approx((1.0, 0.5))  # the inverse
         law = k_col_distribution(torch.tensor(loc), torch.tensor(scale), family)
         assert float(law.mean) == pytest.approx(1.0) and float(law.stddev) == pytest.approx(0.5)
     draws = CollisionNetwork(family="lognormal").law(torch.tensor(-3.0), torch.tensor(2.0)).sample((10000,))
