@@ -50,13 +50,14 @@ def _band(ax, x, draws, colour, label, axis=0):
     ax.plot(x, med, color=colour, lw=2, marker="o", ms=3, label=f"{label}: median, {CENTRAL:.0%} band")
 
 
-def _prior_band(ax, mean_sd, label, family="normal"):
-    """The prior's central 90% and median (``family`` as :func:`bnsp_pyro.nets.k_col_law`)."""
+def _prior_band(ax, mean_sd, label, family="normal", law="prior"):
+    """The prior's central 90% and median (``family`` as :func:`bnsp_pyro.nets.k_col_law`); ``law`` names it
+    (``"prior"``, or ``"population law"`` when the run learned it)."""
     loc, scale = k_col_law(*mean_sd, family)
     lo, med, hi = loc - 1.645 * scale, loc, loc + 1.645 * scale
     if family == "lognormal":
         lo, med, hi = np.exp([lo, med, hi])
-    ax.axhspan(lo, hi, color="0.85", zorder=0, label=f"{label} prior 90%")
+    ax.axhspan(lo, hi, color="0.85", zorder=0, label=f"{label} {law} 90%")
     ax.axhline(med, color="0.6", lw=1, ls="--", zorder=0)
 
 
@@ -109,6 +110,7 @@ def plot_trajectories(ax, history, samples, truth=None, neighbours=None, sample_
 
 def explanation_figure(history, samples, forces: Mapping[str, np.ndarray], *, truth=None, neighbours=None,
                        k_goal=None, k_col=None, neighbour_id=None, k_env=None, k_env_prior=PRIOR_K_ENV,
+                       k_goal_prior=PRIOR_K_GOAL, k_col_prior=PRIOR_K_COL, k_col_family="lognormal", prior_law="prior",
                        k_env_unit="m^2/s^2", units="px", force_units="px/s^2", image=None, extent=None, image_frame=False, arrow_scale=None,
                        title=None, max_neighbour_lines=4) -> Figure:
     """Why did the agent steer, and how sure is the model? One agent, one figure.
@@ -118,7 +120,8 @@ def explanation_figure(history, samples, forces: Mapping[str, np.ndarray], *, tr
     vectors (goal, collision, environment) drawn as arrows of length ``arrow_scale * force``. Right, per
     force, its confidence over the steps: the force magnitude (median and 90% band over draws) and the
     coefficient behind it (``k_goal`` per step; ``k_col`` per neighbour, identified by ``neighbour_id``;
-    ``k_env`` draws), each against its prior (grey band).
+    ``k_env`` draws), each against its prior (grey band): the configured one, or the run's learned population
+    law (``BNSPConfig.learn_population``).
 
     Args:
         history: [H, 2] observed positions. samples: [K, F, 2] predicted positions. truth: [F, 2].
@@ -127,7 +130,10 @@ def explanation_figure(history, samples, forces: Mapping[str, np.ndarray], *, tr
         neighbours: [M, H, 2] observed histories of the other agents (NaN where absent), or None.
         k_goal: [K, F] 1/s. k_col: [K, F, Nn] (NaN = empty slot). neighbour_id: [K, F, Nn] (-1 = empty).
         k_env: [K] draws of the global environment coefficient, in ``k_env_unit``; k_env_prior: its prior's
-            (mean, sd) (the run's, :func:`bnsp_pyro.physics.k_env_unit`).
+            (mean, sd) (the run's, :func:`bnsp_pyro.physics.k_env_unit`). k_goal_prior: (mean, sd) of the law of
+            every ``k_goal_t``, 1/s; k_col_prior: (mean, sd) of the law of every ``k_col_t``, m/s^2, of family
+            ``k_col_family`` (``"lognormal"`` or ``"normal"``);
+            prior_law: what those two are called in the legend (``"prior"`` or ``"population law"``).
         units: position unit label; force_units: force unit label.
         image: path or array of a background image whose pixel frame the positions are in (``extent``
             optional: (left, right, bottom, top)); image_frame: invert y (pixel rows go down) without image.
@@ -188,14 +194,14 @@ def explanation_figure(history, samples, forces: Mapping[str, np.ndarray], *, tr
     # column 3: coefficients
     a = fig.add_subplot(gs[0, 2])
     if k_goal is not None:
-        _prior_band(a, PRIOR_K_GOAL, "k_goal")
+        _prior_band(a, k_goal_prior, "k_goal", law=prior_law)
         _band(a, steps_x, np.asarray(k_goal, float), FORCE_COLOURS["goal"], "k_goal")
     a.set(title="goal coefficient k_goal (= 1/tau)", xlabel="future step (0.4 s each)", ylabel="k_goal [1/s]")
     a.legend(fontsize=7, loc="upper right")
 
     a = fig.add_subplot(gs[1, 2])
     if k_col is not None:
-        _prior_band(a, PRIOR_K_COL, "k_col", "lognormal")
+        _prior_band(a, k_col_prior, "k_col", k_col_family, law=prior_law)
         _plot_k_col(a, steps_x, np.asarray(k_col, float), neighbour_id, max_neighbour_lines)
     a.set(title="collision coefficient k_col per neighbour", xlabel="future step (0.4 s each)",
           ylabel="k_col [m/s^2]")

@@ -66,6 +66,7 @@ class RunDiagnostics:
         windows: the predicted split re-loaded (transforms, images, neighbours), or None if unavailable.
         rows: [N, 2] (window, slot) of each ``agent`` of ``dt`` in ``windows``.
         note: why ``windows`` is None.
+        laws: :func:`coefficient_laws` of the run, read on first use.
     """
 
     run: Path
@@ -75,6 +76,7 @@ class RunDiagnostics:
     windows: object = None
     rows: np.ndarray | None = None
     note: str = ""
+    laws: dict | None = None
 
     @property
     def units(self) -> str:
@@ -208,7 +210,7 @@ def agent_view(ctx: RunDiagnostics, i: int) -> dict:
     view = {"forces": {k: post[k].isel(sel).values for k in ("F_goal", "F_col", "F_env")},
             "k_goal": post["k_goal"].isel(sel).values, "k_col": post["k_col"].isel(sel).values,
             "neighbour_id": post["neighbour_id"].isel(sel).values, "k_env": post["k_env"].isel(chain=0).values,
-            **_k_env_prior(ctx), "force_units": "px/s^2"}
+            **_coefficient_laws(ctx), "force_units": "px/s^2"}
     if ctx.windows is None:
         view.update(history=hist, samples=samples, truth=truth, units=ctx.units,
                     title=f"agent {ctx.label(i)} (world frame; force arrows from the model pixel frame)")
@@ -232,10 +234,14 @@ def agent_view(ctx: RunDiagnostics, i: int) -> dict:
 
 def _run_model(ctx):
     """The run's model config (``config.json``; the defaults where a run directory has none)."""
+    return _model_config(ctx.run)
+
+
+def _model_config(run):
     from inference.config import from_dict
     from models.bnsp import BNSPConfig
 
-    path = ctx.run / "config.json"
+    path = Path(run) / "config.json"
     return from_dict(json.loads(path.read_text()), str(path)).model if path.exists() else BNSPConfig()
 
 
@@ -244,6 +250,36 @@ def _k_env_prior(ctx) -> dict:
     model = _run_model(ctx)
     return {"k_env_prior": (model.priors.k_env_mean, model.priors.k_env_sd),
             "k_env_unit": physics.k_env_unit(model.physics)}
+
+
+def coefficient_laws(run) -> dict:
+    """The laws the coefficients of a run are drawn from before any data of a window: ``{"k_goal": (mean, sd),
+    "k_col": (mean, sd), "k_col_family", "law"}`` (1/s, m/s^2). ``law`` is ``"population law"`` when the run
+    learned them (``BNSPConfig.learn_population``: read from its checkpoint, :meth:`models.bnsp.BNSP.goal_law` and
+    ``col_law``), else ``"prior"`` (its config's)."""
+    from bnsp_pyro.nets import k_col_moments
+    from inference.api import Forecaster
+
+    cfg = _model_config(run)
+    if not cfg.learn_population:
+        pr = cfg.priors
+        return {"k_goal": (pr.k_goal_mean, pr.k_goal_sd), "k_col": (pr.k_col_mean, pr.k_col_sd),
+                "k_col_family": pr.k_col_family, "law": "prior"}
+    model = Forecaster.load(run).model
+    family = cfg.priors.k_col_family
+    return {"k_goal": tuple(float(v) for v in model.goal_law()),
+            "k_col": k_col_moments(*(float(v) for v in model.col_law()), family), "k_col_family": family,
+            "law": "population law"}
+
+
+def _coefficient_laws(ctx) -> dict:
+    """The coefficient laws' keyword arguments of :func:`bnsp_pyro.plots.explanation_figure` (:func:`coefficient_laws`,
+    read once per run)."""
+    if ctx.laws is None:
+        ctx.laws = coefficient_laws(ctx.run)
+    laws = ctx.laws
+    return {**_k_env_prior(ctx), "k_goal_prior": laws["k_goal"], "k_col_prior": laws["k_col"],
+            "k_col_family": laws["k_col_family"], "prior_law": laws["law"]}
 
 
 def _range_m(ctx) -> float:

@@ -184,6 +184,48 @@ def test_cli_explains_a_named_agent(tiny_run, tmp_path):
     assert not list(tmp_path.glob("aleatoric_vs_epistemic_*")) and not list(tmp_path.glob("counterfactual_*"))
 
 
+def test_coefficient_bands_are_the_runs_learned_population_laws(tiny_run, tmp_path):
+    """The grey bands behind k_goal and k_col are the laws the run learned (read from its checkpoint), not the
+    configured priors; a run with fixed priors draws its config's priors."""
+    import json
+    import math
+
+    from bnsp_pyro.io import load_checkpoint
+    from bnsp_pyro.nets import K_COL_PRIOR_MEAN, K_COL_PRIOR_SD, K_GOAL_PRIOR_MEAN, K_GOAL_PRIOR_SD
+
+    state = load_checkpoint(tiny_run / "checkpoint.pt")["model"]
+    (a, b), (c, d) = state["goal_population"].tolist(), state["col_population"].tolist()
+    assert max(abs(a), abs(b), abs(c), abs(d)) > 0  # the two training steps moved them off the prior
+    laws = D.coefficient_laws(tiny_run)
+    assert laws["law"] == "population law" and laws["k_col_family"] == "lognormal"
+    assert laws["k_goal"] == pytest.approx((K_GOAL_PRIOR_MEAN + K_GOAL_PRIOR_SD * a, K_GOAL_PRIOR_SD * math.exp(b)))
+    s0 = math.sqrt(math.log1p((K_COL_PRIOR_SD / K_COL_PRIOR_MEAN) ** 2))  # the lognormal prior's (loc, scale)
+    loc, scale = math.log(K_COL_PRIOR_MEAN) - s0 ** 2 / 2 + s0 * c, s0 * math.exp(d)
+    mean = math.exp(loc + scale ** 2 / 2)
+    assert laws["k_col"] == pytest.approx((mean, mean * math.sqrt(math.expm1(scale ** 2))))
+
+    ctx = D.load_run_diagnostics(tiny_run, load_data=False)
+    view = D.agent_view(ctx, 0)
+    assert view["k_goal_prior"] == laws["k_goal"] and view["prior_law"] == "population law"
+    fig = plots.explanation_figure(**view)
+    goal_axis = next(ax for ax in fig.axes if ax.get_ylabel() == "k_goal [1/s]")
+    labels = goal_axis.get_legend_handles_labels()[1]
+    assert "k_goal population law 90%" in labels and not any("prior" in t for t in labels)
+    band = goal_axis.patches[0]  # axhspan: a rectangle spanning the axes in x, the band in data y
+    lo, hi = band.get_y(), band.get_y() + band.get_height()
+    m, sd = laws["k_goal"]
+    assert (lo, hi) == pytest.approx((m - 1.645 * sd, m + 1.645 * sd), rel=1e-5)
+    plt.close(fig)
+
+    cfg = json.loads((tiny_run / "config.json").read_text())
+    cfg["model"]["learn_population"] = False
+    cfg["model"].setdefault("priors", {})["k_goal_mean"] = 0.7
+    (tmp_path / "config.json").write_text(json.dumps(cfg))
+    fixed = D.coefficient_laws(tmp_path)  # no checkpoint needed: the config's priors
+    assert fixed["law"] == "prior" and fixed["k_goal"] == (0.7, K_GOAL_PRIOR_SD)
+    assert fixed["k_col"] == (K_COL_PRIOR_MEAN, K_COL_PRIOR_SD)
+
+
 def test_unknown_agent_exits_2_with_one_line(tiny_run, capsys):
     with pytest.raises(SystemExit) as exc:
         D.main(["--run", str(tiny_run), "--agent", "nowhere:1:2"])
