@@ -256,7 +256,7 @@ def score_file(path: Path) -> dict:
 
     r = evaluate_predictions(load_predictions(path))
     keys = ("agents", "ade", "fde", "ade_mean", "fde_mean", "collision", "collision_gt", "cov50", "cov80", "cov95", "nll_kde",
-            "ade_se", "fde_se")
+            "ade_se", "fde_se", "collision_se", "cov95_se")
     return {**{k: r["all"][k] for k in keys},
             "K": r["K"], "units": r["units"], "labels": r["labels"], "file": repo_relative(path)}
 
@@ -384,6 +384,12 @@ def _pct(x) -> str:
     return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:.2f}%"
 
 
+def _with_se(x, se, fmt) -> str:
+    """``x`` (formatted by ``fmt``) and, where the row has it, ``± se`` (rows scored before it existed have none)."""
+    out = fmt(x)
+    return out if se is None or (isinstance(se, float) and math.isnan(se)) or out == "n/a" else f"{out} ± {fmt(se)}"
+
+
 def _forecast_choice(metrics: dict) -> dict:
     """The goal gain c and initial-velocity window n the run's test forecast used (its ``policy.json`` resolved on
     the test split's observed histories), and the policy itself."""
@@ -434,7 +440,8 @@ def markdown(res: dict) -> str:
              "BNSP - line: BNSP's best-of-20 ADE minus the straight lines' to the same goals, on the same agents, and the "
              "standard error of that paired difference (negative = the physics wins). The average's standard errors "
              "combine the five as independent (sqrt(sum se^2) / 5). Neither includes the variation from training: "
-             "retrained on another CPU, the same seeds give other weights (README, Reproducibility).", "",
+             "retrained on another CPU, the same seeds give other weights (README, Reproducibility). The collision rate and cov95 "
+             "carry the same bootstrap's standard error (± s.e.; windows overlap in time, so all of these are lower bounds).", "",
              "| scene | units | BNSP (ours) | s.e. | goal sampler + straight line | BNSP - line ADE (s.e.) | CV | CV sampled "
              "| paper BNSP-SFM | paper NSP-SFM | collision ours | collision GT | collision paper | cov95 | NLL (KDE) "
              "| train+test min |",
@@ -447,8 +454,9 @@ def markdown(res: dict) -> str:
         lines.append(f"| {s} | {r['units']} | **{_pair(r['bnsp'], dig)}** | {_se_pair(r['bnsp'], dig)} | "
                      f"{_pair(r['goal_line'], dig)} | {_diff(r.get('bnsp_minus_goal_line'), dig)} | "
                      f"{_pair(r['baselines']['cv'], dig)} | {_pair(r['baselines']['cv-sampled'], dig)} | "
-                     f"{_pair(r['paper'], 2)} | {_pair(r['paper_nsp_sfm'], 2)} | {_pct(r['bnsp']['collision'])} | "
-                     f"{_pct(r['bnsp']['collision_gt'])} | {_pct(r['paper_collision'])} | {r['bnsp']['cov95']:.3f} | "
+                     f"{_pair(r['paper'], 2)} | {_pair(r['paper_nsp_sfm'], 2)} | {_with_se(r['bnsp']['collision'], r['bnsp'].get('collision_se'), _pct)} | "
+                     f"{_pct(r['bnsp']['collision_gt'])} | {_pct(r['paper_collision'])} | "
+                     f"{_with_se(r['bnsp']['cov95'], r['bnsp'].get('cov95_se'), '{:.3f}'.format)} | "
                      f"{r['bnsp']['nll_kde']:.2f} | {(r['train_wall_s'] or float('nan')) / 60:.1f} |")
     if avg:
         se = {"ade_se": avg.get("bnsp.ade_se"), "fde_se": avg.get("bnsp.fde_se")}

@@ -27,7 +27,10 @@ ADE/FDE (whole windows resampled with replacement, 2000 seeded replicates; every
 a file without frame ids; :func:`bnsp_pyro.metrics.cluster_bootstrap_se`). The mean over files gets
 ``sqrt(sum se^2) / n`` (independent test sets). :func:`paired_difference` gives the standard error of the
 difference between two forecasts of the same rows (e.g. BNSP against the straight lines to the same goals),
-which is much smaller than either's, since both see the same hard and easy windows.
+which is much smaller than either's, since both see the same hard and easy windows. ``collision_se`` (over the
+windows with two or more agents) and ``cov95_se`` (per-agent coverage, windows resampled) are the same bootstrap's
+standard errors of the collision rate and of cov95, so that a rate or a coverage can be read against a bar.
+Windows overlap in time (a person is in several), so these standard errors are lower bounds.
 
 Results that use the future (oracle goals, per-step oracle selection) are flagged ``ORACLE``.
 """
@@ -47,7 +50,7 @@ from bnsp_pyro.metrics import ade_fde, cluster_bootstrap_se, collision_rate, def
 from bnsp_pyro.predictions import Predictions, load_predictions
 
 METRICS = ("ade", "fde", "ade_mean", "fde_mean", "collision", "collision_gt", "cov50", "cov80", "cov95", "nll_kde")
-SE_METRICS = ("ade_se", "fde_se")  # window-bootstrap standard errors of ade and fde
+SE_METRICS = ("ade_se", "fde_se", "collision_se", "cov95_se")  # window-bootstrap standard errors
 BOOTSTRAP_REPS = 2000
 COVERAGE_LEVELS = (0.5, 0.8, 0.95)
 PROGRESS_ROWS = 50_000  # print a progress line before evaluating a file this large (rows)
@@ -130,7 +133,7 @@ def evaluate_predictions(p: Predictions) -> dict:
         ``agents``, ``K``, ``windows`` (with >= 2 agents), ``ade``, ``fde``, ``ade_mean``, ``fde_mean``,
         ``collision``, ``collision_gt`` (fractions; NaN where not available), ``cov50``, ``cov80``,
         ``cov95`` (coverage fractions) and ``nll_kde`` (nats), NaN for K < 3, and ``ade_se``, ``fde_se``
-        (window-bootstrap standard errors; NaN with fewer than two windows).
+        (window-bootstrap standard errors; NaN with fewer than two windows), ``collision_se`` and ``cov95_se``.
     """
     units = str(p.meta.get("units", "m"))
     radius = float(p.meta.get("collision_radius", default_collision_radius(units)))
@@ -153,16 +156,19 @@ def evaluate_predictions(p: Predictions) -> dict:
         r.update(ade_se=float(se[0]), fde_se=float(se[1]))
         r["collision"] = _nanmean(col[wins]) if has_frames else math.nan
         r["collision_gt"] = _nanmean(col_gt[wins]) if has_frames else math.nan
+        rates = col[wins][~np.isnan(col[wins])] if has_frames else col
+        r["collision_se"] = float(cluster_bootstrap_se(rates, None, BOOTSTRAP_REPS)) if rates.size else math.nan
         return r
 
     def calib(r: dict, agents: np.ndarray) -> dict:
         from bnsp_pyro.metrics import central_region_coverage, kde_nll
 
         if p.num_samples < 3 or not agents.any():
-            r.update({f"cov{int(100 * q)}": math.nan for q in COVERAGE_LEVELS}, nll_kde=math.nan)
+            r.update({f"cov{int(100 * q)}": math.nan for q in COVERAGE_LEVELS}, nll_kde=math.nan, cov95_se=math.nan)
             return r
-        cov = central_region_coverage(p.pred[agents], p.gt[agents], COVERAGE_LEVELS, "gaussian")
-        r.update({f"cov{int(100 * q)}": float(c) for q, c in zip(COVERAGE_LEVELS, cov)})
+        cov = central_region_coverage(p.pred[agents], p.gt[agents], COVERAGE_LEVELS, "gaussian", per_agent=True)
+        r.update({f"cov{int(100 * q)}": float(c.mean()) for q, c in zip(COVERAGE_LEVELS, cov)})
+        r["cov95_se"] = float(cluster_bootstrap_se(cov[COVERAGE_LEVELS.index(0.95)], cluster[agents], BOOTSTRAP_REPS))
         r["nll_kde"] = kde_nll(p.pred[agents], p.gt[agents])["nll"]
         return r
 
@@ -237,7 +243,8 @@ def _fmt(v, pct=False) -> str:
 
 def format_table(rows: list[dict], first: str = "scene") -> str:
     head = (f"{first:<16} {'agents':>7} {'K':>4} {'ADE':>7} {'FDE':>7} {'ADEmean':>8} {'FDEmean':>8} "
-            f"{'col%':>6} {'col%gt':>7} {'cov50':>6} {'cov80':>6} {'cov95':>6} {'NLLkde':>7} {'ADEse':>6} {'FDEse':>6}")
+            f"{'col%':>6} {'col%gt':>7} {'cov50':>6} {'cov80':>6} {'cov95':>6} {'NLLkde':>7} {'ADEse':>6} {'FDEse':>6} "
+            f"{'col%se':>6} {'c95se':>6}")
     lines = [head, "-" * len(head)]
     for r in rows:
         k = r["K"] if not isinstance(r["K"], list) else "/".join(map(str, r["K"]))
@@ -245,7 +252,8 @@ def format_table(rows: list[dict], first: str = "scene") -> str:
                      f"{_fmt(r['ade_mean']):>8} {_fmt(r['fde_mean']):>8} {_fmt(r['collision'], True):>6} "
                      f"{_fmt(r['collision_gt'], True):>7} {_fmt(r['cov50']):>6} {_fmt(r['cov80']):>6} "
                      f"{_fmt(r['cov95']):>6} {_fmt(r['nll_kde']):>7} {_fmt(r.get('ade_se', math.nan)):>6} "
-                     f"{_fmt(r.get('fde_se', math.nan)):>6}")
+                     f"{_fmt(r.get('fde_se', math.nan)):>6} {_fmt(r.get('collision_se', math.nan), True):>6} "
+                     f"{_fmt(r.get('cov95_se', math.nan)):>6}")
     return "\n".join(lines)
 
 

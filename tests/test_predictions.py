@@ -187,6 +187,29 @@ def test_evaluate_reports_calibration_of_a_known_gaussian_predictive(tmp_path):
     assert np.isnan(r["all"]["cov95"]) and np.isnan(r["all"]["nll_kde"])
 
 
+def test_collision_rate_and_cov95_carry_the_binomial_standard_error_of_their_windows(tmp_path):
+    """200 windows of two agents: in a quarter of them the two walk on top of each other in every sample (window rate
+    1, else 0), and in 40% of them both truths lie at their samples' mean (covered, else far outside). The window
+    bootstrap's standard errors are then the binomial ones, sqrt(f (1 - f) / 200), to within the bootstrap's noise."""
+    from inference.evaluate import evaluate_predictions
+
+    g = np.random.default_rng(3)
+    G, K = 200, 8
+    collide, covered = np.arange(G) % 4 == 0, np.arange(G) % 5 < 2
+    base = np.cumsum(np.full((G, 12, 2), 0.4), 1)  # [G, F, 2] a straight walk
+    second = base + np.where(collide, 0.0, 5.0)[:, None, None]  # on top of the first, or 5 m away
+    walks = np.stack([base, second], 1)  # [G, 2, F, 2]
+    pred = walks[:, :, None] + g.normal(0, 0.01, (G, 2, K, 12, 2))  # [G, 2, K, F, 2] (discs of 0.2 m overlap)
+    centre = pred.mean(2)
+    gt = np.where(covered[:, None, None, None], centre, centre + 50.0)
+    a = {"pred": pred.reshape(2 * G, K, 12, 2), "obs": np.zeros((2 * G, 8, 2)), "gt": gt.reshape(2 * G, 12, 2),
+         "scene": ["biwi_eth"] * (2 * G), "frame": np.repeat(np.arange(G) * 10, 2), "agent_id": np.tile([1, 2], G)}
+    r = evaluate_predictions(load_predictions(save_predictions(tmp_path / "c.npz", **a, meta=META)))["all"]
+    assert r["collision"] == pytest.approx(0.25) and r["cov95"] == pytest.approx(0.4)
+    assert r["collision_se"] == pytest.approx(np.sqrt(0.25 * 0.75 / G), rel=0.1)
+    assert r["cov95_se"] == pytest.approx(np.sqrt(0.4 * 0.6 / G), rel=0.1)
+
+
 def test_evaluate_standard_errors_and_the_paired_difference_of_two_forecasts(tmp_path):
     """Each row carries window-bootstrap standard errors; a forecast paired with itself differs by exactly 0
     (whatever the row order of the second file), one whose errors are all 1.5 times as large is worse by
