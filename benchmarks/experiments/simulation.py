@@ -93,7 +93,8 @@ class SimConfig:
     candidates: int = 100000        # entrance-goal pairs drawn before filtering
     residual: bool = True           # the epistemic residual (CVAE) on; False = phase-1 physics only
     k_col_source: str = "guide"     # "guide": k_col ~ the trained Collision Network (the model); "prior": k_col ~
-                                    # the prior (a diagnostic curve, labelled as such)
+                                    # the configured prior (the paper's, mean 1 m/s^2; not a learned population
+                                    # law): a diagnostic curve, labelled as such
     seed: int = 0
 
 
@@ -460,7 +461,8 @@ def markdown(res: dict) -> str:
                      f"{b['max_present']} | {b['non_finite'] + q['non_finite']} | "
                      f"{b['agents_off_walkable_2_steps']}/{c['agents_off_walkable_2_steps']}/{q['agents_off_walkable_2_steps']} |")
     lines += ["", "BNSP = the trained model as it is (k_col from its Collision Network). The *prior k_col* curve replaces "
-              "only the Collision Network's k_col with draws from the prior (everything else trained): "
+              "only the Collision Network's k_col with draws from the configured prior (the paper's, mean 1 m/s^2, not the "
+              "run's learned population law; everything else trained): "
               "a diagnostic of what the repulsion term does when it is switched on, not a trained model."]
     lines += ["", "Paper (Sec. 4.3 on Fig. collision_coupa0, HNP 200): highest interval rate 0.5% (BNSP-SFM), 0.8% "
               "(NSP-SFM); on average Y-net, S-CSR and NSP-SFM are 1400%, 300% and 66.67% worse than BNSP-SFM.", "",
