@@ -122,12 +122,15 @@ def ade_fde(pred: torch.Tensor, gt: torch.Tensor) -> dict:
 
 
 @torch.no_grad()
-def collision_rate(traj: torch.Tensor, valid: torch.Tensor, radius: float) -> dict:
+def collision_rate(traj: torch.Tensor, valid: torch.Tensor, radius: float, start: torch.Tensor | None = None) -> dict:
     """Per-window collision rate of discs of radius ``radius``.
 
     A pair (i, j) of valid agents of a window collides when ``|traj_i(t) - traj_j(t)| < 2 radius`` at any
     step ``t``; the window's rate is ``collisions / (N (N - 1) / 2)`` with ``N = valid.sum()``.
     **Windows with N < 2 have no pairs: their rate is NaN and they are excluded from the mean.**
+    With ``start``, only the pairs apart at the last observed step count (``|start_i - start_j| >= 2 radius``):
+    a pair already overlapping there has collided before any forecast step, and no force of the forecast can undo
+    it; the rate is then over the pairs apart, NaN in a window without one.
     Leading sample dims are evaluated independently (sample ``k`` of every agent of a window together,
     as one joint scene) and averaged in ``rate``.
 
@@ -138,6 +141,7 @@ def collision_rate(traj: torch.Tensor, valid: torch.Tensor, radius: float) -> di
         traj: float [W, A, F, 2] (or [..., W, A, F, 2]) positions, world units.
         valid: bool [W, A] agent present (the same for every leading index).
         radius: disc radius, same unit as ``traj`` (0.2 m ETH/UCY, 7.5 px SDD).
+        start: optional float [W, A, 2] positions at the last observed step, same unit.
 
     Returns:
         dict of
@@ -145,8 +149,8 @@ def collision_rate(traj: torch.Tensor, valid: torch.Tensor, radius: float) -> di
             (NaN if there are none);
             ``per_window``: [..., W] rate per window (NaN where N < 2);
             ``collisions``: int64 [..., W] colliding pairs per window;
-            ``pairs``: int64 [W] ``N (N - 1) / 2``;
-            ``num_windows``: int, windows with N >= 2.
+            ``pairs``: int64 [W] ``N (N - 1) / 2`` (with ``start``: the pairs apart);
+            ``num_windows``: int, windows with N >= 2 (with ``start``: with a pair apart).
     """
     if traj.dim() < 4 or traj.shape[-1] != 2 or tuple(valid.shape) != tuple(traj.shape[-4:-2]):
         raise ValueError(f"collision_rate: traj {tuple(traj.shape)} and valid {tuple(valid.shape)} do not match "
@@ -155,16 +159,20 @@ def collision_rate(traj: torch.Tensor, valid: torch.Tensor, radius: float) -> di
     lead = traj.shape[:-4]
     flat = traj.reshape(-1, W, A, F, 2)  # [L, W, A, F, 2]
     valid = valid.to(device=traj.device, dtype=torch.bool)
-    n = valid.sum(-1)  # [W]
-    pairs = n * (n - 1) // 2  # [W]
+    thr = 2.0 * float(radius)
     # All valid pairs (w, i < j) as one flat list: [P] each.
     iu, ju = torch.triu_indices(A, A, 1, device=traj.device)  # [A(A-1)/2] each
     both = valid[:, iu] & valid[:, ju]  # [W, A(A-1)/2]
+    if start is not None:
+        if tuple(start.shape) != (W, A, 2):
+            raise ValueError(f"collision_rate: start {tuple(start.shape)} does not match traj (expected [{W}, {A}, 2])")
+        start = start.to(device=traj.device, dtype=traj.dtype)
+        both = both & ((start[:, iu] - start[:, ju]).norm(dim=-1) >= thr)
+    pairs = both.sum(-1)  # [W]
     pw, pk = both.nonzero(as_tuple=True)  # [P]
     pi, pj = iu[pk], ju[pk]
     coll = torch.zeros(flat.shape[0], W, dtype=torch.long, device=traj.device)  # [L, W]
     step = max(1, _CHUNK_ELEMS // max(1, flat.shape[0] * F * 2))
-    thr = 2.0 * float(radius)
     for s in range(0, pw.numel(), step):  # chunks of pairs bound memory; each chunk is vectorised
         w, i, j = pw[s:s + step], pi[s:s + step], pj[s:s + step]
         dist = (flat[:, w, i] - flat[:, w, j]).norm(dim=-1)  # [L, p, F]

@@ -314,6 +314,11 @@ def test_part_metrics_have_known_answers(small_forecast):
     assert own["cov95"] > 0.8 and units["cov95"].shape == (int(win.scored.sum()),)
     ref = collision_rate(gt[:, :win.scored.shape[1]], win.scored, float(win.scenes[0].collision_radius))["rate"]
     assert own["collision"] == pytest.approx(float(ref), abs=1e-9)
+    last = win.world[:, :win.scored.shape[1], 7]  # [W, A, 2] the last observed positions
+    ref_apart = collision_rate(gt[:, :win.scored.shape[1]], win.scored, float(win.scenes[0].collision_radius),
+                               start=last)["rate"]
+    assert own["collision_apart"] == pytest.approx(float(ref_apart), abs=1e-9, nan_ok=True)
+    assert units["collision_apart"].shape == units["collision"].shape
     walk = np.asarray(win.scenes[0].walkable) != 0
     r, c = np.argwhere(~walk)[0]  # an obstacle pixel of the map
     blocked = torch.tensor([c + 0.5, r + 0.5], dtype=torch.float32).expand(K, *gt.shape[:3], 2)
@@ -322,6 +327,7 @@ def test_part_metrics_have_known_answers(small_forecast):
     assert own_b["cov95"] < own["cov95"] and own_b["nll"] > own["nll"]
     ch = part_changes({"full (all forces + aleatoric + epistemic)": units, **{n: units_b for n in PART_METRIC}})
     assert ch["no environment term"]["off_map"]["diff"] > 0 and set(ch["no aleatoric part (coefficients at their means)"]) == {"cov95", "nll"}
+    assert set(ch["no collision term"]) == {"collision", "collision_apart"}
 
 
 def test_ablations_of_a_finished_run_on_its_whole_test_split(tmp_path):

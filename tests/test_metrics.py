@@ -78,6 +78,25 @@ def test_collision_rate_hand_built_windows():
     assert collision_rate(traj, valid, radius=0.25)["collisions"].tolist() == [1, 0, 1]
 
 
+def test_collision_rate_of_the_pairs_apart_at_the_start_leaves_out_those_already_overlapping():
+    """With the first step as the last observation every pair starts apart (window 2's exactly 2 r apart, which
+    counts as apart) and the rates are the plain ones. Made to start on top of a0, window 0's colliding pair (0, 1)
+    is left out and the window's two other pairs remain. A split whose every pair starts overlapping has no rate."""
+    traj, valid = _hand_windows()
+    start = traj[:, :, 0].clone()  # [W, A, 2]
+    c = collision_rate(traj, valid, radius=0.2, start=start)
+    assert c["pairs"].tolist() == [3, 0, 1] and c["collisions"].tolist() == [1, 0, 0]
+    assert float(c["rate"]) == pytest.approx(float(collision_rate(traj, valid, radius=0.2)["rate"]))
+    start[0, 1] = start[0, 0]  # pair (0, 1) already overlapping at the start
+    c = collision_rate(traj, valid, 0.2, start=start)
+    assert c["pairs"].tolist() == [2, 0, 1] and c["collisions"].tolist() == [0, 0, 0]
+    assert c["num_windows"] == 2 and float(c["rate"]) == 0.0
+    c = collision_rate(traj, valid, 0.2, start=torch.zeros(3, 4, 2))
+    assert c["num_windows"] == 0 and math.isnan(float(c["rate"]))
+    with pytest.raises(ValueError, match="start"):
+        collision_rate(traj, valid, 0.2, start=torch.zeros(3, 2))
+
+
 def test_collision_rate_leading_sample_dims():
     traj, valid = _hand_windows()
     apart = traj.clone()

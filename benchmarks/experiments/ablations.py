@@ -126,6 +126,8 @@ def part_metrics(windows, pred: torch.Tensor) -> tuple[dict, dict]:
 
     * ``collision``: the joint-sample collision rate (sample k of every scored agent of a window together; discs
       of the scene's collision radius), per window averaged over the K samples;
+    * ``collision_apart``: the same over the pairs apart at the last observed step only (a pair overlapping there has
+      collided before the forecast starts: :func:`bnsp_pyro.metrics.collision_rate` with ``start``);
     * ``off_map``: the fraction of predicted positions on non-walkable pixels of the scene's map, per agent (None
       without maps);
     * ``cov95``: the fraction of true positions inside the 95% Gaussian central predictive region, per agent;
@@ -141,16 +143,21 @@ def part_metrics(windows, pred: torch.Tensor) -> tuple[dict, dict]:
 
     sc = windows.scored
     radius = float(windows.scenes[0].collision_radius)
-    per_window = collision_rate(pred[:, :, :sc.shape[1]], sc, radius)["per_window"].mean(0).numpy()  # [W]
+    traj = pred[:, :, :sc.shape[1]]
+    per_window = collision_rate(traj, sc, radius)["per_window"].mean(0).numpy()  # [W]
     arr = from_windows(windows, pred, layout="KWA")
     samples, gt = arr["pred"].numpy(), arr["gt"].numpy()  # [N, K, F, 2], [N, F, 2]
     rows = sc.nonzero().numpy()  # [N, 2] (window, slot), the order of from_windows
+    start = torch.zeros(*sc.shape, 2, dtype=traj.dtype)  # [W, A, 2] world, the last observed positions
+    start[rows[:, 0], rows[:, 1]] = arr["obs"][:, -1].to(traj.dtype)
+    apart = collision_rate(traj, sc, radius, start=start)["per_window"].mean(0).numpy()  # [W] (NaN: no pair apart)
     cov = central_region_coverage(samples, gt, (0.95,), "gaussian", per_agent=True)[0]  # [N]
     nll = kde_nll(samples, gt)["per_agent"]
     off = _off_map(windows, samples, rows)
-    units = {"collision": per_window, "cov95": cov, "nll": nll}
-    scal = {"collision": float(np.nanmean(per_window)) if np.isfinite(per_window).any() else float("nan"),
-            "cov95": float(cov.mean()), "nll": float(nll.mean()), "off_map": None}
+    units = {"collision": per_window, "collision_apart": apart, "cov95": cov, "nll": nll}
+    scal = {k: float(np.nanmean(v)) if np.isfinite(v).any() else float("nan")
+            for k, v in (("collision", per_window), ("collision_apart", apart))}
+    scal.update(cov95=float(cov.mean()), nll=float(nll.mean()), off_map=None)
     if off is not None:
         units["off_map"], scal["off_map"] = off, float(off.mean())
     return scal, units
@@ -168,7 +175,7 @@ def part_changes(parts: dict) -> dict:
     for name, metric in PART_METRIC.items():
         if name not in parts or FULL not in parts:
             continue
-        keys = ("cov95", "nll") if metric == "calibration" else (metric,)
+        keys = {"calibration": ("cov95", "nll"), "collision": ("collision", "collision_apart")}.get(metric, (metric,))
         out[name] = {k: paired_units(parts[FULL][k], parts[name][k]) for k in keys if k in parts[name]}
     return out
 
@@ -285,7 +292,9 @@ def claims(rows: dict, changes: dict, unit: str = "px") -> list[str]:
     return out
 
 
-PART_TEXT = {"collision": ("joint-sample collision rate", "lower", True), "off_map": ("off-map fraction", "lower", True),
+PART_TEXT = {"collision": ("joint-sample collision rate", "lower", True),
+             "collision_apart": ("collision rate of the pairs apart at the last observation", "lower", True),
+             "off_map": ("off-map fraction", "lower", True),
              "cov95": ("cov95", "closer to 0.95", None), "nll": ("KDE NLL", "lower", True)}
 
 
@@ -304,7 +313,7 @@ def part_claims(rows: dict, changes: dict) -> list[str]:
                 verdict = {"better": "the part hurts", "worse": "the part helps",
                            "no measurable change": "no measurable change"}[common.verdict(c)]
             out.append(f"Own metric, {name}: {label} {a:.4g} -> {b:.4g} ({c['diff']:+.4g} +- {c['se']:.2g} paired SE over "
-                       f"{c['units']} {'windows' if key == 'collision' else 'agents'}; {better} is better): {verdict}.")
+                       f"{c['units']} {'windows' if key.startswith('collision') else 'agents'}; {better} is better): {verdict}.")
     return out
 
 
@@ -330,17 +339,21 @@ def markdown(res: dict) -> str:
              "- identical K = 20 goals per agent for every row (the model's goal sampler, history only), predicted "
              "neighbours; ultra-sampling = per-step nearest sample, an ORACLE (the paper's Table 9 uses it for its "
              "uncertainty columns)", "",
-             "| variant | F_col | F_env | aleatoric | epistemic | best-of-20 ADE/FDE | ultra-sampling ORACLE | collision | off-map | cov95 | KDE NLL | paper BNSP-SFM |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| variant | F_col | F_env | aleatoric | epistemic | best-of-20 ADE/FDE | ultra-sampling ORACLE | collision | "
+             "collision, pairs apart | off-map | cov95 | KDE NLL | paper BNSP-SFM |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, r in rows.items():
         sw = r["switch"]
         mark = lambda on: "yes" if on else "no"  # noqa: E731
         paper = PAPER.get(name)
         lines.append(f"| {name} | {mark(S.K_COL not in sw['zero'])} | {mark(S.K_ENV not in sw['zero'])} | "
                      f"{mark(not sw['mean'])} | {mark(sw['residual'])} | **{common.pair(r, digits)}** | "
-                     f"{common.pair(r['ultra_oracle'], digits)} | {_pct(r.get('collision'))} | {_pct(r.get('off_map'))} | "
+                     f"{common.pair(r['ultra_oracle'], digits)} | {_pct(r.get('collision'))} | "
+                     f"{_pct(r.get('collision_apart'))} | {_pct(r.get('off_map'))} | "
                      f"{_num(r.get('cov95'), 3)} | {_num(r.get('nll'), 3)} | "
                      f"{'n/a' if paper is None else f'{paper[0]}/{paper[1]}'} |")
+    lines += ["", "Collision, pairs apart: the joint-sample collision rate over the pairs at least two disc radii apart at "
+              "the last observed step (a pair overlapping there has collided before the forecast starts, whatever its forces)."]
     lines += ["", f"A change counts (better/worse) only beyond {common.NOISE_SE:g} standard errors of the paired per-agent "
               "difference (same agents, same goals).", "", "## Against the paper, and each part on its own metric", ""] + [f"- {c}" for c in res["claims"]]
     return "\n".join(lines) + "\n"
