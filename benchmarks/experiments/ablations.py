@@ -17,7 +17,8 @@ forecast (``models/bnsp.py`` is untouched):
 * no epistemic part: no residual (``residual=False``, phase-1 physics only).
 
 Each single switch is also scored on the metric its part exists for (:func:`part_metrics`, paired against the
-full model): the collision term on the joint-sample collision rate, the environment term on the fraction of
+full model): the collision term on the joint-sample collision rate (of all pairs, and of the pairs apart at the
+last observed step, which the forces can still keep apart), the environment term on the fraction of
 predicted positions off the walkable map, the aleatoric and epistemic parts on cov95 and the KDE NLL.
 
 Every variant uses the identical K = 20 goals per agent (drawn once from the model's goal sampler, from the
