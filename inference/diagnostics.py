@@ -256,12 +256,12 @@ def coefficient_laws(run) -> dict:
     """The laws the coefficients of a run are drawn from before any data of a window: ``{"k_goal": (mean, sd),
     "k_col": (mean, sd), "k_col_family", "law"}`` (1/s, m/s^2). ``law`` is ``"population law"`` when the run
     learned them (``BNSPConfig.learn_population``: read from its checkpoint, :meth:`models.bnsp.BNSP.goal_law` and
-    ``col_law``), else ``"prior"`` (its config's)."""
+    ``col_law``), else ``"prior"`` (its config's; the defaults' for a directory without ``config.json``)."""
     from bnsp_pyro.nets import k_col_moments
     from inference.api import Forecaster
 
     cfg = _model_config(run)
-    if not cfg.learn_population:
+    if not cfg.learn_population or not (Path(run) / "config.json").exists():
         pr = cfg.priors
         return {"k_goal": (pr.k_goal_mean, pr.k_goal_sd), "k_col": (pr.k_col_mean, pr.k_col_sd),
                 "k_col_family": pr.k_col_family, "law": "prior"}
