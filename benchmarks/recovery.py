@@ -10,11 +10,12 @@ goals, and checks the issue's criteria. The model is the product's (``TrainConfi
 likelihood and learned population laws) unless ``--likelihood`` (``phase1_likelihood``) or ``--fixed-priors``
 (``BNSPConfig.learn_population`` off, the paper's priors) change it.
 
-**Partly met** (``docs/measurements/recovery_likelihood/``; 400 steps): ``k_goal`` is recovered (0.863 against
-0.847; its learned population law N(0.852, 0.096)), but ``k_col`` moves only part of the way from its prior
-(1.49 against 1.96, the truth above the guide's draws 1.22-1.79) and ``q(k_env)`` misses its truth (0.161 ± 0.0025
-against 0.17 m^2/s^2). Under the paper's fixed priors nothing leaves its prior (1.09, 1.00, 0.210): every step's
-coefficient is its own latent, seen by one step's data, which carry about as much information as the prior.
+**Partly met** (``docs/measurements/recovery_likelihood/``; 1600 steps, the default): ``k_goal`` is recovered (0.790
+against 0.847, draws 0.63-0.95; its learned population law N(0.787, 0.098)) and the truth of ``k_col`` lies inside
+the guide's draws (0.78-2.39), though their mean is low (1.44 against 1.96); ``q(k_env)`` misses its truth
+(0.1626 ± 0.0032 against 0.17 m^2/s^2). At 400 steps the fit had not converged (k_goal 0.863, k_col's draws
+1.22-1.79, below its truth). Under the paper's fixed priors nothing leaves its prior (1.09, 1.00, 0.210): every
+step's coefficient is its own latent, seen by one step's data, which carry about as much information as the prior.
 The criteria:
 
 * the central 90% interval of the learned ``q(k_env)`` holds the true ``k_env``;
@@ -294,7 +295,9 @@ def figure(res: dict, path: Path) -> None:
     plt.close(fig)
 
 
-STEPS_BY_BUDGET = {"default": 400, "demo": 200, "quick": 60}  # the criteria are checked at the default
+# The criteria are checked at the default: 400 steps had not converged (the validation mean of k_goal still fell, 0.85
+# at 400 -> 0.78 at 800, flat after; benchmarks/results/recovery/recovery.json "history"), 1600 is twice that.
+STEPS_BY_BUDGET = {"default": 1600, "demo": 200, "quick": 60}
 
 
 def main(argv=None) -> dict:

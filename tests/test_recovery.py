@@ -8,7 +8,7 @@ pytestmark = pytest.mark.filterwarnings("ignore:.*requires_grad=False")
 
 from bnsp_pyro.data.synthetic import RECOVERY
 
-RECOVERY_STEPS = 400  # benchmarks/results/recovery; ~3 min on one core
+RECOVERY_STEPS = 400  # ~3 min on one core; the benchmark's default is 1600 (benchmarks/results/recovery)
 
 
 @pytest.fixture(scope="module")
@@ -38,9 +38,10 @@ def test_recovery_finds_k_col_off_its_prior(recovery):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 37 Build 5, not met: k_goal is recovered, but k_col's truth (1.96 m/s^2) "
-                   "lies above the guide's draws (1.22-1.79) and q(k_env) misses its truth (0.161 +- 0.0025 against "
-                   "0.17 m^2/s^2; docs/measurements/recovery_likelihood)")
+@pytest.mark.xfail(strict=True, reason="issue 37 Build 5, not met: at these 400 steps k_goal is recovered, but k_col's "
+                   "truth (1.96 m/s^2) lies above the guide's draws (1.22-1.79) and q(k_env) misses its truth (0.161 +- "
+                   "0.0025 against 0.17 m^2/s^2); at the benchmark's 1600 steps only q(k_env) misses (0.1626 +- 0.0032; "
+                   "benchmarks/results/recovery, docs/measurements/recovery_likelihood)")
 def test_recovery_criteria_of_the_issue(recovery):
     """The issue's criteria: 90% interval of q(k_env) holds the truth; mean learned k_goal within 15%."""
     assert recovery["k_env_in_interval90"], recovery["q_k_env"]
