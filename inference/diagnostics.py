@@ -232,12 +232,8 @@ def agent_view(ctx: RunDiagnostics, i: int) -> dict:
     return view
 
 
-def _run_model(ctx):
-    """The run's model config (``config.json``; the defaults where a run directory has none)."""
-    return _model_config(ctx.run)
-
-
 def _model_config(run):
+    """The run's model config (``config.json``; the defaults where a run directory has none)."""
     from inference.config import from_dict
     from models.bnsp import BNSPConfig
 
@@ -247,7 +243,7 @@ def _model_config(run):
 
 def _k_env_prior(ctx) -> dict:
     """``k_env_prior`` and ``k_env_unit`` of :func:`bnsp_pyro.plots.explanation_figure` from the run's config."""
-    model = _run_model(ctx)
+    model = _model_config(ctx.run)
     return {"k_env_prior": (model.priors.k_env_mean, model.priors.k_env_sd),
             "k_env_unit": physics.k_env_unit(model.physics)}
 
@@ -284,7 +280,7 @@ def _coefficient_laws(ctx) -> dict:
 
 def _range_m(ctx) -> float:
     """The run's neighbour range, m."""
-    return _run_model(ctx).physics.neighbour_radius_m
+    return _model_config(ctx.run).physics.neighbour_radius_m
 
 
 def explain_agent(ctx: RunDiagnostics, i: int):
