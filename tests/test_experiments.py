@@ -112,6 +112,20 @@ def test_stability_flags_agents_off_the_walkable_area():
     assert sim.stability(pos, present, m)["non_finite"] == 1
 
 
+def test_walkable_fractions_of_tracks_count_positions_and_runs_off_the_map():
+    m = plaza_map()
+    pos = torch.full((1, 3, 4, 2), 20.0)
+    pos[0, 1, 1:3] = torch.tensor([160.0, 120.0])  # two consecutive steps inside the obstacle block
+    pos[0, 2, 0] = torch.tensor([160.0, 120.0])  # one step only
+    mask = torch.ones(1, 3, 4, dtype=torch.bool)
+    mask[0, 2, 3] = False
+    f = sim.walkable_fractions(m, pos, mask)
+    assert f["agent_windows"] == 3 and math.isclose(f["positions"], 3 / 11, rel_tol=1e-6)
+    assert math.isclose(f["agent_windows_off_2_steps"], 1 / 3, rel_tol=1e-6)
+    mask[0, 1, 2] = False  # an unannotated step breaks the run
+    assert sim.walkable_fractions(m, pos, mask)["agent_windows_off_2_steps"] == 0
+
+
 def test_spawnable_rejects_candidates_near_others():
     crowd = sim.Crowd(p=torch.tensor([[0.0, 0.0], [500.0, 0.0]]), v=torch.zeros(2, 2), goal=torch.zeros(2, 2),
                       speed=torch.zeros(2), alive=torch.tensor([True, False]), spawned=torch.ones(2, dtype=torch.bool),
@@ -127,6 +141,8 @@ def test_simulation_on_coupa_0_with_its_semantic_map(real_data):
     cfg = sim.SimConfig(hnp=10, duration_s=8.0, spawn_batches=2)
     res, out = sim.simulate(m, cfg, BNSP().eval())
     assert res["non_finite"] == 0 and res["max_present"] == 10 and res["agents_off_walkable_2_steps"] == 0
+    people = sim.people_off_walkable(m)  # coupa_0's map puts many of its real people off it (issue 37's note)
+    assert people["agent_windows"] > 1000 and 0.1 < people["agent_windows_off_2_steps"] < 0.5
 
 
 # ---------------------------------------------------------------------------------------------- ablation switches
@@ -220,7 +236,9 @@ def test_claims_say_when_ours_does_not_hold():
     bad = {"mean_rate": 0.05, "mean_collisions": 30.0, "rate_per_interval": [0.04, 0.05, 0.06], "non_finite": 0,
            "agents_off_walkable_2_steps": 2}
     good = {**bad, "mean_rate": 0.01, "mean_collisions": 10.0, "agents_off_walkable_2_steps": 0}
-    text = " ".join(sim.claims([row(bad, good)]))
+    text = " ".join(sim.claims([row(bad, good)], {"positions": 0.25, "agent_windows_off_2_steps": 0.3,
+                                                  "agent_windows": 100}))
+    assert "30% of the scene's real people (of 100" in text
     assert text.count("NOT") == 4
     assert " ".join(sim.claims([row(good, bad)])).count("NOT") == 1  # 1% worst interval is above the paper's 0.5%
 

@@ -155,6 +155,34 @@ def observed_speeds(scene: str) -> np.ndarray:
     return v[v > 0.1 * np.median(v)]
 
 
+def people_off_walkable(m: SceneMap) -> dict:
+    """The stability criterion of :func:`stability` applied to the scene's real people (its SDD TrajNet test windows,
+    20 positions of 0.4 s each): how far the map itself is from where people walk.
+
+    Returns:
+        ``positions`` (fraction of annotated positions more than a disc radius off the walkable area),
+        ``agent_windows_off_2_steps`` (fraction of the agents of a window off it at two consecutive annotated steps)
+        and ``agent_windows`` (how many; overlapping windows count a person once per window).
+    """
+    from bnsp_pyro.data.sdd import load_trajnet_test
+
+    win = load_trajnet_test(maps=False)
+    names = [s.name for s in win.scenes]
+    if m.name not in names:
+        raise DataError(f"{m.name}: not an SDD test scene (known: {', '.join(names)})")
+    sel = win.scene_idx == names.index(m.name)
+    return walkable_fractions(m, win.pos[sel], win.mask[sel])
+
+
+def walkable_fractions(m: SceneMap, pos: torch.Tensor, mask: torch.Tensor) -> dict:
+    """:func:`people_off_walkable`'s fractions of tracks ``pos`` [w, A, T, 2] px, annotated where ``mask`` [w, A, T]."""
+    off = ~_at(m.near_walkable, pos) & mask
+    present = mask.any(-1)
+    run2 = (off[..., 1:] & off[..., :-1]).any(-1)[present]
+    return {"positions": float(off.sum() / mask.sum()), "agent_windows_off_2_steps": float(run2.float().mean()),
+            "agent_windows": int(present.sum())}
+
+
 def scene_map(scene: str, clearance: float) -> SceneMap:
     from bnsp_pyro.data.sdd import scene_info
     from bnsp_pyro.metrics import COLLISION_RADIUS_PX
@@ -476,7 +504,8 @@ def _series(table, model, key, scale=1.0, fmt="{:.2f}"):
     return ", ".join(f"{r['hnp']}: " + fmt.format(scale * r[model][key]) for r in table)
 
 
-def claims(table: list[dict]) -> list[str]:
+def claims(table: list[dict], people: dict | None = None) -> list[str]:
+    """What the table says against the paper and the issue; ``people``: :func:`people_off_walkable` of the scene."""
     top = table[-1]
     b = top["bnsp"]
     lower = all(r["bnsp"]["mean_rate"] <= r["cv"]["mean_rate"] for r in table)
@@ -508,7 +537,12 @@ def claims(table: list[dict]) -> list[str]:
         f"{_series(table, 'bnsp', 'mean_collisions', fmt='{:.1f}')}; CV {_series(table, 'cv', 'mean_collisions', fmt='{:.1f}')}).",
         "Issue requirement: numerically stable for the whole simulation at the top HNP (no NaN, nobody more than a "
         f"disc radius off the walkable area for more than a step): {'holds' if stable else 'does NOT hold'} "
-        f"(BNSP at HNP {top['hnp']}: {b['non_finite']} non-finite positions, {b['agents_off_walkable_2_steps']} agents off).",
+        f"(BNSP at HNP {top['hnp']}: {b['non_finite']} non-finite positions, {b['agents_off_walkable_2_steps']} agents off)."
+        + ("" if people is None else
+           f" The map's walkable area is not where people walk: under the same criterion "
+           f"{100 * people['agent_windows_off_2_steps']:.0f}% of the scene's real people (of {people['agent_windows']} "
+           f"in its 8 s test windows) are off it for more than a step, and {100 * people['positions']:.0f}% of their "
+           f"positions are."),
     ]
 
 
@@ -554,6 +588,7 @@ def main(argv=None) -> dict:
     base = SimConfig(scene=args.scene, duration_s=args.duration, residual=not args.no_residual)
     with common.stage(f"map of {args.scene}"):
         m = scene_map(args.scene, base.clearance_px)
+        people = people_off_walkable(m)
     table, runs_out, keep = [], [], None
     for hnp in args.hnp:
         row = {"hnp": hnp}
@@ -606,8 +641,8 @@ def main(argv=None) -> dict:
            "seeds": args.seeds, "radius": m.radius, "config": asdict(base), "table": table, "runs": runs_out,
            "animation": str(gif.relative_to(common.REPO_ROOT) if gif.is_relative_to(common.REPO_ROOT) else gif),
            "animation_hnp": max(args.hnp), "paper_max_interval_rate_hnp200": PAPER_MAX_INTERVAL_RATE_200,
-           "paper_worse_than_bnsp": PAPER_WORSE_THAN_BNSP}
-    res["claims"] = claims(table)
+           "paper_worse_than_bnsp": PAPER_WORSE_THAN_BNSP, "people_off_walkable": people}
+    res["claims"] = claims(table, people)
     common.write_outputs("simulation", res, markdown(res), fig, out_dir)
     common.write_summary(out_dir)
     print(f"wrote {gif}")
