@@ -262,7 +262,7 @@ def score_file(path: Path) -> dict:
 
 
 def paired_goal_line(run: Path) -> dict:
-    """BNSP minus the goal-line baseline (same goals, same rows), best-of-20 ADE/FDE with window-bootstrap
+    """BNSP minus the goal-line baseline (same goals, same rows), best-of-20 ADE/FDE with block-bootstrap
     standard errors (:func:`inference.evaluate.paired_difference`)."""
     from bnsp_pyro.predictions import load_predictions
     from inference.evaluate import paired_difference
@@ -435,13 +435,15 @@ def markdown(res: dict) -> str:
              "samples per step (calibrated = 0.95); NLL: KDE negative log-likelihood per position (nats, per unit^2).",
              "- paper: BNSP-SFM (NSP-SFM) from Tables 3 and 2; the authors score with ground-truth neighbour futures "
              "and select checkpoints on the test set, so the protocols differ.", "",
-             "- s.e.: the window-bootstrap standard error of BNSP's best-of-20 ADE/FDE (whole test windows resampled, 2000 "
-             "seeded replicates; `inference.evaluate`): how far a test set of as many windows drawn afresh would move it. "
+             "- s.e.: the block-bootstrap standard error of BNSP's best-of-20 ADE/FDE (the test windows that start in one block "
+             "of 20 steps, one window span, of a recording resampled together, 2000 seeded replicates; `inference.evaluate.block_ids`): "
+             "how far a test set drawn afresh would move it. "
              "BNSP - line: BNSP's best-of-20 ADE minus the straight lines' to the same goals, on the same agents, and the "
              "standard error of that paired difference (negative = the physics wins). The average's standard errors "
              "combine the five as independent (sqrt(sum se^2) / 5). Neither includes the variation from training: "
              "retrained on another CPU, the same seeds give other weights (README, Reproducibility). The collision rate and cov95 "
-             "carry the same bootstrap's standard error (± s.e.; windows overlap in time, so all of these are lower bounds).", "",
+             "carry the same bootstrap's standard error (± s.e.). Resampling single windows, which share 19 of their 20 "
+             "steps with the next, gave 1.4-3.6 times smaller standard errors (tables before the tenth session).", "",
              "| scene | units | BNSP (ours) | s.e. | goal sampler + straight line | BNSP - line ADE (s.e.) | CV | CV sampled "
              "| paper BNSP-SFM | paper NSP-SFM | collision ours | collision GT | collision paper | cov95 | NLL (KDE) "
              "| train+test min |",

@@ -22,15 +22,19 @@ the K samples, Hotelling predictive region; :func:`inference.diagnostics.central
 step (Trajectron++'s sample-based NLL, nats, density per unit^2 of the file's units). A calibrated
 forecaster has ``covXX`` = XX%; lower NLL is better.
 
-Uncertainty of the estimate: ``ade_se``/``fde_se`` are window-bootstrap standard errors of the best-of-K
-ADE/FDE (whole windows resampled with replacement, 2000 seeded replicates; every row is its own window in
-a file without frame ids; :func:`bnsp_pyro.metrics.cluster_bootstrap_se`). The mean over files gets
+Uncertainty of the estimate: ``ade_se``/``fde_se`` are block-bootstrap standard errors of the best-of-K
+ADE/FDE (:func:`block_ids`: whole blocks of windows resampled with replacement, 2000 seeded replicates; every row
+is its own block in a file without frame ids; :func:`bnsp_pyro.metrics.cluster_bootstrap_se`). A block holds the
+windows of one scene file that start within one window span (20 steps) of each other: consecutive windows share 19
+of their 20 steps and most of their people, so resampling single windows would treat near-copies as independent
+(on the eighth table it gave 1.4-3.6 times smaller ADE standard errors). The mean over files gets
 ``sqrt(sum se^2) / n`` (independent test sets). :func:`paired_difference` gives the standard error of the
 difference between two forecasts of the same rows (e.g. BNSP against the straight lines to the same goals),
 which is much smaller than either's, since both see the same hard and easy windows. ``collision_se`` (over the
-windows with two or more agents) and ``cov95_se`` (per-agent coverage, windows resampled) are the same bootstrap's
+windows with two or more agents, blocks resampled) and ``cov95_se`` (per-agent coverage) are the same bootstrap's
 standard errors of the collision rate and of cov95, so that a rate or a coverage can be read against a bar.
-Windows overlap in time (a person is in several), so these standard errors are lower bounds.
+A person can still straddle two neighbouring blocks, so these standard errors lean low, much less than the
+window bootstrap's.
 
 Results that use the future (oracle goals, per-step oracle selection) are flagged ``ORACLE``.
 """
@@ -50,7 +54,8 @@ from bnsp_pyro.metrics import ade_fde, cluster_bootstrap_se, collision_rate, def
 from bnsp_pyro.predictions import Predictions, load_predictions
 
 METRICS = ("ade", "fde", "ade_mean", "fde_mean", "collision", "collision_gt", "cov50", "cov80", "cov95", "nll_kde")
-SE_METRICS = ("ade_se", "fde_se", "collision_se", "cov95_se")  # window-bootstrap standard errors
+SE_METRICS = ("ade_se", "fde_se", "collision_se", "cov95_se")  # block-bootstrap standard errors (block_ids)
+BLOCK_STEPS = 20  # steps of one block: a window's span (8 observed + 12 future positions)
 BOOTSTRAP_REPS = 2000
 COVERAGE_LEVELS = (0.5, 0.8, 0.95)
 PROGRESS_ROWS = 50_000  # print a progress line before evaluating a file this large (rows)
@@ -133,7 +138,7 @@ def evaluate_predictions(p: Predictions) -> dict:
         ``agents``, ``K``, ``windows`` (with >= 2 agents), ``ade``, ``fde``, ``ade_mean``, ``fde_mean``,
         ``collision``, ``collision_gt`` (fractions; NaN where not available), ``cov50``, ``cov80``,
         ``cov95`` (coverage fractions) and ``nll_kde`` (nats), NaN for K < 3, and ``ade_se``, ``fde_se``
-        (window-bootstrap standard errors; NaN with fewer than two windows), ``collision_se`` and ``cov95_se``.
+        (block-bootstrap standard errors; NaN with fewer than two blocks), ``collision_se`` and ``cov95_se``.
     """
     units = str(p.meta.get("units", "m"))
     radius = float(p.meta.get("collision_radius", default_collision_radius(units)))
@@ -145,7 +150,10 @@ def evaluate_predictions(p: Predictions) -> dict:
     else:
         col = col_gt = np.zeros(0)
         gscene = np.zeros(0, dtype=str)
-    cluster = window_ids(p)
+    cluster = block_ids(p)
+    wblock = np.zeros(gscene.shape[0], dtype=np.int64)  # the block of each window (the order of _window_collisions)
+    if has_frames:
+        wblock[group_windows(p.scene, p.frame, p.agent_id, p.path)[0]] = cluster
 
     def row(name: str, agents: np.ndarray, wins: np.ndarray) -> dict:
         r = {"scene": name, "agents": int(agents.sum()), "K": p.num_samples,
@@ -157,7 +165,8 @@ def evaluate_predictions(p: Predictions) -> dict:
         r["collision"] = _nanmean(col[wins]) if has_frames else math.nan
         r["collision_gt"] = _nanmean(col_gt[wins]) if has_frames else math.nan
         rates = col[wins][~np.isnan(col[wins])] if has_frames else col
-        r["collision_se"] = float(cluster_bootstrap_se(rates, None, BOOTSTRAP_REPS)) if rates.size else math.nan
+        r["collision_se"] = (float(cluster_bootstrap_se(rates, wblock[wins][~np.isnan(col[wins])], BOOTSTRAP_REPS))
+                             if rates.size else math.nan)
         return r
 
     def calib(r: dict, agents: np.ndarray) -> dict:
@@ -190,8 +199,28 @@ def window_ids(p: Predictions) -> np.ndarray:
     return np.arange(len(p))
 
 
+def block_ids(p: Predictions, steps: int = BLOCK_STEPS) -> np.ndarray:
+    """int64 [N] the time block of each row: ``(scene, frame // (steps * frame step))``, the frame step being the
+    smallest gap between two windows' frames in that scene file (one step where windows start at every step, as the
+    loaders make them). Without frame ids every row is its own block.
+
+    Rows of one window are always in one block; windows that start ``steps`` steps or more apart never are.
+    """
+    if not (len(p) > 0 and bool((p.frame >= 0).all())):
+        return np.arange(len(p))
+    codes, scode = np.unique(p.scene, return_inverse=True)
+    scode = scode.reshape(-1)
+    block = np.zeros(len(p), dtype=np.int64)
+    for c in range(len(codes)):
+        here = scode == c
+        gaps = np.diff(np.unique(p.frame[here]))
+        step = int(gaps.min()) if gaps.size else 1
+        block[here] = p.frame[here] // (steps * step)
+    return np.unique(np.stack([scode, block], 1), axis=0, return_inverse=True)[1].reshape(-1)
+
+
 def paired_difference(a: Predictions, b: Predictions) -> dict:
-    """Best-of-K ADE/FDE of ``a`` minus ``b`` on the same rows, with window-bootstrap standard errors.
+    """Best-of-K ADE/FDE of ``a`` minus ``b`` on the same rows, with block-bootstrap standard errors (:func:`block_ids`).
 
     The rows are matched on ``(scene, frame, agent_id)``; both files must hold the same rows (any order).
 
@@ -214,7 +243,7 @@ def paired_difference(a: Predictions, b: Predictions) -> dict:
         raise DataError(f"{a.path} and {b.path}: the same rows hold different ground truth, cannot pair them")
     d = np.stack([(ma["ade_per_agent"] - mb["ade_per_agent"]).numpy(),
                   (ma["fde_per_agent"] - mb["fde_per_agent"]).numpy()], 1)  # [N, 2]
-    se = cluster_bootstrap_se(d, window_ids(a)[ia], BOOTSTRAP_REPS)
+    se = cluster_bootstrap_se(d, block_ids(a)[ia], BOOTSTRAP_REPS)
     return {"ade": float(d[:, 0].mean()), "fde": float(d[:, 1].mean()), "ade_se": float(se[0]),
             "fde_se": float(se[1]), "agents": int(d.shape[0])}
 

@@ -187,15 +187,18 @@ def test_evaluate_reports_calibration_of_a_known_gaussian_predictive(tmp_path):
     assert np.isnan(r["all"]["cov95"]) and np.isnan(r["all"]["nll_kde"])
 
 
-def test_collision_rate_and_cov95_carry_the_binomial_standard_error_of_their_windows(tmp_path):
-    """200 windows of two agents: in a quarter of them the two walk on top of each other in every sample (window rate
-    1, else 0), and in 40% of them both truths lie at their samples' mean (covered, else far outside). The window
-    bootstrap's standard errors are then the binomial ones, sqrt(f (1 - f) / 200), to within the bootstrap's noise."""
-    from inference.evaluate import evaluate_predictions
+def test_collision_rate_and_cov95_carry_the_binomial_standard_error_of_their_blocks(tmp_path):
+    """400 consecutive windows of two agents, 20 blocks of 20 windows (one window span each). In a quarter of the
+    blocks the two walk on top of each other in every sample (window rate 1, else 0), and in 40% of them both truths
+    lie at their samples' mean (covered, else far outside). Windows of one block share their outcome, as overlapping
+    windows share their people, so the standard errors are the binomial ones over the blocks, sqrt(f (1 - f) / 20)
+    (to within the bootstrap's noise), not sqrt(f (1 - f) / 400) as if every window were independent."""
+    from inference.evaluate import block_ids, evaluate_predictions
 
     g = np.random.default_rng(3)
-    G, K = 200, 8
-    collide, covered = np.arange(G) % 4 == 0, np.arange(G) % 5 < 2
+    G, K, B = 400, 8, 20
+    blk = np.arange(G) // (G // B)
+    collide, covered = blk % 4 == 0, blk % 5 < 2
     base = np.cumsum(np.full((G, 12, 2), 0.4), 1)  # [G, F, 2] a straight walk
     second = base + np.where(collide, 0.0, 5.0)[:, None, None]  # on top of the first, or 5 m away
     walks = np.stack([base, second], 1)  # [G, 2, F, 2]
@@ -204,21 +207,40 @@ def test_collision_rate_and_cov95_carry_the_binomial_standard_error_of_their_win
     gt = np.where(covered[:, None, None, None], centre, centre + 50.0)
     a = {"pred": pred.reshape(2 * G, K, 12, 2), "obs": np.zeros((2 * G, 8, 2)), "gt": gt.reshape(2 * G, 12, 2),
          "scene": ["biwi_eth"] * (2 * G), "frame": np.repeat(np.arange(G) * 10, 2), "agent_id": np.tile([1, 2], G)}
-    r = evaluate_predictions(load_predictions(save_predictions(tmp_path / "c.npz", **a, meta=META)))["all"]
+    pa = load_predictions(save_predictions(tmp_path / "c.npz", **a, meta=META))
+    np.testing.assert_array_equal(block_ids(pa), np.repeat(blk, 2))  # frame step 10: blocks of 200 frames
+    r = evaluate_predictions(pa)["all"]
     assert r["collision"] == pytest.approx(0.25) and r["cov95"] == pytest.approx(0.4)
-    assert r["collision_se"] == pytest.approx(np.sqrt(0.25 * 0.75 / G), rel=0.1)
-    assert r["cov95_se"] == pytest.approx(np.sqrt(0.4 * 0.6 / G), rel=0.1)
+    assert r["collision_se"] == pytest.approx(np.sqrt(0.25 * 0.75 / B), rel=0.1)
+    assert r["cov95_se"] == pytest.approx(np.sqrt(0.4 * 0.6 / B), rel=0.1)
+
+
+def test_blocks_are_per_scene_file_and_one_window_span_long(tmp_path):
+    """Windows one span (20 steps) apart or more never share a block; those of another scene file never do; rows of
+    one window always do; a file without frame ids gives every row its own block."""
+    from inference.evaluate import block_ids
+
+    a = _arrays(n=11, k=3)
+    a["frame"] = np.array([0, 0, 10, 190, 200, 390, 400, 0, 12, 240, 252])
+    a["scene"] = ["biwi_eth"] * 7 + ["coupa_0"] * 4  # frame steps 10 and 12 (the smallest gaps)
+    a["agent_id"] = np.arange(11)
+    b = block_ids(load_predictions(save_predictions(tmp_path / "b.npz", **a, meta=META)))
+    assert b[0] == b[1] == b[2] == b[3] and b[4] == b[5] and len({b[0], b[4], b[6]}) == 3
+    assert b[7] == b[8] and b[9] == b[10] and b[8] != b[9] and not {b[7], b[9]} & {b[0], b[4], b[6]}
+    a["frame"] = np.full(11, -1)
+    nofr = load_predictions(save_predictions(tmp_path / "n.npz", **a, meta=META))
+    np.testing.assert_array_equal(block_ids(nofr), np.arange(11))
 
 
 def test_evaluate_standard_errors_and_the_paired_difference_of_two_forecasts(tmp_path):
-    """Each row carries window-bootstrap standard errors; a forecast paired with itself differs by exactly 0
+    """Each row carries block-bootstrap standard errors; a forecast paired with itself differs by exactly 0
     (whatever the row order of the second file), one whose errors are all 1.5 times as large is worse by
     half the best-of-K ADE, and files of other rows cannot be paired (one-line DataError)."""
     from bnsp_pyro.errors import DataError
     from inference.evaluate import average_over_files, evaluate_predictions, paired_difference
 
     a = _arrays(n=40, k=4, seed=1)
-    a["frame"] = np.repeat(np.arange(10) * 10, 4)  # 10 windows of 4 agents
+    a["frame"] = np.repeat(np.arange(10) * 10 + (np.arange(10) >= 5) * 1000, 4)  # 10 windows of 4 agents, 2 blocks
     a["scene"] = ["biwi_eth"] * 40
     pa = load_predictions(save_predictions(tmp_path / "a.npz", **a, meta=META))
     r = evaluate_predictions(pa)
