@@ -14,8 +14,9 @@ Glossary: ``N`` scored agents, ``K`` samples per agent, ``F`` future steps (12),
   collides when their centre distance falls below ``2 r`` at any step; per window
   ``rate = collisions / (N (N - 1) / 2)`` with ``N`` the valid agents of the window.
 * Standard error of a mean over agents (:func:`cluster_bootstrap_se`): the agents of one window share
-  their scene, their neighbours and their samples, so they are not independent draws. The bootstrap
-  resamples whole windows with replacement and recomputes the agent-weighted mean; its standard deviation
+  their scene, their neighbours and their samples, and overlapping windows share their people, so they are
+  not independent draws. The bootstrap resamples whole clusters (windows, or the blocks of overlapping windows of
+  :func:`inference.evaluate.block_ids`) with replacement and recomputes the agent-weighted mean; its standard deviation
   over the replicates is the standard error of the test-set estimate (how far a test set of as many
   windows drawn afresh would move the number; not the variation from training, which a retraining shows).
 """
@@ -32,19 +33,19 @@ _CHUNK_ELEMS = 1 << 24      # max float elements of one [.., pairs, F, 2] block 
 
 
 def cluster_bootstrap_se(values, cluster, reps: int = 2000, seed: int = 0) -> np.ndarray:
-    """Window-bootstrap standard error of the mean of each column of ``values`` over its rows.
+    """Cluster-bootstrap standard error of the mean of each column of ``values`` over its rows.
 
     Args:
         values: float [N] or [N, M] per-agent numbers (e.g. best-of-K ADE, or a paired difference of two
             forecasts' ADE; the standard error of a difference accounts for their correlation).
-        cluster: int [N] window of each row (rows of one window are resampled together); ``None`` treats
-            every row as its own window.
+        cluster: int [N] cluster of each row, e.g. its window (rows of one cluster are resampled together);
+            ``None`` treats every row as its own cluster.
         reps: bootstrap replicates (seeded: the same inputs give the same number).
 
     Returns:
         float64 [M] (or a 0-d array for 1-d ``values``): the standard deviation over ``reps`` replicates of
         ``sum_w c_w S_w / sum_w c_w n_w``, where ``c ~ Multinomial(G, 1/G)`` counts how often each of the G
-        windows is drawn, ``S_w`` its rows' column sums and ``n_w`` its rows. NaN with fewer than two windows.
+        clusters is drawn, ``S_w`` its rows' column sums and ``n_w`` its rows. NaN with fewer than two clusters.
     """
     v = np.asarray(values, dtype=np.float64)
     flat = v.reshape(v.shape[0], -1)  # [N, M]
@@ -66,6 +67,31 @@ def cluster_bootstrap_se(values, cluster, reps: int = 2000, seed: int = 0) -> np
         means.append((c @ S) / (c @ n)[:, None])  # [r, M]
     se = np.concatenate(means).std(0, ddof=1)
     return se.reshape(v.shape[1:])
+
+
+BLOCK_STEPS = 20  # steps of one time block: a window's span (8 observed + 12 future positions)
+
+
+def time_blocks(scene, frame, steps: int = BLOCK_STEPS) -> np.ndarray:
+    """int64 [N] the time block of each window (or row): ``(scene, frame // (steps * frame step))``, the frame step
+    being the smallest gap between two distinct frames of that scene (one step where windows start at every step, as
+    the loaders make them). Windows of one block overlap or nearly so and share their people; windows ``steps`` steps
+    or more apart never share a block. The clusters of :func:`cluster_bootstrap_se` for overlapping windows.
+
+    Args:
+        scene: [N] scene (file) of each window; frame: int [N] its first frame id.
+    """
+    codes, scode = np.unique(np.asarray(scene), return_inverse=True)
+    scode, frame = scode.reshape(-1), np.asarray(frame, dtype=np.int64).reshape(-1)
+    block = np.zeros(frame.shape, dtype=np.int64)
+    for c in range(len(codes)):
+        here = scode == c
+        gaps = np.diff(np.unique(frame[here]))
+        step = int(gaps.min()) if gaps.size else 1
+        block[here] = frame[here] // (steps * step)
+    if frame.size == 0:
+        return block
+    return np.unique(np.stack([scode, block], 1), axis=0, return_inverse=True)[1].reshape(-1)
 
 
 def default_collision_radius(unit: str) -> float:

@@ -25,7 +25,7 @@ forecaster has ``covXX`` = XX%; lower NLL is better.
 Uncertainty of the estimate: ``ade_se``/``fde_se`` are block-bootstrap standard errors of the best-of-K
 ADE/FDE (:func:`block_ids`: whole blocks of windows resampled with replacement, 2000 seeded replicates; every row
 is its own block in a file without frame ids; :func:`bnsp_pyro.metrics.cluster_bootstrap_se`). A block holds the
-windows of one scene file that start within one window span (20 steps) of each other: consecutive windows share 19
+windows of one scene file that start in one block of 20 steps (a window's span): consecutive windows share 19
 of their 20 steps and most of their people, so resampling single windows would treat near-copies as independent
 (on the eighth table it gave 1.4-3.6 times smaller ADE standard errors). The mean over files gets
 ``sqrt(sum se^2) / n`` (independent test sets). :func:`paired_difference` gives the standard error of the
@@ -50,12 +50,12 @@ import numpy as np
 import torch
 
 from bnsp_pyro.errors import DataError, cli_errors
-from bnsp_pyro.metrics import ade_fde, cluster_bootstrap_se, collision_rate, default_collision_radius
+from bnsp_pyro.metrics import (BLOCK_STEPS, ade_fde, cluster_bootstrap_se, collision_rate, default_collision_radius,
+                               time_blocks)
 from bnsp_pyro.predictions import Predictions, load_predictions
 
 METRICS = ("ade", "fde", "ade_mean", "fde_mean", "collision", "collision_gt", "cov50", "cov80", "cov95", "nll_kde")
 SE_METRICS = ("ade_se", "fde_se", "collision_se", "cov95_se")  # block-bootstrap standard errors (block_ids)
-BLOCK_STEPS = 20  # steps of one block: a window's span (8 observed + 12 future positions)
 BOOTSTRAP_REPS = 2000
 COVERAGE_LEVELS = (0.5, 0.8, 0.95)
 PROGRESS_ROWS = 50_000  # print a progress line before evaluating a file this large (rows)
@@ -192,31 +192,13 @@ def evaluate_predictions(p: Predictions) -> dict:
             "scenes": scenes, "all": pooled}
 
 
-def window_ids(p: Predictions) -> np.ndarray:
-    """int64 [N] the window of each row (rows sharing ``(scene, frame)``), or the row itself without frame ids."""
-    if len(p) > 0 and bool((p.frame >= 0).all()):
-        return group_windows(p.scene, p.frame, p.agent_id, p.path)[0]
-    return np.arange(len(p))
-
-
 def block_ids(p: Predictions, steps: int = BLOCK_STEPS) -> np.ndarray:
-    """int64 [N] the time block of each row: ``(scene, frame // (steps * frame step))``, the frame step being the
-    smallest gap between two windows' frames in that scene file (one step where windows start at every step, as the
-    loaders make them). Without frame ids every row is its own block.
-
-    Rows of one window are always in one block; windows that start ``steps`` steps or more apart never are.
-    """
+    """int64 [N] the time block of each row (:func:`bnsp_pyro.metrics.time_blocks` of its scene and frame): rows of
+    one window are always in one block, windows that start ``steps`` steps or more apart never are. Without frame
+    ids every row is its own block."""
     if not (len(p) > 0 and bool((p.frame >= 0).all())):
         return np.arange(len(p))
-    codes, scode = np.unique(p.scene, return_inverse=True)
-    scode = scode.reshape(-1)
-    block = np.zeros(len(p), dtype=np.int64)
-    for c in range(len(codes)):
-        here = scode == c
-        gaps = np.diff(np.unique(p.frame[here]))
-        step = int(gaps.min()) if gaps.size else 1
-        block[here] = p.frame[here] // (steps * step)
-    return np.unique(np.stack([scode, block], 1), axis=0, return_inverse=True)[1].reshape(-1)
+    return time_blocks(p.scene, p.frame, steps)
 
 
 def paired_difference(a: Predictions, b: Predictions) -> dict:

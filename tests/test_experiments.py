@@ -346,6 +346,31 @@ def test_part_metrics_have_known_answers(small_forecast):
     ch = part_changes({"full (all forces + aleatoric + epistemic)": units, **{n: units_b for n in PART_METRIC}})
     assert ch["no environment term"]["off_map"]["diff"] > 0 and set(ch["no aleatoric part (coefficients at their means)"]) == {"cov95", "nll"}
     assert set(ch["no collision term"]) == {"collision", "collision_apart"}
+    # one block for all: no second block to resample, so no standard error; the same diffs
+    one = {"window": np.zeros(len(win), dtype=np.int64), "agent": np.zeros(int(win.scored.sum()), dtype=np.int64)}
+    ch1 = part_changes({"full (all forces + aleatoric + epistemic)": units, **{n: units_b for n in PART_METRIC}}, one)
+    assert np.isnan(ch1["no environment term"]["off_map"]["se"])
+    assert ch1["no environment term"]["off_map"]["diff"] == ch["no environment term"]["off_map"]["diff"]
+
+
+def test_paired_changes_resample_whole_blocks():
+    """20 blocks of 10 agents whose change is their block's: the block bootstrap's standard error is that of a mean
+    of 20 values (population sd / sqrt(20)), where treating the 200 agents as independent would give sqrt(10) times
+    less; consecutive windows fall in blocks one window span (20 steps) long."""
+    g = np.random.default_rng(0)
+    v = g.normal(size=20)
+    d = np.repeat(v, 10)
+    blocks = np.repeat(np.arange(20), 10)
+    se = common.paired(np.zeros(200), d, blocks)["se"]
+    assert se == pytest.approx(v.std() / np.sqrt(20), rel=0.1)
+    assert common.paired(np.zeros(200), d)["se"] < se / 2.5
+    win = synthetic_split("test")
+    wb, first = common.window_blocks(win), win.frames[:, 0].numpy()
+    assert wb.shape == (len(win),) and len(np.unique(wb)) > 1
+    step = np.diff(np.unique(first)).min()
+    for b in np.unique(wb):  # every block spans less than 20 steps of one scene
+        here = wb == b
+        assert first[here].max() - first[here].min() < 20 * step and len(np.unique(win.scene_idx.numpy()[here])) == 1
 
 
 def test_ablations_of_a_finished_run_on_its_whole_test_split(tmp_path):

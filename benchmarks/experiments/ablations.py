@@ -164,20 +164,32 @@ def part_metrics(windows, pred: torch.Tensor) -> tuple[dict, dict]:
     return scal, units
 
 
-def paired_units(a: np.ndarray, b: np.ndarray) -> dict:
-    """:func:`common.paired` of per-unit values, over the units where both are finite (windows with two agents)."""
+def paired_units(a: np.ndarray, b: np.ndarray, cluster: np.ndarray | None = None) -> dict:
+    """:func:`common.paired` of per-unit values, over the units where both are finite (windows with two agents);
+    ``cluster`` [units]: their time blocks (:func:`common.window_blocks`), resampled whole."""
     keep = np.isfinite(a) & np.isfinite(b)
-    return {**common.paired(a[keep], b[keep]), "units": int(keep.sum())}
+    return {**common.paired(a[keep], b[keep], None if cluster is None else np.asarray(cluster)[keep]),
+            "units": int(keep.sum())}
 
 
-def part_changes(parts: dict) -> dict:
-    """``switch`` -> the change of its part's own metric(s) when switched off (paired, from the full model)."""
+WINDOW_UNITS = ("collision", "collision_apart")  # part metrics with one value per window (the others: per agent)
+
+
+def part_changes(parts: dict, blocks: dict | None = None) -> dict:
+    """``switch`` -> the change of its part's own metric(s) when switched off (paired, from the full model).
+
+    Args:
+        blocks: ``{"window": [W], "agent": [N]}`` time blocks of the units (:func:`common.window_blocks`), for
+            block-bootstrap standard errors; None = units independent.
+    """
     out = {}
     for name, metric in PART_METRIC.items():
         if name not in parts or FULL not in parts:
             continue
         keys = {"calibration": ("cov95", "nll"), "collision": ("collision", "collision_apart")}.get(metric, (metric,))
-        out[name] = {k: paired_units(parts[FULL][k], parts[name][k]) for k in keys if k in parts[name]}
+        out[name] = {k: paired_units(parts[FULL][k], parts[name][k],
+                                     None if blocks is None else blocks["window" if k in WINDOW_UNITS else "agent"])
+                     for k in keys if k in parts[name]}
     return out
 
 
@@ -251,13 +263,14 @@ SWITCH_EFFECT = {"better": "the forecast better (the part hurts)", "worse": "the
                  "no measurable change": "no measurable change"}
 
 
-def paired_changes(per_agent: dict) -> dict:
-    """``"a -> b"`` -> paired per-agent ADE change (best-of-20 and ultra-sampling ORACLE) and verdicts."""
+def paired_changes(per_agent: dict, blocks: np.ndarray | None = None) -> dict:
+    """``"a -> b"`` -> paired per-agent ADE change (best-of-20 and ultra-sampling ORACLE) and verdicts; ``blocks`` [N]:
+    the agents' time blocks (block-bootstrap standard errors; None = agents independent)."""
     out = {}
     for a, b in COMPARISONS:
         if a in per_agent and b in per_agent:
-            best = common.paired(per_agent[a]["best"], per_agent[b]["best"])
-            ultra = common.paired(per_agent[a]["ultra"], per_agent[b]["ultra"])
+            best = common.paired(per_agent[a]["best"], per_agent[b]["best"], blocks)
+            ultra = common.paired(per_agent[a]["ultra"], per_agent[b]["ultra"], blocks)
             out[f"{a} -> {b}"] = {"best_of_20": {**best, "verdict": common.verdict(best)},
                                   "ultra_oracle": {**ultra, "verdict": common.verdict(ultra)}}
     return out
@@ -356,7 +369,8 @@ def markdown(res: dict) -> str:
     lines += ["", "Collision, pairs apart: the joint-sample collision rate over the pairs at least two disc radii apart at "
               "the last observed step (a pair overlapping there has collided before the forecast starts, whatever its forces)."]
     lines += ["", f"A change counts (better/worse) only beyond {common.NOISE_SE:g} standard errors of the paired per-agent "
-              "difference (same agents, same goals).", "", "## Against the paper, and each part on its own metric", ""] + [f"- {c}" for c in res["claims"]]
+              "difference (same agents, same goals; block bootstrap: the windows that start in one 20-step block of a recording "
+              "resampled together).", "", "## Against the paper, and each part on its own metric", ""] + [f"- {c}" for c in res["claims"]]
     return "\n".join(lines) + "\n"
 
 
@@ -390,10 +404,12 @@ def main(argv=None) -> dict:
     print(f"ablations on {windows.summary()}" + (f" (a seeded subset of {extra['subset_of']} test windows)"
                                                   if "subset_of" in extra else ""), flush=True)
     rows, per_agent, parts = run_variants(model, cfg, windows, goal_fn, args.seed, not args.no_progress, variants)
-    changes = paired_changes(per_agent)
+    wblocks = common.window_blocks(windows)
+    blocks = {"window": wblocks, "agent": wblocks[windows.scored.nonzero()[:, 0].numpy()]}  # from_windows' order
+    changes = paired_changes(per_agent, blocks["agent"])
     res = {**common.provenance("ablations", args.budget, argv, t0), "model_run": common.repo_relative(run), "runs_wall_s": wall,
            **extra, "test_windows": len(windows), "agents": windows.num_scored, "rows": rows, "paired_changes": changes,
-           "paper": PAPER, "part_metrics": part_changes(parts)}
+           "paper": PAPER, "part_metrics": part_changes(parts, blocks)}
     res["claims"] = claims(rows, changes, unit) + part_claims(rows, res["part_metrics"])
     fig, (ax1, ax2) = common.figure(2, width=6.0)
     names = list(rows)

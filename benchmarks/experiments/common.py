@@ -450,10 +450,25 @@ def per_agent_ade(pred: np.ndarray, gt: np.ndarray) -> dict:
     return {"best": best, "ultra": ultra}
 
 
-def paired(a: np.ndarray, b: np.ndarray) -> dict:
-    """Mean per-agent change ``b - a`` of the same agents and its standard error (N >= 2)."""
+def paired(a: np.ndarray, b: np.ndarray, cluster: np.ndarray | None = None) -> dict:
+    """Mean per-agent change ``b - a`` of the same agents and its standard error (N >= 2): the block bootstrap's
+    (:func:`bnsp_pyro.metrics.cluster_bootstrap_se`) over ``cluster`` [N] (e.g. :func:`window_blocks`), else as if the
+    agents were independent."""
+    from bnsp_pyro.metrics import cluster_bootstrap_se
+
     d = np.asarray(b, float) - np.asarray(a, float)
+    if cluster is not None:
+        return {"diff": float(d.mean()), "se": float(cluster_bootstrap_se(d, np.asarray(cluster), 2000))}
     return {"diff": float(d.mean()), "se": float(d.std(ddof=1) / np.sqrt(d.size)) if d.size > 1 else float("nan")}
+
+
+def window_blocks(windows) -> np.ndarray:
+    """int64 [W] the time block of each window of a :class:`bnsp_pyro.data.batch.SceneWindows`
+    (:func:`bnsp_pyro.metrics.time_blocks` of its scene and first frame): overlapping windows share their people,
+    so paired changes resample whole blocks."""
+    from bnsp_pyro.metrics import time_blocks
+
+    return time_blocks(windows.scene_idx.numpy(), windows.frames[:, 0].numpy())
 
 
 NOISE_SE = 2.0  # a change counts only beyond 2 standard errors of the paired per-agent difference
