@@ -16,6 +16,10 @@ the guide's draws (0.78-2.39), though their mean is low (1.44 against 1.96); ``q
 (0.1626 ± 0.0032 against 0.17 m^2/s^2). At 400 steps the fit had not converged (k_goal 0.863, k_col's draws
 1.22-1.79, below its truth). Under the paper's fixed priors nothing leaves its prior (1.09, 1.00, 0.210): every
 step's coefficient is its own latent, seen by one step's data, which carry about as much information as the prior.
+The guide is not what misses ``k_env`` (``docs/measurements/recovery_guide/``): a ``q(k_goal_t)`` that is the exact
+conditional given the observed step leaves it at 0.1623, since one sd of the per-step ``k_goal`` moves a step by
+0.016 px (median) under the 1 px observation scale. ``q(k_env)`` is a mean-field Normal beside point-estimated
+population laws, too narrow for the trade-off between them.
 The criteria:
 
 * the central 90% interval of the learned ``q(k_env)`` holds the true ``k_env``;
