@@ -15,8 +15,8 @@ Glossary: ``N`` scored agents, ``K`` samples per agent, ``F`` future steps (12),
   ``rate = collisions / (N (N - 1) / 2)`` with ``N`` the valid agents of the window.
 * Standard error of a mean over agents (:func:`cluster_bootstrap_se`): the agents of one window share
   their scene, their neighbours and their samples, and overlapping windows share their people, so they are
-  not independent draws. The bootstrap resamples whole clusters (windows, or the blocks of overlapping windows of
-  :func:`inference.evaluate.block_ids`) with replacement and recomputes the agent-weighted mean; its standard deviation
+  not independent draws. The bootstrap resamples whole clusters (the time blocks of overlapping windows,
+  :func:`time_blocks`) with replacement and recomputes the agent-weighted mean; its standard deviation
   over the replicates is the standard error of the test-set estimate (how far a test set of as many
   windows drawn afresh would move the number; not the variation from training, which a retraining shows).
 """

@@ -33,8 +33,8 @@ difference between two forecasts of the same rows (e.g. BNSP against the straigh
 which is much smaller than either's, since both see the same hard and easy windows. ``collision_se`` (over the
 windows with two or more agents, blocks resampled) and ``cov95_se`` (per-agent coverage) are the same bootstrap's
 standard errors of the collision rate and of cov95, so that a rate or a coverage can be read against a bar.
-A person can still straddle two neighbouring blocks, so these standard errors lean low, much less than the
-window bootstrap's.
+A person can still straddle two neighbouring blocks, so these standard errors may still lean low, though much
+less than the window bootstrap's did.
 
 Results that use the future (oracle goals, per-step oracle selection) are flagged ``ORACLE``.
 """
