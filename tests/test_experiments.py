@@ -353,6 +353,30 @@ def test_part_metrics_have_known_answers(small_forecast):
     assert ch1["no environment term"]["off_map"]["diff"] == ch["no environment term"]["off_map"]["diff"]
 
 
+def test_data_efficiency_pairs_the_fractions_over_time_blocks(tmp_path):
+    """Two forecasts of the same 200 consecutive one-agent windows (10 blocks), the second worse by its block's own
+    amount: the change's standard error is that of 10 block values, not of 200 independent agents."""
+    from benchmarks.experiments import data_efficiency
+    from bnsp_pyro.predictions import save_predictions
+
+    g = np.random.default_rng(1)
+    n = 200
+    gt = np.cumsum(np.full((n, 12, 2), 0.4), 1)
+    offset = np.repeat(g.uniform(0.0, 1.0, 10), 20)  # per block
+    rows = []
+    for f, extra in ((1.0, 0.0), (0.5, 1.0)):
+        pred = gt[:, None] + np.array([1.0, 0.0]) * (0.1 + extra * offset)[:, None, None, None] * np.ones((n, 3, 12, 2))
+        path = save_predictions(tmp_path / f"{f}.npz", pred=pred, obs=np.zeros((n, 8, 2)), gt=gt, scene=["biwi_eth"] * n,
+                                frame=np.arange(n) * 10, agent_id=np.ones(n, dtype=np.int64),
+                                meta={"units": "m", "goals": "model", "neighbours": "predicted", "selection": "best-of-k",
+                                      "run_id": str(f)})
+        rows.append({"fraction": f, "file": str(path)})
+    ch = data_efficiency.paired_changes(rows)["1 -> 0.5"]["best_of_20"]
+    block_means = offset.reshape(10, 20)[:, 0]
+    assert ch["diff"] == pytest.approx(offset.mean(), rel=1e-4)
+    assert ch["se"] == pytest.approx(block_means.std() / np.sqrt(10), rel=0.1)
+
+
 def test_paired_changes_resample_whole_blocks():
     """20 blocks of 10 agents whose change is their block's: the block bootstrap's standard error is that of a mean
     of 20 values (population sd / sqrt(20)), where treating the 200 agents as independent would give sqrt(10) times

@@ -27,8 +27,9 @@ import torch
 from bnsp_pyro.data import load_split
 from bnsp_pyro.errors import cli_errors
 from bnsp_pyro.obstacles import grid_for_scenes
-from bnsp_pyro.predictions import from_windows, save_predictions
+from bnsp_pyro.predictions import from_windows, load_predictions, save_predictions
 from benchmarks.experiments import common
+from inference.evaluate import block_ids
 from inference.forecast import draw_goals, forecast
 
 # Paper Table 5 (trained on ETH/UCY, tested on SDD, px) and the in-domain SDD numbers it quotes (Table 2).
@@ -62,8 +63,6 @@ def forecast_run(run: Path, windows, progress: bool, out_npz: Path, label: str) 
 
 
 def _pred_gt(path: Path):
-    from bnsp_pyro.predictions import load_predictions
-
     p = load_predictions(path)
     return p.pred, p.gt
 
@@ -194,7 +193,7 @@ def main(argv=None) -> dict:
     common.check_same_agents(run_sdd / "predictions.npz", run_eth / "predictions.npz")
     in_dom = common.per_agent_ade(*_pred_gt(run_sdd / "predictions.npz"))["best"]
     cross = common.per_agent_ade(*_pred_gt(run_eth / "predictions.npz"))["best"]
-    change = common.paired(in_dom, cross)
+    change = common.paired(in_dom, cross, block_ids(load_predictions(run_sdd / "predictions.npz")))
     res["eth_ucy_to_sdd_change"] = {**change, "verdict": common.verdict(change)}
     res["claims"] = claims(res)
     fig, (ax1, ax2) = common.figure(2)

@@ -45,21 +45,23 @@ def parse_args(argv=None):
 
 def paired_changes(rows: list[dict]) -> dict:
     """Per-agent ADE change of each fraction against the largest one (the same test agents, in the same
-    order in every run's predictions.npz)."""
+    order in every run's predictions.npz), with block-bootstrap standard errors (:func:`inference.evaluate.block_ids`)."""
     from bnsp_pyro.predictions import load_predictions
+    from inference.evaluate import block_ids
 
     common.check_same_agents(*[from_repo(r["file"]) for r in rows])
-    per = {}
+    per, blocks = {}, None
     for r in rows:
         p = load_predictions(from_repo(r["file"]))
         per[r["fraction"]] = common.per_agent_ade(p.pred, p.gt)
+        blocks = block_ids(p)  # the same rows in every file
     ref = max(per)
     out = {}
     for f in sorted(per):
         if f == ref:
             continue
-        best = common.paired(per[ref]["best"], per[f]["best"])
-        ultra = common.paired(per[ref]["ultra"], per[f]["ultra"])
+        best = common.paired(per[ref]["best"], per[f]["best"], blocks)
+        ultra = common.paired(per[ref]["ultra"], per[f]["ultra"], blocks)
         out[f"{ref:g} -> {f:g}"] = {"best_of_20": {**best, "verdict": common.verdict(best)},
                                     "ultra_oracle": {**ultra, "verdict": common.verdict(ultra)}}
     return out
