@@ -90,7 +90,8 @@ def group_windows(scene: np.ndarray, frame: np.ndarray, agent_id: np.ndarray, wh
 
 
 def _window_collisions(p: Predictions, radius: float):
-    """Per-window collision rates (pred averaged over K, and gt) and each window's scene: [G] each."""
+    """Per-window collision rates (pred averaged over K, and gt) and each window's scene: [G] each, and the window of
+    each row: [N] (:func:`group_windows`)."""
     group, slot, G, A, gscene = group_windows(p.scene, p.frame, p.agent_id, p.path)
     K, F = p.pred.shape[1], p.pred.shape[2]
     traj = torch.zeros(K, G, A, F, 2)  # [K, G, A, F, 2]
@@ -101,7 +102,7 @@ def _window_collisions(p: Predictions, radius: float):
     valid[group, slot] = True
     pred_rate = collision_rate(traj, valid, radius)["per_window"].mean(0)  # [G] (NaN where N < 2)
     gt_rate = collision_rate(gt, valid, radius)["per_window"]  # [G]
-    return pred_rate.numpy(), gt_rate.numpy(), gscene
+    return pred_rate.numpy(), gt_rate.numpy(), gscene, group
 
 
 def _nanmean(x: np.ndarray) -> float:
@@ -146,14 +147,14 @@ def evaluate_predictions(p: Predictions) -> dict:
     per = {k: m[f"{k}_per_agent"].numpy() for k in ("ade", "fde", "ade_mean", "fde_mean")}  # [N] each
     has_frames = len(p) > 0 and bool((p.frame >= 0).all())
     if has_frames:
-        col, col_gt, gscene = _window_collisions(p, radius)
+        col, col_gt, gscene, group = _window_collisions(p, radius)
     else:
         col = col_gt = np.zeros(0)
         gscene = np.zeros(0, dtype=str)
     cluster = block_ids(p)
     wblock = np.zeros(gscene.shape[0], dtype=np.int64)  # the block of each window (the order of _window_collisions)
     if has_frames:
-        wblock[group_windows(p.scene, p.frame, p.agent_id, p.path)[0]] = cluster
+        wblock[group] = cluster
 
     def row(name: str, agents: np.ndarray, wins: np.ndarray) -> dict:
         r = {"scene": name, "agents": int(agents.sum()), "K": p.num_samples,

@@ -50,18 +50,18 @@ def paired_changes(rows: list[dict]) -> dict:
     from inference.evaluate import block_ids
 
     common.check_same_agents(*[from_repo(r["file"]) for r in rows])
-    per, blocks = {}, None
+    per, blocks = {}, {}
     for r in rows:
         p = load_predictions(from_repo(r["file"]))
         per[r["fraction"]] = common.per_agent_ade(p.pred, p.gt)
-        blocks = block_ids(p)  # the same rows in every file
+        blocks[r["fraction"]] = block_ids(p)
     ref = max(per)
     out = {}
     for f in sorted(per):
         if f == ref:
             continue
-        best = common.paired(per[ref]["best"], per[f]["best"], blocks)
-        ultra = common.paired(per[ref]["ultra"], per[f]["ultra"], blocks)
+        best = common.paired(per[ref]["best"], per[f]["best"], blocks[ref])
+        ultra = common.paired(per[ref]["ultra"], per[f]["ultra"], blocks[ref])
         out[f"{ref:g} -> {f:g}"] = {"best_of_20": {**best, "verdict": common.verdict(best)},
                                     "ultra_oracle": {**ultra, "verdict": common.verdict(ultra)}}
     return out
